@@ -1,0 +1,93 @@
+"""What the commands print: rich tables and the progress display."""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+
+@contextmanager
+def progress(console: Console, quiet: bool):
+    """Yield tick(name, iteration, preservation, target); shows one line per structure."""
+    if quiet:
+        yield None
+        return
+    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[status]}"),
+                  TimeElapsedColumn(), console=console, transient=False) as prog:
+        tasks = {}
+
+        def tick(name, iteration, preservation, target):
+            if name not in tasks:
+                tasks[name] = prog.add_task(name, total=1.0, status="")
+            frac = min(1.0, max(0.0, (preservation - 0.0) / target)) if target else 1.0
+            prog.update(tasks[name], completed=frac,
+                        status=f"iteration {iteration}: preservation {preservation:.5f} / {target}")
+        yield tick
+
+
+def summary(console: Console, report: dict, out: Path) -> None:
+    t = Table(title=f"margin plan: {report['case']}")
+    for col in ("structure", "wanted", "certified estimate", "95 % lower bound", "certified",
+                "margin mm³", "thickness mm (min-median-max)", "target voxels removed"):
+        t.add_column(col, justify="right" if col != "structure" else "left")
+    for s in report["structures"]:
+        v = s["validation"] or {}
+        th = s["thickness_mm"]
+        t.add_row(s["name"], f"{s['preservation_target']}", f"{v.get('estimate', float('nan')):.5f}",
+                  f"{v.get('lower_bound', float('nan')):.5f}",
+                  "[green]yes[/]" if s["certified"] else "[bold red]NO[/]",
+                  f"{s['margin_volume_mm3']:.2f}", f"{th['min']:.2f} - {th['median']:.2f} - {th['max']:.2f}",
+                  f"{s['target_overlap_voxels']}")
+    console.print(t)
+    if "target" in report:
+        tg = report["target"]
+        console.print(f"target: {tg['voxels_before']} -> {tg['voxels_after']} voxels "
+                      f"({tg['removed_mm3']:.2f} mm³ removed)")
+    ok = report["all_reached"]
+    console.print(("[green]every structure reached its preservation[/]" if ok else
+                   "[bold red]at least one structure did NOT reach its preservation (exit 3)[/]"))
+    console.print(f"outputs: {out}  ({report['runtime_s']:.1f} s)")
+    ct = report["inputs"].get("image", {}).get("path", "ct")
+    console.print(f"open: Slicer --python-code \"slicer.util.loadVolume(r'{ct}'); "
+                  f"slicer.util.loadLabelVolume(r'{out / 'margins.nii.gz'}')\"   or   "
+                  f"itksnap -g {ct} -s {out / 'margins.nii.gz'}")
+
+
+def check_summary(console: Console, case, work: dict) -> None:
+    g = case.grid
+    console.print(f"[bold]case[/] {case.name} ({case.path})")
+    console.print(f"[bold]CT grid[/] {g.describe()}")
+    for n in case.notes:
+        console.print(f"note: {n}")
+    t = Table(title="structures")
+    for col in ("structure", "label", "voxels", "mm³", "preservation", "first shell voxels",
+                "validation trials"):
+        t.add_column(col)
+    for s in case.structures:
+        w = work[s.name]
+        t.add_row(s.name, str(s.label), str(s.voxels), f"{s.voxels * g.voxel_volume_mm3:.2f}",
+                  str(s.preservation), str(w["first_shell_voxels"]), str(w["validation_trials"]))
+    console.print(t)
+    if case.target is not None:
+        console.print(f"[bold]target[/] {int(case.target.sum())} voxels "
+                      f"({case.target.sum() * g.voxel_volume_mm3:.2f} mm³)")
+    b = Table(title=f"error budget ({case.budget.source_file})")
+    for col in ("source", "type", "coupling", "detail"):
+        b.add_column(col)
+    for row in case.budget.describe():
+        b.add_row(row["name"], row["type"], row["coupling"], row["detail"])
+    console.print(b)
+    st = case.settings
+    per_layer = sum(w["evaluations_per_layer"] for w in work.values())
+    console.print(f"[bold]work[/] {st.trials} trials per stream, seed {st.seed}; about {per_layer:.3g} "
+                  "voxel-trial evaluations per margin layer of all structures (plus certification)")
+    for s in case.structures:
+        w = work[s.name]
+        if w["validation_trials"] < w["validation_trials_floor"]:
+            console.print(f"[yellow]warning[/]: {s.name}: {w['validation_trials']} validation trials cannot "
+                          f"certify {s.preservation} (at least {w['validation_trials_floor']} needed)")
+    console.print("[green]case is valid[/]; nothing was simulated")

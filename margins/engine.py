@@ -1,0 +1,227 @@
+"""The margin engine (method.md section 2): grow, stop and certify on separate random streams.
+
+    M := {}
+    loop: shell := neighbours of S u M outside S u M (within the region)
+          preservation on stream B (stop) >= P*  ->  certify on a fresh stream C_r;
+                                                     certified -> done, else keep growing
+          risk of each shell voxel on stream A (rank); add the top `add_fraction` of the shell
+          (at least one voxel; ties: closer to S first, then lower voxel index) to M
+
+Every voxel's failing trials on A and B are computed once, when it first enters the shell
+(common random numbers), and the union over the shell is updated incrementally. Certification
+evaluates the whole final shell on a stream no decision has seen.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import shell as shell_mod
+from .preservation import ShellUnion, lower_bound
+from .region import Crop, make_crop, signed_distance
+from .trial import ErrorModel, TrialModel
+
+
+@dataclass
+class Settings:
+    trials: int = 20000
+    validation_trials: int | None = None   # None: chosen per structure (see validation_count)
+    seed: int = 0
+    add_fraction: float = 0.05
+    max_iterations: int = 500
+    connectivity: int = 26
+    burr_radius_mm: float = 0.0
+    certify: bool = True                   # keep growing until the independent stream certifies
+    confidence: float = 0.95
+    region: str = "structure"              # or "target": shell limited to voxels within reach of the target
+
+    def validation_count(self, p_target: float) -> int:
+        """Independent trials for certification. Default: enough that a margin whose true failure
+        rate is ~80 % of the allowed one certifies (50 / (1 - P*)), and never fewer than `trials`."""
+        if self.validation_trials:
+            return int(self.validation_trials)
+        return int(max(self.trials, math.ceil(50.0 / (1.0 - p_target))))
+
+
+@dataclass
+class Certification:
+    trials: int
+    preserved: int
+    estimate: float
+    lower_bound: float
+    confidence: float
+    certified: bool
+    round: int
+
+
+@dataclass
+class StructureResult:
+    name: str
+    p_target: float
+    crop: Crop
+    margin: np.ndarray            # bool, crop-shaped
+    structure: np.ndarray         # bool, crop-shaped
+    shell: np.ndarray             # (K, 3) crop indices of the final shell
+    sdf: np.ndarray               # crop-shaped signed distance (mm)
+    iterations: int
+    converged: bool
+    stop_reason: str
+    in_sample_rank: float         # preservation on stream A at the end
+    in_sample_stop: float         # preservation on stream B at the end (the stopping estimate)
+    validation: Certification | None
+    certification_rounds: int
+    history: list[dict] = field(default_factory=list)
+    reach_mm: float = 0.0
+    region: str = "structure"
+    timings: dict = field(default_factory=dict)
+    evaluations: int = 0          # voxel-trial evaluations
+
+    @property
+    def certified(self) -> bool:
+        return bool(self.validation and self.validation.certified)
+
+
+def certify(trial_model: TrialModel, shell_idx: np.ndarray, n: int, round_: int, p_target: float,
+            confidence: float) -> Certification:
+    """Preservation of the shell on the fresh stream C_round, with its one-sided lower bound."""
+    stream = trial_model.model.stream("certify", n, round_)
+    union = ShellUnion(n)
+    for fs in trial_model.fail_sets(shell_idx, stream):
+        union.add(fs)
+    lb = lower_bound(union.preserved, n, confidence)
+    return Certification(n, union.preserved, union.estimate, lb, confidence, lb >= p_target, round_)
+
+
+def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, p_target: float, settings: Settings,
+         target: np.ndarray | None = None, progress=None) -> StructureResult:
+    """Plan the margin of one structure (`mask` on the image grid)."""
+    t0 = time.perf_counter()
+    timings = {}
+    idx = np.argwhere(mask)
+    corners = np.array([[a, b, c] for a in (idx[:, 0].min(), idx[:, 0].max())
+                        for b in (idx[:, 1].min(), idx[:, 1].max())
+                        for c in (idx[:, 2].min(), idx[:, 2].max())], dtype=float)
+    probe = np.vstack([corners, idx.mean(0, keepdims=True)])
+    reach = model.reach_mm(grid.index_to_physical(probe)) + settings.burr_radius_mm \
+        + 2 * max(grid.spacing)
+    crop = make_crop(mask, grid, reach)
+    S = np.ascontiguousarray(mask[crop.slices])
+    sdf = signed_distance(S, grid.spacing)
+    timings["sdf_s"] = time.perf_counter() - t0
+    allowed = np.ones(S.shape, dtype=bool)
+    region_note = "structure"
+    if settings.region == "target" and target is not None:
+        from scipy import ndimage
+        tgt = target[crop.slices]
+        near = ndimage.distance_transform_edt(~tgt, sampling=grid.spacing) <= reach if tgt.any() \
+            else np.zeros_like(tgt)
+        allowed = near
+        region_note = "target"
+    tm = TrialModel(model, crop, sdf, grid)
+
+    t1 = time.perf_counter()
+    sA = model.stream("rank", settings.trials)
+    sB = model.stream("stop", settings.trials)
+    uA, uB = ShellUnion(settings.trials), ShellUnion(settings.trials)
+    occupied = S.copy()
+    in_shell = shell_mod.initial_shell(occupied, allowed, settings.connectivity)
+    shell_idx = np.argwhere(in_shell)                     # rows in flat order
+    cache: dict[int, tuple] = {}                          # flat crop index -> (FailSet A, FailSet B)
+    evaluations = 0
+
+    def enter(rows: np.ndarray) -> None:
+        nonlocal evaluations
+        if len(rows) == 0:
+            return
+        fa = tm.fail_sets(rows, sA)
+        fb = tm.fail_sets(rows, sB)
+        evaluations += 2 * len(rows) * settings.trials
+        flat = np.ravel_multi_index(rows.T, S.shape)
+        for f, a, b in zip(flat, fa, fb):
+            cache[int(f)] = (a, b)
+            uA.add(a)
+            uB.add(b)
+
+    enter(shell_idx)
+    timings["first_shell_s"] = time.perf_counter() - t1
+    n_valid = settings.validation_count(p_target)
+    history: list[dict] = []
+    validation: Certification | None = None
+    rounds = 0
+    iteration = 0
+    converged = False
+    stop_reason = "max_iterations"
+    while True:
+        hist = {"iteration": iteration, "margin_voxels": int(occupied.sum() - S.sum()),
+                "shell_voxels": int(len(shell_idx)), "preservation_rank": uA.estimate,
+                "preservation_stop": uB.estimate}
+        history.append(hist)
+        if progress:
+            progress(name, iteration, uB.estimate, p_target)
+        if len(shell_idx) == 0:
+            stop_reason = "region_exhausted"
+            break
+        if uB.estimate >= p_target:
+            if not settings.certify:
+                converged, stop_reason = True, "stop_stream_reached_target"
+                break
+            rounds += 1
+            tc = time.perf_counter()
+            validation = certify(tm, shell_idx, n_valid, rounds, p_target, settings.confidence)
+            timings["certification_s"] = timings.get("certification_s", 0.0) + time.perf_counter() - tc
+            evaluations += len(shell_idx) * n_valid
+            hist["certification"] = {"round": rounds, "estimate": validation.estimate,
+                                     "lower_bound": validation.lower_bound}
+            if validation.certified:
+                converged, stop_reason = True, "certified"
+                break
+        if iteration >= settings.max_iterations:
+            break
+        # rank on stream A: risk desc, then distance to S asc, then flat index asc
+        flat = np.ravel_multi_index(shell_idx.T, S.shape)
+        risk = np.fromiter((cache[int(f)][0].count for f in flat), dtype=np.int64, count=len(flat))
+        order = np.lexsort((flat, sdf[tuple(shell_idx.T)], -risk))
+        k = max(1, int(math.ceil(settings.add_fraction * len(shell_idx))))
+        chosen = shell_idx[order[:k]]
+        occupied[tuple(chosen.T)] = True
+        in_shell[tuple(chosen.T)] = False
+        for f in flat[order[:k]]:
+            a, b = cache.pop(int(f))
+            uA.remove(a)
+            uB.remove(b)
+        new = shell_mod.new_neighbours(chosen, occupied, in_shell, allowed, settings.connectivity)
+        if len(new):
+            in_shell[tuple(new.T)] = True
+        enter(new)
+        shell_idx = np.argwhere(in_shell)
+        iteration += 1
+    timings["growth_s"] = time.perf_counter() - t1 - timings.get("certification_s", 0.0)
+    margin = occupied & ~S
+    return StructureResult(
+        name=name, p_target=p_target, crop=crop, margin=margin, structure=S, shell=shell_idx, sdf=sdf,
+        iterations=iteration, converged=converged, stop_reason=stop_reason,
+        region=region_note,
+        in_sample_rank=uA.estimate, in_sample_stop=uB.estimate, validation=validation,
+        certification_rounds=rounds, history=history, reach_mm=reach, timings=timings,
+        evaluations=evaluations)
+
+
+def thickness(result: StructureResult) -> tuple[np.ndarray, np.ndarray]:
+    """Margin thickness: the distance (mm) to the structure of the drillable voxels that bound the
+    margin (the final shell), and a crop-shaped map giving each margin voxel the thickness of its
+    nearest shell voxel."""
+    from scipy import ndimage
+    values = result.sdf[tuple(result.shell.T)] if len(result.shell) else np.zeros(0)
+    tmap = np.zeros(result.margin.shape, dtype=np.float32)
+    if len(result.shell) and result.margin.any():
+        marker = np.ones(result.margin.shape, dtype=bool)
+        marker[tuple(result.shell.T)] = False
+        _, nearest = ndimage.distance_transform_edt(marker, sampling=result.crop.grid.spacing,
+                                                   return_indices=True)
+        near_sdf = result.sdf[tuple(nearest)]
+        tmap[result.margin] = near_sdf[result.margin]
+    return values, tmap

@@ -1,0 +1,26 @@
+"""Exceptions that the command line turns into exit codes and one clear message."""
+
+from __future__ import annotations
+
+
+class InputError(Exception):
+    """Bad input or configuration (exit 1). `source` names the file, `field` the field path."""
+
+    def __init__(self, source: str, message: str, field: str | None = None):
+        self.source = str(source)
+        self.field = field
+        self.message = message
+        super().__init__(self.text)
+
+    @property
+    def text(self) -> str:
+        where = self.source if not self.field else f"{self.source}: {self.field}"
+        return f"{where}: {self.message}"
+
+
+class Interrupted(Exception):
+    """SIGINT / SIGTERM arrived; `code` is the exit status (130 or 143)."""
+
+    def __init__(self, code: int = 130):
+        self.code = code
+        super().__init__(f"interrupted (exit {code})")

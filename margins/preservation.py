@@ -1,0 +1,83 @@
+"""Preservation bookkeeping: failing-trial sets, their union over the shell, confidence bounds.
+
+A structure is preserved in a trial when no shell voxel, targeted, damages it. The union over
+the shell is kept as a per-trial count of failing shell voxels, so voxels can enter and leave the
+shell and the union stays exact without re-simulating anything.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.stats import beta
+
+
+class FailSet:
+    """The failing trials of one voxel: sorted int32 indices, or a packed bitset when denser."""
+
+    __slots__ = ("n", "_idx", "_bits", "count")
+
+    def __init__(self, indices: np.ndarray, n: int):
+        self.n = int(n)
+        self.count = int(len(indices))
+        if self.count * 32 > self.n:  # denser than 1 in 32: a bitset is smaller
+            row = np.zeros(self.n, dtype=np.bool_)
+            row[indices] = True
+            self._bits, self._idx = np.packbits(row), None
+        else:
+            self._bits, self._idx = None, np.asarray(indices, dtype=np.int32)
+
+    @classmethod
+    def from_row(cls, row: np.ndarray) -> "FailSet":
+        return cls(np.flatnonzero(row), len(row))
+
+    def indices(self) -> np.ndarray:
+        if self._idx is not None:
+            return self._idx
+        return np.flatnonzero(np.unpackbits(self._bits, count=self.n)).astype(np.int32)
+
+    @property
+    def nbytes(self) -> int:
+        return (self._idx if self._idx is not None else self._bits).nbytes
+
+
+class ShellUnion:
+    """Per-trial number of failing shell voxels; a trial fails when its count is positive."""
+
+    def __init__(self, n_trials: int):
+        self.counts = np.zeros(n_trials, dtype=np.int32)
+
+    def add(self, fs: FailSet) -> None:
+        self.counts[fs.indices()] += 1
+
+    def remove(self, fs: FailSet) -> None:
+        self.counts[fs.indices()] -= 1
+
+    @property
+    def failures(self) -> int:
+        return int(np.count_nonzero(self.counts))
+
+    @property
+    def preserved(self) -> int:
+        return len(self.counts) - self.failures
+
+    @property
+    def estimate(self) -> float:
+        return self.preserved / len(self.counts)
+
+
+def lower_bound(preserved: int, n: int, confidence: float = 0.95) -> float:
+    """One-sided Clopper-Pearson lower confidence bound of a binomial proportion."""
+    if preserved <= 0:
+        return 0.0
+    return float(beta.ppf(1.0 - confidence, preserved, n - preserved + 1))
+
+
+def upper_bound(preserved: int, n: int, confidence: float = 0.95) -> float:
+    if preserved >= n:
+        return 1.0
+    return float(beta.ppf(confidence, preserved + 1, n - preserved))
+
+
+def trials_to_certify(p_target: float, confidence: float = 0.95) -> int:
+    """Smallest n whose zero-failure lower bound reaches p_target: (1-c)^(1/n) >= p -> n >= ln(1-c)/ln p."""
+    return int(np.ceil(np.log(1.0 - confidence) / np.log(p_target)))

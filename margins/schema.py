@@ -1,0 +1,123 @@
+"""Validation helpers: YAML with line numbers, pydantic errors as one message naming file and field.
+
+Every message has the form ``<file>: <field path>: <what is wrong>``, e.g.
+``case.yaml: structures[1].preservation: must be > 0 and < 1 (got 1.0)``. Unknown keys carry a
+"did you mean" hint drawn from the fields allowed at that place.
+"""
+
+from __future__ import annotations
+
+import difflib
+import typing
+from pathlib import Path
+
+import yaml
+from pydantic import BaseModel, ValidationError
+
+from .errors import InputError
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """SafeLoader that refuses duplicate keys (a silent override is a wrong plan)."""
+
+
+def _construct_mapping(loader, node, deep=False):
+    seen = set()
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        if key in seen:
+            raise yaml.constructor.ConstructorError(None, None, f"duplicate key '{key}'", key_node.start_mark)
+        seen.add(key)
+    return yaml.SafeLoader.construct_mapping(loader, node, deep)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+
+
+def load_yaml(path: Path, what: str = "file"):
+    path = Path(path)
+    if not path.exists():
+        raise InputError(str(path), f"{what} not found")
+    if path.is_dir():
+        raise InputError(str(path), f"{what} is a folder, a YAML file is needed")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(str(path), f"cannot read {what}: {exc}") from None
+    try:
+        return yaml.load(text, Loader=_UniqueKeyLoader)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None) or getattr(exc, "context_mark", None)
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "unknown position"
+        raise InputError(str(path), f"YAML syntax error at {where}: {problem}") from None
+
+
+def field_path(loc) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += ("." if out else "") + str(part)
+    return out
+
+
+def _model_at(model: type[BaseModel], loc) -> type[BaseModel] | None:
+    """The pydantic model class that owns the location `loc` (for the did-you-mean hint)."""
+    current = model
+    for part in loc:
+        if isinstance(part, int) or current is None:
+            continue
+        fld = current.model_fields.get(part)
+        if fld is None:
+            return None
+        current = _first_model(fld.annotation)
+    return current
+
+
+def _first_model(annotation):
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return annotation
+    for arg in typing.get_args(annotation) or ():
+        found = _first_model(arg)
+        if found is not None:
+            return found
+    return None
+
+
+def suggestion(word: str, choices) -> str:
+    close = difflib.get_close_matches(str(word), [str(c) for c in choices], n=1, cutoff=0.5)
+    return f" (did you mean '{close[0]}'?)" if close else ""
+
+
+def _friendly(err: dict, model: type[BaseModel]) -> str:
+    kind, msg = err["type"], err["msg"]
+    loc = err["loc"]
+    if kind == "extra_forbidden":
+        owner = _model_at(model, loc[:-1])
+        allowed = list(owner.model_fields) if owner else []
+        return f"unknown key{suggestion(loc[-1], allowed)}; allowed: {', '.join(allowed)}"
+    if kind == "missing":
+        return "required key is missing"
+    got = err.get("input")
+    shown = repr(got) if not isinstance(got, (dict, list)) else type(got).__name__
+    msg = msg.replace("Value error, ", "")
+    return f"{msg} (got {shown})"
+
+
+def validate(model: type[BaseModel], data, source: str, prefix: str = ""):
+    """Validate `data` against `model`; the first error becomes an InputError."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise InputError(source, f"expected a mapping of keys, got {type(data).__name__}", prefix or None)
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        loc = [p for p in err["loc"] if not (isinstance(p, str) and p.startswith(("function-", "tagged-union")))]
+        path = field_path(loc)
+        if prefix:
+            path = prefix + ("" if path.startswith("[") or not path else ".") + path
+        raise InputError(source, _friendly({**err, "loc": tuple(loc)}, model), path or None) from None
