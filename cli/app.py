@@ -15,6 +15,7 @@ from typing import Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from margins.errors import InputError, Interrupted
 
@@ -33,7 +34,7 @@ def guarded():
     try:
         yield
     except InputError as exc:
-        err.print(f"[bold red]error:[/] {exc.text}", markup=True, soft_wrap=True)
+        err.print(f"[bold red]error:[/] {escape(exc.text)}", soft_wrap=True)
         raise typer.Exit(1)
     except KeyboardInterrupt:
         err.print("interrupted: nothing was written")
@@ -62,7 +63,7 @@ def plan(case: Path = typer.Argument(..., help="The case file (YAML)."),
         check_output_folder(c.output, c.inputs, force, str(case))
         for note in c.notes:
             if not quiet:
-                err.print(f"note: {note}")
+                err.print(f"note: {escape(note)}")
         with views.progress(out, quiet) as tick:
             result = run_plan(c, progress=tick)
         report = write_outputs(result, c.output)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.markup import escape
 from rich.table import Table
 
 
@@ -50,11 +51,11 @@ def summary(console: Console, report: dict, out: Path) -> None:
     ok = report["all_reached"]
     console.print(("[green]every structure reached its preservation[/]" if ok else
                    "[bold red]at least one structure did NOT reach its preservation (exit 3)[/]"))
-    console.print(f"outputs: {out}  ({report['runtime_s']:.1f} s)")
+    console.print(f"outputs: {escape(str(out))}  ({report['runtime_s']:.1f} s)")
     ct = report["inputs"].get("image", {}).get("path", "ct")
-    console.print(f"open: Slicer --python-code \"slicer.util.loadVolume(r'{ct}'); "
+    console.print(escape(f"open: Slicer --python-code \"slicer.util.loadVolume(r'{ct}'); "
                   f"slicer.util.loadLabelVolume(r'{out / 'margins.nii.gz'}')\"   or   "
-                  f"itksnap -g {ct} -s {out / 'margins.nii.gz'}")
+                  f"itksnap -g {ct} -s {out / 'margins.nii.gz'}"))
 
 
 def check_summary(console: Console, case, work: dict) -> None:

@@ -25,7 +25,7 @@ from .engine import Settings
 from .errors import InputError
 from .geometry import Grid, reorient_to
 from .imageio import read_image
-from .schema import load_yaml, validate
+from .schema import FieldError, load_yaml, validate
 
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
@@ -90,9 +90,9 @@ class CaseSpec(_Strict):
     @model_validator(mode="after")
     def _unique_names(self):
         seen = set()
-        for s in self.structures:
+        for i, s in enumerate(self.structures):
             if s.name in seen:
-                raise ValueError(f"structure name '{s.name}' is used twice")
+                raise FieldError(("structures", i, "name"), f"structure name '{s.name}' is used twice")
             seen.add(s.name)
         return self
 

@@ -152,6 +152,7 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, p_target: float, 
     history: list[dict] = []
     validation: Certification | None = None
     rounds = 0
+    validated_at = -1
     iteration = 0
     converged = False
     stop_reason = "max_iterations"
@@ -172,6 +173,7 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, p_target: float, 
             rounds += 1
             tc = time.perf_counter()
             validation = certify(tm, shell_idx, n_valid, rounds, p_target, settings.confidence)
+            validated_at = iteration
             timings["certification_s"] = timings.get("certification_s", 0.0) + time.perf_counter() - tc
             evaluations += len(shell_idx) * n_valid
             hist["certification"] = {"round": rounds, "estimate": validation.estimate,
@@ -199,6 +201,14 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, p_target: float, 
         enter(new)
         shell_idx = np.argwhere(in_shell)
         iteration += 1
+    if validated_at != iteration:
+        # Growth ended without certifying this final shell (iteration cap, region exhausted, or
+        # certification switched off): report its independent estimate anyway; nothing decides on it.
+        rounds += 1
+        tc = time.perf_counter()
+        validation = certify(tm, shell_idx, n_valid, rounds, p_target, settings.confidence)
+        timings["certification_s"] = timings.get("certification_s", 0.0) + time.perf_counter() - tc
+        evaluations += len(shell_idx) * n_valid
     timings["growth_s"] = time.perf_counter() - t1 - timings.get("certification_s", 0.0)
     margin = occupied & ~S
     return StructureResult(

@@ -43,18 +43,61 @@ def read_sitk(path: Path, what: str, source: str) -> sitk.Image:
                 raise InputError(source, f"{what}: unsupported file type {path.name} "
                                          f"(use {', '.join(IMAGE_SUFFIXES)} or a DICOM folder)")
             image = sitk.ReadImage(str(path))
+            if str(path).lower().endswith((".nii", ".nii.gz")):
+                check_nifti(path, what, source)
     except InputError:
         raise
     except RuntimeError as exc:  # SimpleITK reports unreadable / truncated files as RuntimeError
-        first = str(exc).strip().splitlines()
-        detail = next((ln.strip() for ln in first if "rror" in ln or "xception" in ln), first[-1] if first else "")
-        raise InputError(source, f"{what}: cannot read {path}: {detail[:200]}") from None
+        raise InputError(source, f"{what}: cannot read {path}: {itk_reason(exc)}") from None
     if image.GetNumberOfComponentsPerPixel() != 1:
         raise InputError(source, f"{what}: {path} has {image.GetNumberOfComponentsPerPixel()} components per "
                                  "voxel; a scalar image is needed")
     if image.GetDimension() != 3:
         raise InputError(source, f"{what}: {path} is {image.GetDimension()}-D; a 3-D image is needed")
     return image
+
+
+def itk_reason(exc: Exception) -> str:
+    """The line of a SimpleITK exception that says why (not the C++ source location)."""
+    lines = [ln.strip() for ln in str(exc).strip().splitlines() if ln.strip()]
+    for ln in reversed(lines):
+        if "ERROR:" in ln:
+            return ln.split("ERROR:", 1)[1].strip()[:200]
+    return (lines[-1] if lines else "unknown error")[:200]
+
+
+def check_nifti(path: Path, what: str, source: str) -> None:
+    """SimpleITK reads a truncated NIfTI without complaint (missing voxels become 0) and turns NaN
+    into 0: check the data length, and the finiteness of float data, with nibabel."""
+    import gzip
+
+    import nibabel as nib
+    try:
+        img = nib.load(str(path))
+        hdr = img.header
+        need = int(hdr.get_data_offset()) + int(np.prod(img.shape)) * hdr.get_data_dtype().itemsize
+        if str(path).lower().endswith(".gz"):
+            have = 0
+            with gzip.open(path, "rb") as fh:
+                while True:
+                    block = fh.read(1 << 22)
+                    if not block:
+                        break
+                    have += len(block)
+        else:
+            have = Path(path).stat().st_size
+    except (OSError, EOFError, ValueError, nib.filebasedimages.ImageFileError) as exc:
+        raise InputError(source, f"{what}: cannot read {path}: {exc}") from None
+    if have < need:
+        raise InputError(source, f"{what}: cannot read {path}: the file is truncated "
+                                 f"({have} of {need} bytes of header and voxels)")
+    if np.issubdtype(hdr.get_data_dtype(), np.floating):
+        data = np.asanyarray(img.dataobj)
+        bad = ~np.isfinite(data)
+        if bad.any():
+            first = tuple(int(v) for v in np.argwhere(bad)[0][:3])
+            raise InputError(source, f"{what} {path} has {int(bad.sum())} NaN or infinite voxels "
+                                     f"(first at index {first})")
 
 
 def to_array(image: sitk.Image) -> np.ndarray:

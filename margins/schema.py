@@ -53,6 +53,14 @@ def load_yaml(path: Path, what: str = "file"):
         raise InputError(str(path), f"YAML syntax error at {where}: {problem}") from None
 
 
+class FieldError(ValueError):
+    """A model-level check that knows which field is wrong (loc relative to the model)."""
+
+    def __init__(self, loc, message: str):
+        self.loc = tuple(loc)
+        super().__init__(message)
+
+
 def field_path(loc) -> str:
     out = ""
     for part in loc:
@@ -100,9 +108,13 @@ def _friendly(err: dict, model: type[BaseModel]) -> str:
         return f"unknown key{suggestion(loc[-1], allowed)}; allowed: {', '.join(allowed)}"
     if kind == "missing":
         return "required key is missing"
+    if kind == "value_error" and "ctx" in err and isinstance(err["ctx"].get("error"), FieldError):
+        return str(err["ctx"]["error"])
     got = err.get("input")
-    shown = repr(got) if not isinstance(got, (dict, list)) else type(got).__name__
     msg = msg.replace("Value error, ", "")
+    if isinstance(got, dict):  # a check of the whole mapping: the value itself says nothing
+        return msg
+    shown = repr(got) if not isinstance(got, list) else f"a list of {len(got)}"
     return f"{msg} (got {shown})"
 
 
@@ -115,8 +127,13 @@ def validate(model: type[BaseModel], data, source: str, prefix: str = ""):
     try:
         return model.model_validate(data)
     except ValidationError as exc:
-        err = exc.errors()[0]
+        errors = exc.errors()
+        # An unknown key explains a "missing" one next to it (a misspelling): report it first.
+        err = next((e for e in errors if e["type"] == "extra_forbidden"), errors[0])
         loc = [p for p in err["loc"] if not (isinstance(p, str) and p.startswith(("function-", "tagged-union")))]
+        ctx_err = err.get("ctx", {}).get("error")
+        if isinstance(ctx_err, FieldError):
+            loc = loc + list(ctx_err.loc)
         path = field_path(loc)
         if prefix:
             path = prefix + ("" if path.startswith("[") or not path else ".") + path

@@ -1,0 +1,11 @@
+"""Error sources of `margin`: one module per source, all behind `errormodels.base.ErrorSource`.
+
+Importing this package registers every source type (see `source_types()`).
+"""
+
+from . import generic  # noqa: F401  (registers gaussian, uniform)
+from . import registration, distortion  # noqa: F401,E402  (registers registration, image_distortion)
+from . import robot, navigation, segmentation  # noqa: F401
+from .base import ErrorSource, PointTerm, SourceContext, source_types
+
+__all__ = ["ErrorSource", "PointTerm", "SourceContext", "source_types"]

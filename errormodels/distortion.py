@@ -1,0 +1,168 @@
+"""Image distortion of the CT scanner (D 3.1, D 1-3, method.md section 3.1): a shared affine stretch.
+
+Points are taken relative to the centroid c of the registration fiducials, p~ = p - c.
+
+* mode `unknown` (D 2): no measurement of this scanner; per trial draw A_c from a population of
+  similar scanners (entries: mean `A_mean`, std `A_std`, kept symmetric); p* = A_c p~, so
+  e = (A_c - I) p~ (the mean distortion is part of the error).
+* mode `rectified` (D 3): the image was rectified with the measured Â_c (`characteristic_A`);
+  what remains is its uncertainty: A_i = Â_c + delta, delta symmetric with entries drawn from
+  `A_std` (the spread of A over the phantom scans); p* = Â_c^-1 A_i p~, e = p* - p~.
+
+Both are affine, hence exactly G(p) theta with G(p) = [p~1 I, p~2 I, p~3 I, I] and
+theta = [vec(M) by columns, 0], M = A_c - I or Â_c^-1 A_i - I.
+
+Budget block:
+
+    - type: image_distortion
+      mode: rectified                  # or unknown
+      scanner: scanner.json            # written by `margin scanner --json` (relative to the budget),
+      # characteristic_A: [[..], [..], [..]]  # or inline (rectified) / A_mean (unknown)
+      # A_std: [[..], [..], [..]]
+      fiducials: fiducials.csv         # the registration fiducials (CSV or inline), or
+      # centre_mm: [x, y, z]           #   their centroid
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Literal, Optional, Union
+
+import numpy as np
+from pydantic import field_validator, model_validator
+
+from margins.errors import InputError
+
+from .base import ErrorSource, SourceConfig, register
+from .registration import Mat3, Vec3, affine_sensitivity, affine_theta, check_matrix, resolve_points
+
+_MEAN_KEY = {"unknown": "A_mean", "rectified": "characteristic_A"}
+
+
+class DistortionConfig(SourceConfig):
+    type: Literal["image_distortion"]
+    mode: Literal["unknown", "rectified"]
+    scanner: Optional[str] = None
+    A_mean: Optional[Mat3] = None
+    characteristic_A: Optional[Mat3] = None
+    A_std: Optional[Mat3] = None
+    fiducials: Optional[Union[str, list[Vec3]]] = None
+    centre_mm: Optional[Vec3] = None
+
+    @field_validator("A_mean", "characteristic_A")
+    @classmethod
+    def _mean(cls, v, info):
+        if v is not None:
+            check_matrix(v, info.field_name, symmetric=True, positive_definite=True)
+        return v
+
+    @field_validator("A_std")
+    @classmethod
+    def _std(cls, v):
+        if v is not None:
+            check_matrix(v, "A_std", symmetric=True, nonneg=True)
+        return v
+
+    @field_validator("centre_mm")
+    @classmethod
+    def _centre(cls, v):
+        if v is not None and not np.all(np.isfinite(v)):
+            raise ValueError("centre_mm must be finite")
+        return v
+
+    @field_validator("fiducials")
+    @classmethod
+    def _fiducials(cls, v):
+        if isinstance(v, list):
+            if not v:
+                raise ValueError("fiducials must hold at least one point")
+            if not np.all(np.isfinite(np.asarray(v, dtype=float))):
+                raise ValueError("fiducials must be finite")
+        return v
+
+    @model_validator(mode="after")
+    def _keys(self):
+        if (self.fiducials is None) == (self.centre_mm is None):
+            raise ValueError("give exactly one of fiducials (the registration fiducials) or centre_mm "
+                             "(their centroid): distortion acts about that centre")
+        mean_key = _MEAN_KEY[self.mode]
+        other = _MEAN_KEY["unknown" if self.mode == "rectified" else "rectified"]
+        if getattr(self, other) is not None:
+            raise ValueError(f"{other} does not apply to mode {self.mode}: use {mean_key}")
+        if self.scanner is None:
+            missing = [k for k in (mean_key, "A_std") if getattr(self, k) is None]
+            if missing:
+                raise ValueError(f"mode {self.mode} needs {' and '.join(missing)} "
+                                 f"(inline, or from a `scanner:` file of `margin scanner --json`)")
+        else:
+            both = [k for k in (mean_key, "A_std") if getattr(self, k) is not None]
+            if both:
+                raise ValueError(f"{', '.join(both)} given both inline and by scanner: keep one")
+        return self
+
+
+def read_scanner_json(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """characteristic_A and A_std of a `margin scanner --json` file (InputError naming it)."""
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError(path, "file not found") from None
+    except (OSError, ValueError) as exc:
+        raise InputError(path, f"not a readable JSON file: {exc}") from None
+    out = []
+    for key, kw in (("characteristic_A", dict(positive_definite=True)), ("A_std", dict(nonneg=True))):
+        if not isinstance(data, dict) or key not in data:
+            raise InputError(path, f"missing key '{key}' (expected the output of `margin scanner --json`)")
+        try:
+            out.append(check_matrix(data[key], key, symmetric=True, **kw))
+        except (ValueError, TypeError) as exc:
+            raise InputError(path, str(exc), field=key) from None
+    return out[0], out[1]
+
+
+@register
+class ImageDistortion(ErrorSource):
+    """Affine scanner stretch about the fiducial centroid, shared per trial."""
+
+    type_name = "image_distortion"
+    Config = DistortionConfig
+    shared_dim = 12
+
+    def __init__(self, config: DistortionConfig, context):
+        super().__init__(config, context)
+        mean_key = _MEAN_KEY[config.mode]
+        if config.scanner is not None:
+            self.A_mean, self.A_std = read_scanner_json(Path(context.base_dir) / config.scanner)
+        else:
+            self.A_mean = np.asarray(getattr(config, mean_key), dtype=float)
+            self.A_std = np.asarray(config.A_std, dtype=float)
+        if config.centre_mm is not None:
+            self.centre = np.asarray(config.centre_mm, dtype=float)
+        else:
+            pts, _ = resolve_points(config.fiducials, context.base_dir)
+            self.centre = pts.mean(axis=0)
+        self.A_inv = np.linalg.inv(self.A_mean)
+
+    def draw_matrices(self, rng: np.random.Generator, n_trials: int) -> np.ndarray:
+        """Per-trial A (T, 3, 3): A_c (unknown) or A_i (rectified) = mean + symmetric delta."""
+        z = np.triu(rng.standard_normal((n_trials, 3, 3)) * self.A_std)
+        delta = z + np.swapaxes(np.triu(z, 1), -1, -2)
+        return self.A_mean + delta
+
+    def linear_part(self, a: np.ndarray) -> np.ndarray:
+        """M (T, 3, 3) with e = M p~ for the per-trial matrices a."""
+        if self.config.mode == "unknown":
+            return a - np.eye(3)
+        return self.A_inv @ a - np.eye(3)
+
+    def draw_shared(self, rng, n_trials):
+        m = self.linear_part(self.draw_matrices(rng, n_trials))
+        return affine_theta(m, np.zeros((n_trials, 3)))
+
+    def shared_sensitivity(self, points):
+        return affine_sensitivity(points, self.centre)
+
+    def describe(self):
+        return (f"image distortion ({self.config.mode}), A std max {self.A_std.max():.2g}, "
+                f"about {np.round(self.centre, 2).tolist()} mm")
