@@ -22,7 +22,7 @@ from margins.errors import InputError, Interrupted
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Statistically safe margins around vital anatomy for image-guided robotic surgery.")
 out = Console(highlight=False)
-err = Console(stderr=True, highlight=False)
+err = Console(stderr=True, highlight=False, soft_wrap=True)
 
 
 @contextmanager
