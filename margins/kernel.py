@@ -33,7 +33,6 @@ _S31 = np.uint64(31)
 _S11 = np.uint64(11)
 _ONE = np.uint64(1)
 _INV53 = 1.0 / 9007199254740992.0
-TWO_PI = 2.0 * math.pi
 
 
 @nb.njit(cache=True, inline="always")
@@ -48,11 +47,55 @@ def _unif(h):
     return (np.float64(h >> _S11) + 0.5) * _INV53
 
 
+@nb.njit(cache=True)
+def _phi_inv_tail(p):
+    """Standard normal quantile for p < exp(-25) (beyond AS241's middle region): Newton on erfc."""
+    z = -math.sqrt(-2.0 * math.log(p))
+    for _ in range(60):
+        f = 0.5 * math.erfc(-z / math.sqrt(2.0)) - p
+        step = f / (math.exp(-0.5 * z * z) / math.sqrt(2.0 * math.pi))
+        z -= step
+        if abs(step) < 1e-15 * max(1.0, abs(z)):
+            break
+    return z
+
+
+@nb.njit(cache=True, inline="always")
+def _phi_inv(p):
+    """Standard normal quantile (Wichura's AS241, ~1e-16 relative), p in (0, 1).
+
+    One uniform per normal, and 85 % of draws need only a rational polynomial: several times
+    cheaper than Box-Muller's log/sqrt/cos."""
+    q = p - 0.5
+    if abs(q) <= 0.425:
+        r = 0.180625 - q * q
+        return q * (((((((2509.0809287301226727 * r + 33430.575583588128105) * r
+                         + 67265.770927008700853) * r + 45921.953931549871457) * r
+                       + 13731.693765509461125) * r + 1971.5909503065514427) * r
+                     + 133.14166789178437745) * r + 3.387132872796366608) / \
+            (((((((5226.495278852854561 * r + 28729.085735721942674) * r + 39307.89580009271061) * r
+                 + 21213.794301586595867) * r + 5394.1960214247511077) * r + 687.1870074920579083) * r
+              + 42.313330701600911252) * r + 1.0)
+    r = p if q < 0.0 else 1.0 - p
+    s = math.sqrt(-math.log(r))
+    if s <= 5.0:
+        s -= 1.6
+        v = (((((((7.7454501427834140764e-4 * s + 0.0227238449892691845833) * s
+                  + 0.24178072517745061177) * s + 1.27045825245236838258) * s
+                + 3.64784832476320460504) * s + 5.7694972214606914055) * s
+              + 4.6303378461565452959) * s + 1.42343711074968357734) / \
+            (((((((1.05075007164441684324e-9 * s + 5.475938084995344946e-4) * s
+                  + 0.0151986665636164571966) * s + 0.14810397642748007459) * s
+                + 0.68976733498510000455) * s + 1.6763848301838038494) * s
+              + 2.05319162663775882187) * s + 1.0)
+    else:
+        v = -_phi_inv_tail(r)
+    return -v if q < 0.0 else v
+
+
 @nb.njit(cache=True, inline="always")
 def _normal(base, key):
-    u1 = _unif(_mix(base ^ key))
-    u2 = _unif(_mix((base ^ key) + _G))
-    return math.sqrt(-2.0 * math.log(u1)) * math.cos(TWO_PI * u2)
+    return _phi_inv(_unif(_mix(base ^ key)))
 
 
 @nb.njit(cache=True)
@@ -89,45 +132,42 @@ def _base(skey, vid, trial):
     return _mix(_mix(skey + vid * _G) + np.uint64(trial) * _M1)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
+def _clamp_axis(v, n, h, lo_extrude, hi_extrude):
+    """Clamp a continuous index to [0, n-1]; returns (clamped, squared mm outside, counted)."""
+    hi = n - 1.0
+    if v < 0.0:
+        return 0.0, (0.0 if lo_extrude else (v * h) ** 2)
+    if v > hi:
+        return hi, (0.0 if hi_extrude else ((v - hi) * h) ** 2)
+    return v, 0.0
+
+
+@nb.njit(cache=True, inline="always")
 def _sdf_at(sdf, q0, q1, q2, spacing, extrude):
     """Trilinear SDF at continuous crop index (q0, q1, q2) with the out-of-crop rules.
 
     extrude[a, s] (s=0 low face, 1 high face): that crop face is an image face the structure
     touches; leaving through it adds no distance (the structure continues outside the image)."""
     n0, n1, n2 = sdf.shape
-    q = (q0, q1, q2)
-    nn = (n0, n1, n2)
-    c = [0.0, 0.0, 0.0]
-    out2 = 0.0
-    for a in range(3):
-        v = q[a]
-        hi = nn[a] - 1.0
-        if v < 0.0:
-            if not extrude[a, 0]:
-                out2 += (v * spacing[a]) ** 2
-            v = 0.0
-        elif v > hi:
-            if not extrude[a, 1]:
-                out2 += ((v - hi) * spacing[a]) ** 2
-            v = hi
-        c[a] = v
-    i0 = min(int(c[0]), n0 - 2) if n0 > 1 else 0
-    i1 = min(int(c[1]), n1 - 2) if n1 > 1 else 0
-    i2 = min(int(c[2]), n2 - 2) if n2 > 1 else 0
-    f0 = c[0] - i0
-    f1 = c[1] - i1
-    f2 = c[2] - i2
-    j0 = min(i0 + 1, n0 - 1)
-    j1 = min(i1 + 1, n1 - 1)
-    j2 = min(i2 + 1, n2 - 1)
-    c00 = sdf[i0, i1, i2] * (1 - f0) + sdf[j0, i1, i2] * f0
-    c10 = sdf[i0, j1, i2] * (1 - f0) + sdf[j0, j1, i2] * f0
-    c01 = sdf[i0, i1, j2] * (1 - f0) + sdf[j0, i1, j2] * f0
-    c11 = sdf[i0, j1, j2] * (1 - f0) + sdf[j0, j1, j2] * f0
-    c0 = c00 * (1 - f1) + c10 * f1
-    c1 = c01 * (1 - f1) + c11 * f1
-    val = c0 * (1 - f2) + c1 * f2
+    c0, o0 = _clamp_axis(q0, n0, spacing[0], extrude[0, 0], extrude[0, 1])
+    c1, o1 = _clamp_axis(q1, n1, spacing[1], extrude[1, 0], extrude[1, 1])
+    c2, o2 = _clamp_axis(q2, n2, spacing[2], extrude[2, 0], extrude[2, 1])
+    i0 = min(int(c0), n0 - 2)
+    i1 = min(int(c1), n1 - 2)
+    i2 = min(int(c2), n2 - 2)
+    f0 = c0 - i0
+    f1 = c1 - i1
+    f2 = c2 - i2
+    g0 = 1.0 - f0
+    a00 = sdf[i0, i1, i2] * g0 + sdf[i0 + 1, i1, i2] * f0
+    a10 = sdf[i0, i1 + 1, i2] * g0 + sdf[i0 + 1, i1 + 1, i2] * f0
+    a01 = sdf[i0, i1, i2 + 1] * g0 + sdf[i0 + 1, i1, i2 + 1] * f0
+    a11 = sdf[i0, i1 + 1, i2 + 1] * g0 + sdf[i0 + 1, i1 + 1, i2 + 1] * f0
+    b0 = a00 + (a10 - a00) * f1
+    b1 = a01 + (a11 - a01) * f1
+    val = b0 + (b1 - b0) * f2
+    out2 = o0 + o1 + o2
     if out2 > 0.0:
         val -= math.sqrt(out2)
     return val
