@@ -25,6 +25,7 @@ from .engine import Settings
 from .errors import InputError
 from .geometry import Grid, reorient_to
 from .imageio import read_image
+from .preservation import trials_to_certify
 from .schema import FieldError, load_yaml, validate
 
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
@@ -216,6 +217,16 @@ def load_case(path: Path, output: Path | None = None, trials: int | None = None,
                         seed=sim.seed if seed is None else seed, add_fraction=sim.add_fraction,
                         max_iterations=sim.max_iterations, connectivity=sim.connectivity,
                         burr_radius_mm=sim.burr_radius_mm, certify=sim.certify, region=sim.region)
+    for i, s in enumerate(structures):
+        n_valid = settings.validation_count(s.preservation)
+        if n_valid < trials_to_certify(s.preservation, settings.confidence):
+            raise InputError(src, f"{n_valid} validation trials can never certify {s.preservation} "
+                                  f"(even with no failure; at least "
+                                  f"{trials_to_certify(s.preservation, settings.confidence)} are needed)",
+                             "simulation.validation_trials")
+    if min(ct_grid.size) < 2:
+        raise InputError(src, f"the CT must be 3-D with at least 2 voxels along every axis (size {ct_grid.size})",
+                         "image")
     if sim.region == "target" and target is None:
         raise InputError(src, "region 'target' needs a 'target' in the case", "simulation.region")
     name = spec.name or path.stem

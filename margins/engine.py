@@ -2,14 +2,20 @@
 
     M := {}
     loop: shell := neighbours of S u M outside S u M (within the region)
-          preservation on stream B (stop) >= P*  ->  certify on a fresh stream C_r;
-                                                     certified -> done, else keep growing
+          preservation on stream B (stop) high enough  ->  certify on a fresh stream C_r;
+                                                           certified -> done, else keep growing
           risk of each shell voxel on stream A (rank); add the top `add_fraction` of the shell
           (at least one voxel; ties: closer to S first, then lower voxel index) to M
 
 Every voxel's failing trials on A and B are computed once, when it first enters the shell
 (common random numbers), and the union over the shell is updated incrementally. Certification
 evaluates the whole final shell on a stream no decision has seen.
+
+When to consult C is decided on B alone: when B's preservation p_B reaches P* and, with
+certification on, when an independent sample of N_C trials showing the same rate would certify
+(its Clopper-Pearson bound at p_B reaches P*). Consulting at p_B >= P* alone fails almost surely
+(B sits at the target), and every failed round costs a full evaluation of the shell on a new stream
+and adds a chance of a lucky pass; this rule makes the first consultation likely to certify.
 """
 
 from __future__ import annotations
@@ -166,7 +172,9 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, p_target: float, 
         if len(shell_idx) == 0:
             stop_reason = "region_exhausted"
             break
-        if uB.estimate >= p_target:
+        if uB.estimate >= p_target and (not settings.certify
+                                        or lower_bound(round(uB.estimate * n_valid), n_valid,
+                                                       settings.confidence) >= p_target):
             if not settings.certify:
                 converged, stop_reason = True, "stop_stream_reached_target"
                 break

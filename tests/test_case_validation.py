@@ -320,3 +320,10 @@ def test_relative_case_path_is_named_as_given(tmp_path, monkeypatch):
     ck.write_case(tmp_path, structures=nerve(preservation=1.0))
     monkeypatch.chdir(tmp_path)
     plan_fails(Path("case.yaml"), "structures[0].preservation", "less than 1 (got 1.0)")
+
+
+def test_validation_trials_too_few_to_ever_certify(tmp_path):
+    """3/(1-P*) trials is the floor: fewer can never certify, so the case is refused up front."""
+    case = ck.write_case(tmp_path, structures=[{"name": "nerve", "label": 2, "preservation": 0.999}],
+                         simulation={"trials": 400, "validation_trials": 2000})
+    plan_fails(case, "simulation.validation_trials", "can never certify 0.999", "2995")

@@ -149,7 +149,7 @@ STRICT = [{"name": "nerve", "label": ck.SPHERE_LABEL, "preservation": 0.999}]
 
 def test_plan_exit3_when_preservation_not_reached(tmp_path):
     case = ck.write_case(tmp_path, structures=STRICT,
-                         simulation={"trials": 400, "validation_trials": 1000, "max_iterations": 1})
+                         simulation={"trials": 400, "validation_trials": 4000, "max_iterations": 1})
     r = sub("plan", case)
     assert r.returncode == 3, r.stderr
     assert "did NOT reach" in ck.flat(r.stdout)
@@ -165,7 +165,7 @@ def test_plan_exit3_when_preservation_not_reached(tmp_path):
 
 def test_plan_exit3_report_keeps_the_validation_block(tmp_path):
     case = ck.write_case(tmp_path, structures=STRICT,
-                         simulation={"trials": 400, "validation_trials": 1000, "max_iterations": 1})
+                         simulation={"trials": 400, "validation_trials": 4000, "max_iterations": 1})
     r = cli("plan", case, "--quiet")
     assert r.exit_code == 3
     s = report(tmp_path / "out" / "tiny")["structures"][0]

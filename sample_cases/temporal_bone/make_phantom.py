@@ -50,8 +50,8 @@ radius to the centreline (rounded ends). The geometry is then sampled at the vox
   (The middle ear cavity is not modelled: medial of the canal end is bone.)
 * Label 1, target: a canal-wall-up mastoidectomy cavity - the bone (mostly the air-cell region,
   including the lateral cortex and the antrum) inside a bowl-shaped ellipsoid behind the canal,
-  carved so that it keeps >= 1.5 mm from the facial nerve, 1.0 mm from the sigmoid sinus,
-  1.5 mm from the chorda tympani and the ear canal and 1.0 mm from the cranial fossae
+  carved so that it keeps >= 0.5 mm from the facial nerve, 0.4 mm from the sigmoid sinus,
+  0.5 mm from the chorda tympani, 1.0 mm from the ear canal and 1.0 mm from the cranial fossae
   (distances between the analytic surfaces). Only its largest connected piece is kept.
 
 The CT is the tissue-value image blurred with a 0.15 mm Gaussian (scanner point spread)
@@ -121,7 +121,7 @@ CELLS_KEEP_FROM = {"nerve": 0.6, "chorda": 0.5, "sinus": 0.6, "eac": 1.0, "fossa
                    "cortex": 1.2}
 
 TARGET_CENTRE, TARGET_AXES = (-13.0, 4.0, 1.0), (10.0, 8.5, 10.0)
-TARGET_KEEP_FROM = {"nerve": 1.5, "chorda": 1.5, "sinus": 1.0, "eac": 1.5, "fossa": 1.0}
+TARGET_KEEP_FROM = {"nerve": 0.5, "chorda": 0.5, "sinus": 0.4, "eac": 1.0, "fossa": 1.0}
 
 
 # ---------------------------------------------------------------------------------------------
