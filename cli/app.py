@@ -82,6 +82,23 @@ def check(case: Path = typer.Argument(..., help="The case file (YAML).")):
         views.check_summary(out, c, work_estimate(c))
 
 
+@app.command()
+def errors(case: Path = typer.Argument(..., help="The case file (YAML)."),
+           trials: int = typer.Option(4000, "--trials", min=100, help="Pilot trials."),
+           as_json: bool = typer.Option(False, "--json", help="Print JSON.")):
+    """Print, per structure, each error source's and the total error: RMS, mean, principal axes."""
+    import json
+    from . import views
+    from margins.case import load_case
+    from margins.errorstats import case_error_table
+    with guarded():
+        table = case_error_table(load_case(case), trials)
+    if as_json:
+        out.print_json(json.dumps(table))
+    else:
+        views.error_table(out, table)
+
+
 from . import tools  # noqa: E402,F401  (registers `tre`, `scanner`, `phantom`)
 
 

@@ -31,17 +31,18 @@ def progress(console: Console, quiet: bool):
 
 
 def summary(console: Console, report: dict, out: Path) -> None:
-    t = Table(title=f"margin plan: {report['case']}")
-    for col in ("structure", "wanted", "certified estimate", "95 % lower bound", "certified",
-                "margin mm³", "thickness mm (min-median-max)", "target voxels removed"):
-        t.add_column(col, justify="right" if col != "structure" else "left")
+    t = Table(title=f"margin plan: {escape(report['case'])}")
+    t.add_column("structure", no_wrap=True)
+    for col in ("wanted", "certified est.", "95 % bound", "ok", "margin mm³", "thickness mm min/med/max",
+                "target vox removed"):
+        t.add_column(col, justify="right")
     for s in report["structures"]:
         v = s["validation"] or {}
         th = s["thickness_mm"]
-        t.add_row(s["name"], f"{s['preservation_target']}", f"{v.get('estimate', float('nan')):.5f}",
+        t.add_row(escape(s["name"]), f"{s['preservation_target']}", f"{v.get('estimate', float('nan')):.5f}",
                   f"{v.get('lower_bound', float('nan')):.5f}",
                   "[green]yes[/]" if s["certified"] else "[bold red]NO[/]",
-                  f"{s['margin_volume_mm3']:.2f}", f"{th['min']:.2f} - {th['median']:.2f} - {th['max']:.2f}",
+                  f"{s['margin_volume_mm3']:.1f}", f"{th['min']:.2f}/{th['median']:.2f}/{th['max']:.2f}",
                   f"{s['target_overlap_voxels']}")
     console.print(t)
     if "target" in report:
@@ -51,11 +52,11 @@ def summary(console: Console, report: dict, out: Path) -> None:
     ok = report["all_reached"]
     console.print(("[green]every structure reached its preservation[/]" if ok else
                    "[bold red]at least one structure did NOT reach its preservation (exit 3)[/]"))
-    console.print(f"outputs: {escape(str(out))}  ({report['runtime_s']:.1f} s)")
+    console.print(f"outputs: {escape(str(out))}  ({report['runtime_s']:.1f} s)", soft_wrap=True)
     ct = report["inputs"].get("image", {}).get("path", "ct")
-    console.print(escape(f"open: Slicer --python-code \"slicer.util.loadVolume(r'{ct}'); "
-                  f"slicer.util.loadLabelVolume(r'{out / 'margins.nii.gz'}')\"   or   "
-                  f"itksnap -g {ct} -s {out / 'margins.nii.gz'}"))
+    console.print(escape(f"open: itksnap -g {ct} -s {out / 'margins.nii.gz'}"), soft_wrap=True)
+    console.print(escape(f"  or: Slicer --python-code \"slicer.util.loadVolume(r'{ct}'); "
+                         f"slicer.util.loadLabelVolume(r'{out / 'margins.nii.gz'}')\""), soft_wrap=True)
 
 
 def check_summary(console: Console, case, work: dict) -> None:
@@ -92,3 +93,17 @@ def check_summary(console: Console, case, work: dict) -> None:
             console.print(f"[yellow]warning[/]: {s.name}: {w['validation_trials']} validation trials cannot "
                           f"certify {s.preservation} (at least {w['validation_trials_floor']} needed)")
     console.print("[green]case is valid[/]; nothing was simulated")
+
+
+def error_table(console: Console, table: list[dict]) -> None:
+    for entry in table:
+        t = Table(title=f"error at {entry['structure']} (pilot trials, mm)")
+        t.add_column("source", no_wrap=True)
+        t.add_column("coupling")
+        for col in ("RMS", "mean |e|", "principal std", "max/min", "first two"):
+            t.add_column(col, justify="right", no_wrap=col == "principal std")
+        for r in entry["sources"]:
+            t.add_row(escape(r["name"]), r["coupling"], f"{r['rms_mm']:.3f}", f"{r['mean_mm']:.3f}",
+                      "/".join(f"{v:.3f}" for v in r["principal_std_mm"]), f"{r['anisotropy']:.2f}",
+                      f"{100 * r['share_first_two']:.0f} %")
+        console.print(t)

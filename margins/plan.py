@@ -9,6 +9,7 @@ import numpy as np
 
 from .case import Case
 from .engine import StructureResult, grow, thickness
+from .errorstats import source_stats
 from .trial import ErrorModel
 
 
@@ -19,7 +20,7 @@ class StructurePlan:
     margin: np.ndarray              # bool on the CT grid
     thickness_values: np.ndarray    # mm, at the final shell
     thickness_map: np.ndarray       # float32 on the CT grid
-    source_rms: list[dict] = field(default_factory=list)
+    error_sources: list[dict] = field(default_factory=list)
 
 
 @dataclass
@@ -43,22 +44,6 @@ def error_model(case: Case, keep: list[int] | None = None) -> ErrorModel:
                       case.settings.burr_radius_mm, source_ids=ids)
 
 
-def source_rms_at(case: Case, points: np.ndarray, n_trials: int = 4000) -> list[dict]:
-    """RMS displacement (mm) of each source, and of all together, at `points` (physical)."""
-    rows = []
-    vids = case.grid.linear_ids(np.round(case.grid.physical_to_index(points)).astype(int))
-    for i, src in enumerate(case.budget.sources):
-        m = error_model(case, [i])
-        e = m.displacements(points, m.stream("pilot", n_trials), vids)
-        rows.append({"name": src.name, "type": src.type_name, "coupling": src.coupling,
-                     "rms_mm": float(np.sqrt((e ** 2).sum(-1).mean()))})
-    m = error_model(case)
-    e = m.displacements(points, m.stream("pilot", n_trials), vids)
-    rows.append({"name": "total", "type": "total", "coupling": "-",
-                 "rms_mm": float(np.sqrt((e ** 2).sum(-1).mean()))})
-    return rows
-
-
 def _embed(crop_array: np.ndarray, crop, shape, dtype) -> np.ndarray:
     full = np.zeros(shape, dtype=dtype)
     full[crop.slices] = crop_array
@@ -76,7 +61,7 @@ def run_plan(case: Case, progress=None) -> PlanResult:
         centre = case.grid.index_to_physical(np.argwhere(s.mask).mean(0, keepdims=True))
         plans.append(StructurePlan(s, res, _embed(res.margin, res.crop, shape, bool), values,
                                    _embed(tmap, res.crop, shape, np.float32),
-                                   source_rms_at(case, centre)))
+                                   source_stats(model, case.grid, centre)))
     # Combined label map: the stricter preservation wins where margins overlap (ties: listed first).
     label = np.zeros(shape, dtype=np.uint16)
     order = sorted(plans, key=lambda p: (p.structure.preservation, -p.structure.index))

@@ -28,6 +28,16 @@ def _r(x, nd=6):
     return None if x is None else float(round(float(x), nd))
 
 
+def _rounded(value, nd=5):
+    if isinstance(value, float):
+        return _r(value, nd)
+    if isinstance(value, dict):
+        return {k: _rounded(v, nd) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_rounded(v, nd) for v in value]
+    return value
+
+
 def structure_entry(plan, case) -> dict:
     s, r = plan.structure, plan.result
     vv = case.grid.voxel_volume_mm3
@@ -63,7 +73,7 @@ def structure_entry(plan, case) -> dict:
         "region": r.region,
         "reach_mm": _r(r.reach_mm, 4),
         "shell_voxels": int(len(r.shell)),
-        "error_sources": [{**row, "rms_mm": _r(row["rms_mm"], 5)} for row in plan.source_rms],
+        "error_sources": [_rounded(row) for row in plan.error_sources],
         "history": [{k: (_r(v) if isinstance(v, float) else v) for k, v in h.items()} for h in r.history],
     }
 

@@ -57,3 +57,11 @@ test_sdf.__test__ = False  # a helper, not a test
 def drillable_shell(occupied: np.ndarray, connectivity: int = 26) -> np.ndarray:
     st = ndimage.generate_binary_structure(3, {6: 1, 18: 2, 26: 3}[connectivity])
     return ndimage.binary_dilation(occupied, structure=st) & ~occupied
+
+
+def preset_source(kind: str, preset: str = "bone_attached_mastoidectomy.yaml") -> dict:
+    """The first source block of type `kind` in a budget preset of configs/."""
+    import yaml
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[1] / "configs" / preset
+    return next(s for s in yaml.safe_load(path.read_text())["sources"] if s["type"] == kind)

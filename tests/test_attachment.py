@@ -2,6 +2,7 @@
 
 from pathlib import Path
 
+from tests.synth import preset_source
 import numpy as np
 import pytest
 import yaml
@@ -11,7 +12,6 @@ from errormodels.attachment import (Attachment, Beam, Screw, Section, SpaceFrame
 from errormodels.base import SourceContext
 from errormodels.robot import AttachmentConfig, Robot, RobotConfig
 
-CONFIG = Path(__file__).resolve().parents[1] / "configs" / "robot_mastoid_4axis.yaml"
 SEC = Section(E=69000.0, G=26000.0, A=48.0, Iy=256.0, Iz=576.0, J=600.0)
 
 
@@ -91,7 +91,7 @@ def test_single_screw_axial_torsion_lateral_and_scaling():
 
 
 def robot_attachment():
-    cfg = yaml.safe_load(CONFIG.read_text())
+    cfg = preset_source("robot")
     return AttachmentConfig(**cfg["attachment"]).build()
 
 
@@ -139,7 +139,7 @@ def test_weaker_screws_more_compliant_and_linear_in_load():
 
 
 def test_screw_stiffness_draws_within_range():
-    src = Robot(RobotConfig(**yaml.safe_load(CONFIG.read_text())), SourceContext(grid=None))
+    src = Robot(RobotConfig(**preset_source("robot")), SourceContext(grid=None))
     theta = src.draw_shared(np.random.default_rng(5), 4000)
     s = src.stiffness_factors(theta)
     assert s.shape == (4000, 6)  # 3 screws x (axial, torsion)
@@ -184,7 +184,7 @@ def test_weight_linearisation_vs_exact():
 
 def test_mean_compliance_second_order():
     """S_mean = S(s_bar) + 1/2 var S'' against Gauss-Legendre quadrature of E_s[S(s)] (one factor)."""
-    cfg = yaml.safe_load(CONFIG.read_text())["attachment"]
+    cfg = preset_source("robot")["attachment"]
     cfg["factor_mode"] = "single"
     att = AttachmentConfig(**cfg).build()
     x, w = np.polynomial.legendre.leggauss(12)

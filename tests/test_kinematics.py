@@ -11,7 +11,7 @@ RNG = np.random.default_rng(20240601)
 
 def mastoid_chain(stroke=60.0, **kw):
     """3 prismatic stages + a tilt joint, base placed so the 40 mm cube around the image origin is
-    reachable (as configs/robot_mastoid_4axis.yaml; longer strokes so tilted spindles reach too)."""
+    reachable (as the robot of configs/bone_attached_mastoidectomy.yaml; longer strokes so tilted spindles reach too)."""
     base = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]]).T
     lim = (-stroke, stroke)
     joints = (

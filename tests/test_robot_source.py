@@ -1,5 +1,6 @@
 """The `robot` source: config, base-form layout, couplings, linear vs exact, density force."""
 
+from tests.synth import preset_source
 import copy
 from pathlib import Path
 
@@ -13,8 +14,7 @@ from errormodels.base import SourceContext
 from errormodels.robot import Robot, RobotConfig
 from margins.geometry import Grid
 
-CONFIG = Path(__file__).resolve().parents[1] / "configs" / "robot_mastoid_4axis.yaml"
-RAW = yaml.safe_load(CONFIG.read_text())
+RAW = preset_source("robot")
 CTX = SourceContext(grid=None)
 
 
@@ -208,7 +208,7 @@ def test_force_term_is_F_times_compliance():
     (force,) = [t for t in src.point_terms(pts) if t.family == "sphere"]
     q = src.joint_values(pts)
     C = src.chain.compliance(q, src.stiffness)
-    assert np.allclose(force.L, 24.0 * C)  # 12 N x safety factor 2
+    assert np.allclose(force.L, RAW["tip_force_n"] * RAW["safety_factor"] * C)  # F x safety factor
     # with the attachment the frame's compliance adds
     full = make(RAW)
     (force2,) = [t for t in full.point_terms(pts) if t.family == "sphere"]
@@ -241,7 +241,8 @@ def test_force_from_density_mapping():
 # --- calibration guard ----------------------------------------------------------------------------
 
 def test_mean_free_space_error_in_planned_range():
-    """The mastoid block is calibrated to ~0.2-0.3 mm mean |e| (tip force included)."""
+    """The robot block alone gives ~0.25-0.35 mm mean |e| (tip force included); with registration
+    and distortion the preset lands in 0.3-0.5 mm (tests/test_presets.py)."""
     src = make(RAW)
     pts = np.array([[0.0, 0.0, 0.0], [20.0, 20.0, 20.0], [-20.0, -20.0, -20.0]])
     rng = np.random.default_rng(5)
@@ -249,4 +250,4 @@ def test_mean_free_space_error_in_planned_range():
     theta = src.draw_shared(rng, T)
     e = linear(src, pts, theta, xi_draws(src.point_terms(pts), T, 3, rng))
     mean = np.linalg.norm(e, axis=2).mean(axis=0)
-    assert np.all((mean > 0.15) & (mean < 0.35))
+    assert np.all((mean > 0.2) & (mean < 0.4))

@@ -16,7 +16,7 @@ structures:
     preservation: 0.95
 target:
   label: 1
-errors: ../../configs/gaussian_setup.yaml
+errors: ../../configs/bone_attached_mastoidectomy.yaml
 simulation:
   trials: 20000
   seed: 0

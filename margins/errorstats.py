@@ -1,0 +1,62 @@
+"""What each error source contributes at a structure: RMS, mean length, principal axes.
+
+Figures come from a pilot stream of trials (independent of every decision stream), at the points
+given (a structure's centre for reports; several points for `margin errors`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .trial import ErrorModel
+
+
+def displacement_stats(e: np.ndarray) -> dict:
+    """Statistics of displacements e (T, P, 3) pooled over points: RMS and mean length, the
+    principal standard deviations (descending) and axes of the covariance, the anisotropy (largest
+    over smallest principal std) and the share of variance of the first two components (H 4.4)."""
+    flat = e.reshape(-1, 3)
+    length = np.linalg.norm(flat, axis=1)
+    cov = np.cov(flat.T) if len(flat) > 1 else np.zeros((3, 3))
+    w, v = np.linalg.eigh(cov)
+    order = np.argsort(w)[::-1]
+    w = np.clip(w[order], 0.0, None)
+    v = v[:, order]
+    std = np.sqrt(w)
+    total = float(w.sum())
+    return {"rms_mm": float(np.sqrt((length ** 2).mean())), "mean_mm": float(length.mean()),
+            "principal_std_mm": std.tolist(), "principal_axes": v.T.tolist(),
+            "anisotropy": float(std[0] / std[2]) if std[2] > 0 else float("inf"),
+            "share_first_two": float((w[0] + w[1]) / total) if total > 0 else 1.0}
+
+
+def source_stats(model: ErrorModel, grid, points: np.ndarray, n_trials: int = 4000) -> list[dict]:
+    """One row per source of `model` and a final 'total' row, at physical `points` (P, 3)."""
+    points = np.asarray(points, dtype=float).reshape(-1, 3)
+    vids = grid.linear_ids(np.round(grid.physical_to_index(points)).astype(int))
+    rows = []
+    for sid, src in zip(model.source_ids, model.sources):
+        one = ErrorModel([src], model.seed, model.burr, source_ids=[sid])
+        e = one.displacements(points, one.stream("pilot", n_trials), vids)
+        rows.append({"name": src.name, "type": src.type_name, "coupling": src.coupling,
+                     **displacement_stats(e)})
+    e = model.displacements(points, model.stream("pilot", n_trials), vids)
+    rows.append({"name": "total", "type": "total", "coupling": "-", **displacement_stats(e)})
+    return rows
+
+
+def structure_points(mask: np.ndarray, grid, n: int = 16, seed: int = 0) -> np.ndarray:
+    """The centre of a structure and up to n - 1 of its voxels (fixed choice), physical mm."""
+    idx = np.argwhere(mask)
+    pick = np.random.default_rng(seed).choice(len(idx), size=min(n - 1, len(idx)), replace=False)
+    pts = np.vstack([idx.mean(0, keepdims=True), idx[np.sort(pick)].astype(float)])
+    return grid.index_to_physical(pts)
+
+
+def case_error_table(case, n_trials: int = 4000) -> list[dict]:
+    """`margin errors`: per structure, each source's and the total error at the structure."""
+    from .plan import error_model
+    model = error_model(case)
+    return [{"structure": s.name, "sources": source_stats(model, case.grid, structure_points(s.mask, case.grid),
+                                                          n_trials)}
+            for s in case.structures]

@@ -1,0 +1,79 @@
+"""The budget presets in configs/: they load, and their error figures are what their comments say."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from errormodels.base import SourceContext
+from margins.budget import load_budget
+from margins.errorstats import source_stats
+from margins.pointreg import predict_tre_rms
+from margins.trial import ErrorModel
+
+from . import synth
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+GRID = synth.cube_grid(160, 0.25)
+# mastoid targets: the target region of the sample temporal bone (around the image origin)
+MASTOID = np.array([[x, y, z] for x in (-12.0, -8.0, -4.0) for y in (-8.0, 0.0, 8.0) for z in (-8.0, 0.0, 8.0)])
+
+
+def budget(name):
+    return load_budget(name, CONFIGS / "case.yaml", SourceContext(grid=GRID))
+
+
+def stats(b, points, n=6000):
+    return source_stats(ErrorModel(b.sources, seed=1), GRID, points, n)
+
+
+@pytest.mark.parametrize("preset", ["bone_attached_mastoidectomy.yaml", "gaussian_setup.yaml"])
+def test_mean_free_space_error_at_mastoid_targets_is_in_the_published_range(preset):
+    """Dillon et al. 2015 measured <= 0.50 mm mean free-space error (0.38 mm at the cavity border)."""
+    total = stats(budget(preset), MASTOID)[-1]
+    assert 0.30 <= total["mean_mm"] <= 0.50, total
+
+
+def test_bone_attached_preset_has_every_model_source():
+    b = budget("bone_attached_mastoidectomy.yaml")
+    assert [s.type_name for s in b.sources] == ["registration", "image_distortion", "robot"]
+    rows = stats(b, MASTOID, 4000)
+    reg = rows[0]
+    fid = np.asarray(b.raw["sources"][0]["fiducials"], float)
+    predicted = np.sqrt(np.mean(predict_tre_rms(fid, b.raw["sources"][0]["fle_rms_mm"], MASTOID) ** 2))
+    assert reg["rms_mm"] == pytest.approx(predicted, rel=0.04)
+    robot = rows[2]
+    assert robot["coupling"] == "mixed" and robot["rms_mm"] > reg["rms_mm"]
+    # the robot's deflection along the spindle / feed makes the total error anisotropic
+    assert rows[-1]["anisotropy"] > 1.3
+
+
+def test_optical_navigation_preset_loads_and_reports_principal_axes():
+    b = budget("optical_navigation.yaml")
+    assert {s.type_name for s in b.sources} == {"navigation_chain"}
+    total = stats(b, MASTOID, 4000)[-1]
+    assert 0.1 < total["rms_mm"] < 1.5
+    std = total["principal_std_mm"]
+    assert std[0] >= std[1] >= std[2] > 0
+    axes = np.asarray(total["principal_axes"])
+    assert np.allclose(axes @ axes.T, np.eye(3), atol=1e-9)
+    assert 2 / 3 <= total["share_first_two"] <= 1.0
+
+
+def test_margin_errors_prints_each_source_at_each_structure():
+    import json
+
+    from typer.testing import CliRunner
+
+    from cli.app import app
+    case = Path(__file__).resolve().parents[1] / "sample_cases" / "temporal_bone" / "case.yaml"
+    r = CliRunner().invoke(app, ["errors", str(case), "--json", "--trials", "1000"])
+    assert r.exit_code == 0, r.output
+    table = json.loads(r.stdout)
+    assert [t["structure"] for t in table] == ["facial_nerve", "chorda_tympani", "sigmoid_sinus",
+                                               "external_auditory_canal"]
+    for t in table:
+        names = [row["name"] for row in t["sources"]]
+        assert names == ["registration", "ct-distortion", "robot", "total"]
+        tot = t["sources"][-1]
+        assert tot["rms_mm"] ** 2 == pytest.approx(sum(r["rms_mm"] ** 2 for r in t["sources"][:-1]), rel=0.1)
