@@ -57,10 +57,12 @@ def plan(case: Path = typer.Argument(..., help="The case file (YAML)."),
     from . import views
     from margins.case import load_case
     from margins.outputs import check_output_folder, write_outputs
-    from margins.plan import run_plan
+    from margins import memory
+    from margins.plan import error_model, run_plan
     with guarded():
         c = load_case(case, output=output, trials=trials, seed=seed)
         check_output_folder(c.output, c.inputs, force, str(case))
+        memory.guard(c, error_model(c), str(case))
         for note in c.notes:
             if not quiet:
                 err.print(f"note: {escape(note)}")
@@ -76,10 +78,12 @@ def plan(case: Path = typer.Argument(..., help="The case file (YAML)."),
 def check(case: Path = typer.Argument(..., help="The case file (YAML).")):
     """Validate a case and its inputs; print geometry, structures, budget and estimated work."""
     from . import views
+    from margins import memory
     from margins.case import load_case, work_estimate
+    from margins.plan import error_model
     with guarded():
         c = load_case(case)
-        views.check_summary(out, c, work_estimate(c))
+        views.check_summary(out, c, work_estimate(c), memory.estimate(c, error_model(c)))
 
 
 @app.command()

@@ -59,7 +59,7 @@ def summary(console: Console, report: dict, out: Path) -> None:
                          f"slicer.util.loadLabelVolume(r'{out / 'margins.nii.gz'}')\""), soft_wrap=True)
 
 
-def check_summary(console: Console, case, work: dict) -> None:
+def check_summary(console: Console, case, work: dict, mem: dict) -> None:
     g = case.grid
     console.print(f"[bold]case[/] {case.name} ({case.path})")
     console.print(f"[bold]CT grid[/] {g.describe()}")
@@ -87,6 +87,8 @@ def check_summary(console: Console, case, work: dict) -> None:
     per_layer = sum(w["evaluations_per_layer"] for w in work.values())
     console.print(f"[bold]work[/] {st.trials} trials per stream, seed {st.seed}; about {per_layer:.3g} "
                   "voxel-trial evaluations per margin layer of all structures (plus certification)")
+    console.print(f"[bold]memory[/] about {mem['bytes'] / 2**30:.2f} GB at peak "
+                  f"({mem['available'] / 2**30:.1f} GB available)")
     for s in case.structures:
         w = work[s.name]
         if w["validation_trials"] < w["validation_trials_floor"]:

@@ -91,6 +91,17 @@ class StructureResult:
         return bool(self.validation and self.validation.certified)
 
 
+def structure_reach(mask: np.ndarray, grid, model: ErrorModel, settings: Settings) -> float:
+    """Largest plausible error reach (mm) around a structure: the pilot reach at its bounding-box
+    corners and centre, plus the burr radius and two voxels. It sizes the crop."""
+    idx = np.argwhere(mask)
+    lo, hi = idx.min(0), idx.max(0)
+    corners = np.array([[a, b, c] for a in (lo[0], hi[0]) for b in (lo[1], hi[1]) for c in (lo[2], hi[2])],
+                       dtype=float)
+    probe = np.vstack([corners, idx.mean(0, keepdims=True)])
+    return model.reach_mm(grid.index_to_physical(probe)) + settings.burr_radius_mm + 2 * max(grid.spacing)
+
+
 def certify(trial_model: TrialModel, shell_idx: np.ndarray, n: int, round_: int, p_target: float,
             confidence: float) -> Certification:
     """Preservation of the shell on the fresh stream C_round, with its one-sided lower bound."""
@@ -107,13 +118,7 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, p_target: float, 
     """Plan the margin of one structure (`mask` on the image grid)."""
     t0 = time.perf_counter()
     timings = {}
-    idx = np.argwhere(mask)
-    corners = np.array([[a, b, c] for a in (idx[:, 0].min(), idx[:, 0].max())
-                        for b in (idx[:, 1].min(), idx[:, 1].max())
-                        for c in (idx[:, 2].min(), idx[:, 2].max())], dtype=float)
-    probe = np.vstack([corners, idx.mean(0, keepdims=True)])
-    reach = model.reach_mm(grid.index_to_physical(probe)) + settings.burr_radius_mm \
-        + 2 * max(grid.spacing)
+    reach = structure_reach(mask, grid, model, settings)
     crop = make_crop(mask, grid, reach)
     S = np.ascontiguousarray(mask[crop.slices])
     sdf = signed_distance(S, grid.spacing)
