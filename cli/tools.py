@@ -63,12 +63,18 @@ def tre(
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
     simulate: int = typer.Option(0, "--simulate", min=0, help="Also simulate N rigid registrations (Monte Carlo)."),
     seed: int = typer.Option(0, "--seed", help="Random seed of --simulate."),
+    map_case: Optional[Path] = typer.Option(None, "--map", help="Also write the predicted RMS TRE (mm) on this "
+                                                                "case's CT grid, for a viewer."),
+    map_output: Path = typer.Option(Path("tre_map.nii.gz"), "--map-output", help="File of --map."),
 ):
     """Predicted RMS target registration error (Fitzpatrick, H 9) at target points."""
     if not np.isfinite(fle_rms):
         raise typer.BadParameter("must be a finite number of mm", param_hint="--fle-rms")
     try:
         rep = tre_report(fiducials, fle_rms, targets, simulate, seed)
+        if map_case is not None:
+            from margins.tremap import write_tre_map
+            write_tre_map(map_case, fiducials, fle_rms, map_output)
     except InputError as exc:
         _fail(exc)
     if as_json:

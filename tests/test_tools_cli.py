@@ -139,3 +139,29 @@ def test_phantom_command(tmp_path):
     assert len(names) == 64 and np.allclose(pts, phantom_points()[1])
     res = runner.invoke(app, ["phantom", str(tmp_path / "no" / "dir" / "ph.csv")])
     assert res.exit_code == 1 and "ph.csv" in res.stderr
+
+
+def test_tre_map_is_the_formula_on_the_ct_grid(tmp_path):
+    import nibabel as nib
+    import SimpleITK as sitk
+    from tests import casekit as ck
+    case = ck.write_case(tmp_path / "case")
+    fid = tmp_path / "fid.csv"
+    fid.write_text("x,y,z\n30,0,0\n-20,25,5\n-15,-30,10\n5,5,-40\n")
+    tg = tmp_path / "tg.csv"
+    tg.write_text("x,y,z\n0,0,0\n")
+    out = tmp_path / "tre_map.nii.gz"
+    r = CliRunner().invoke(app, ["tre", str(fid), "--fle-rms", "0.3", "--targets", str(tg), "--map", str(case),
+                                 "--map-output", str(out)])
+    assert r.exit_code == 0, r.output
+    ct = sitk.ReadImage(str(tmp_path / "case" / "ct.nii.gz"))
+    m = sitk.ReadImage(str(out))
+    assert m.GetSize() == ct.GetSize() and np.allclose(m.GetOrigin(), ct.GetOrigin())
+    assert np.allclose(m.GetDirection(), ct.GetDirection())
+    arr = np.asanyarray(nib.load(str(out)).dataobj)
+    idx = np.array([[0, 0, 0], [5, 17, 3], [23, 23, 23]])
+    pts = np.array([ct.TransformIndexToPhysicalPoint([int(v) for v in i]) for i in idx])
+    from margins.pointreg import predict_tre_rms
+    expected = predict_tre_rms(np.loadtxt(fid, delimiter=",", skiprows=1), 0.3, pts)
+    assert np.allclose(arr[tuple(idx.T)], expected, rtol=1e-5)
+    assert not list(tmp_path.glob(".tre_map*"))

@@ -1,0 +1,44 @@
+"""`margin tre --map`: Fitzpatrick's predicted RMS TRE at every voxel of a case's CT grid."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from . import pointreg
+from .errors import InputError
+from .imageio import read_sitk, grid_of, write_image
+
+
+def tre_field(grid, fiducials: np.ndarray, fle_rms: float, chunk: int = 1 << 20) -> np.ndarray:
+    """Predicted RMS TRE (mm, float32) at every voxel centre of `grid`."""
+    out = np.empty(grid.n_voxels, dtype=np.float32)
+    flat = np.arange(grid.n_voxels)
+    for a in range(0, grid.n_voxels, chunk):
+        idx = np.stack(np.unravel_index(flat[a:a + chunk], grid.size), axis=1)
+        out[a:a + chunk] = pointreg.predict_tre_rms(fiducials, fle_rms, grid.index_to_physical(idx))
+    return out.reshape(grid.size)
+
+
+def write_tre_map(case_path: Path, fiducials_csv: Path, fle_rms: float, output: Path) -> Path:
+    """Write the map on the CT grid of `case_path` (only its `image` is read), atomically."""
+    from .schema import load_yaml
+    case_path = Path(case_path)
+    data = load_yaml(case_path, "case file")
+    if not isinstance(data, dict) or "image" not in data:
+        raise InputError(str(case_path), "required key is missing", "image")
+    image = Path(data["image"])
+    image = image if image.is_absolute() else case_path.parent / image
+    grid = grid_of(read_sitk(image, "CT image", f"{case_path}: image"))
+    _, fid = pointreg.read_points_csv(fiducials_csv)
+    fid = pointreg.check_fiducials(fid, str(fiducials_csv))
+    output = Path(output)
+    tmp = output.with_name(f".{output.name}.tmp-{os.getpid()}.nii.gz")
+    try:
+        write_image(tmp, tre_field(grid, fid, fle_rms), grid, "predicted RMS TRE mm")
+        os.replace(tmp, output)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return output
