@@ -52,7 +52,8 @@ def plan(case: Path = typer.Argument(..., help="The case file (YAML)."),
          trials: Optional[int] = typer.Option(None, "--trials", min=100, help="Trials per decision stream."),
          seed: Optional[int] = typer.Option(None, "--seed", min=0, help="Random seed."),
          force: bool = typer.Option(False, "--force", help="Replace a non-empty output folder."),
-         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or summary.")):
+         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or summary."),
+         method: Optional[str] = typer.Option(None, "--method", help="monte_carlo (default) or analytic.")):
     """Plan the margins of a case, write outputs and print a summary."""
     from . import views
     from margins.case import load_case
@@ -60,7 +61,9 @@ def plan(case: Path = typer.Argument(..., help="The case file (YAML)."),
     from margins import memory
     from margins.plan import error_model, run_plan
     with guarded():
-        c = load_case(case, output=output, trials=trials, seed=seed)
+        if method not in (None, "monte_carlo", "analytic"):
+            raise typer.BadParameter("use monte_carlo or analytic", param_hint="--method")
+        c = load_case(case, output=output, trials=trials, seed=seed, method=method)
         check_output_folder(c.output, c.inputs, force, str(case))
         memory.guard(c, error_model(c), str(case))
         for note in c.notes:

@@ -13,7 +13,7 @@ import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, Union
+from typing import Annotated, Literal, Union
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -35,11 +35,32 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
+Probability = Annotated[float, Field(gt=0.0, lt=1.0)]
+
+
 class StructureSpec(_Strict):
     name: str
     label: int | None = Field(default=None, ge=1)
     file: str | None = None
-    preservation: float = Field(gt=0.0, lt=1.0)
+    preservation: Union[Probability, list[Probability]]   # one level, or nested levels
+    penalty_weights: list[Annotated[float, Field(ge=0.0)]] | None = None
+
+    @field_validator("preservation")
+    @classmethod
+    def _levels(cls, v):
+        if isinstance(v, list):
+            if not v:
+                raise ValueError("give at least one preservation level")
+            if sorted(set(v)) != list(v):
+                raise ValueError("nested levels must be strictly increasing (inner = less strict)")
+        return v
+
+    @model_validator(mode="after")
+    def _weights(self):
+        n = len(self.preservation) if isinstance(self.preservation, list) else 1
+        if self.penalty_weights is not None and len(self.penalty_weights) != n:
+            raise FieldError(("penalty_weights",), f"give one weight per preservation level ({n})")
+        return self
 
     @field_validator("name")
     @classmethod
@@ -76,6 +97,7 @@ class SimulationSpec(_Strict):
     burr_radius_mm: float = Field(default=0.0, ge=0.0, le=50.0)
     certify: bool = True
     region: Literal["structure", "target"] = "structure"
+    method: Literal["monte_carlo", "analytic"] = "monte_carlo"
 
 
 class CaseSpec(_Strict):
@@ -103,8 +125,14 @@ class Structure:
     name: str
     index: int                 # position in the case file
     label: int                 # value used in combined outputs
-    preservation: float
+    levels: list[float]        # wanted preservation, ascending (one unless nested)
     mask: np.ndarray           # bool on the CT grid
+    weights: list[float] = field(default_factory=list)   # penalty weight per level (H 25)
+
+    @property
+    def preservation(self) -> float:
+        """The strictest level (the outer margin)."""
+        return self.levels[-1]
 
     @property
     def voxels(self) -> int:
@@ -146,7 +174,7 @@ def _on_ct_grid(array: np.ndarray, grid: Grid, ct: Grid, what: str, source: str,
 
 
 def load_case(path: Path, output: Path | None = None, trials: int | None = None,
-              seed: int | None = None) -> Case:
+              seed: int | None = None, method: str | None = None) -> Case:
     """Validate the case file and everything it names; load images. Writes nothing."""
     path = Path(path)
     src = str(path)
@@ -204,7 +232,8 @@ def load_case(path: Path, output: Path | None = None, trials: int | None = None,
             lab = s.label
         else:
             lab, next_label = next_label, next_label + 1
-        structures.append(Structure(s.name, i, lab, s.preservation, m))
+        levels = list(s.preservation) if isinstance(s.preservation, list) else [s.preservation]
+        structures.append(Structure(s.name, i, lab, levels, m, list(s.penalty_weights or [1.0] * len(levels))))
 
     target = mask_of(spec.target, "target", "target") if spec.target is not None else None
 
@@ -216,7 +245,8 @@ def load_case(path: Path, output: Path | None = None, trials: int | None = None,
     settings = Settings(trials=trials or sim.trials, validation_trials=sim.validation_trials,
                         seed=sim.seed if seed is None else seed, add_fraction=sim.add_fraction,
                         max_iterations=sim.max_iterations, connectivity=sim.connectivity,
-                        burr_radius_mm=sim.burr_radius_mm, certify=sim.certify, region=sim.region)
+                        burr_radius_mm=sim.burr_radius_mm, certify=sim.certify, region=sim.region,
+                        method=method or sim.method)
     for i, s in enumerate(structures):
         n_valid = settings.validation_count(s.preservation)
         if n_valid < trials_to_certify(s.preservation, settings.confidence):

@@ -44,6 +44,7 @@ class Settings:
     certify: bool = True                   # keep growing until the independent stream certifies
     confidence: float = 0.95
     region: str = "structure"              # or "target": shell limited to voxels within reach of the target
+    method: str = "monte_carlo"            # or "analytic" (margins.analytic)
 
     def validation_count(self, p_target: float) -> int:
         """Independent trials for certification. Default: enough that a margin whose true failure
@@ -83,12 +84,18 @@ class StructureResult:
     history: list[dict] = field(default_factory=list)
     reach_mm: float = 0.0
     region: str = "structure"
+    levels: list = field(default_factory=list)     # Level per nested preservation (one when single)
+    method: str = "monte_carlo"
+    targets: list = field(default_factory=list)
     timings: dict = field(default_factory=dict)
     evaluations: int = 0          # voxel-trial evaluations
 
     @property
     def certified(self) -> bool:
-        return bool(self.validation and self.validation.certified)
+        """Every requested level certified."""
+        return (len(self.levels) == len(self.targets)
+                and all(lv.certified for lv in self.levels)) if self.levels else \
+            bool(self.validation and self.validation.certified)
 
 
 def structure_reach(mask: np.ndarray, grid, model: ErrorModel, settings: Settings) -> float:
@@ -113,9 +120,87 @@ def certify(trial_model: TrialModel, shell_idx: np.ndarray, n: int, round_: int,
     return Certification(n, union.preserved, union.estimate, lb, confidence, lb >= p_target, round_)
 
 
-def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, p_target: float, settings: Settings,
-         target: np.ndarray | None = None, progress=None) -> StructureResult:
-    """Plan the margin of one structure (`mask` on the image grid)."""
+class MonteCarloScorer:
+    """Risk and preservation from Monte Carlo trials: rank on stream A, decide on stream B.
+
+    Each voxel's failing trials are computed once, when it enters the shell; the union over the
+    shell is a per-trial count updated as voxels enter and leave."""
+
+    method = "monte_carlo"
+
+    def __init__(self, tm: TrialModel, settings: Settings):
+        self.tm, self.settings = tm, settings
+        self.sA = tm.model.stream("rank", settings.trials)
+        self.sB = tm.model.stream("stop", settings.trials)
+        self.uA, self.uB = ShellUnion(settings.trials), ShellUnion(settings.trials)
+        self.cache: dict[int, tuple] = {}
+        self.evaluations = 0
+
+    def enter(self, rows: np.ndarray, flat: np.ndarray) -> None:
+        if len(rows) == 0:
+            return
+        fa = self.tm.fail_sets(rows, self.sA)
+        fb = self.tm.fail_sets(rows, self.sB)
+        self.evaluations += 2 * len(rows) * self.settings.trials
+        for f, a, b in zip(flat, fa, fb):
+            self.cache[int(f)] = (a, b)
+            self.uA.add(a)
+            self.uB.add(b)
+
+    def leave(self, flat: np.ndarray) -> None:
+        for f in flat:
+            a, b = self.cache.pop(int(f))
+            self.uA.remove(a)
+            self.uB.remove(b)
+
+    def risk(self, flat: np.ndarray) -> np.ndarray:
+        return np.fromiter((self.cache[int(f)][0].count for f in flat), dtype=np.float64, count=len(flat))
+
+    @property
+    def preservation(self) -> float:
+        return self.uB.estimate
+
+    @property
+    def in_sample_rank(self) -> float:
+        return self.uA.estimate
+
+    def ready(self, p_target: float, n_valid: int) -> bool:
+        """Consult C when B reaches P* and a sample of C's size at B's rate would certify."""
+        if self.preservation < p_target:
+            return False
+        return (not self.settings.certify
+                or lower_bound(round(self.preservation * n_valid), n_valid, self.settings.confidence)
+                >= p_target)
+
+
+@dataclass
+class Level:
+    """One preservation level of a structure's (possibly nested) margin."""
+
+    p_target: float
+    margin: np.ndarray            # bool, crop-shaped (everything up to this level)
+    shell: np.ndarray
+    iterations: int
+    converged: bool
+    stop_reason: str
+    in_sample_rank: float
+    in_sample_stop: float
+    validation: Certification | None
+    certification_rounds: int
+
+    @property
+    def certified(self) -> bool:
+        return bool(self.validation and self.validation.certified)
+
+
+def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, p_target, settings: Settings,
+         target: np.ndarray | None = None, progress=None, method: str = "monte_carlo") -> StructureResult:
+    """Plan the margin of one structure (`mask` on the image grid).
+
+    `p_target` is one preservation or a list of nested levels (inner = less strict); each level
+    is grown from the previous one and certified on its own. `method`: 'monte_carlo' or
+    'analytic' (margins.analytic: covariance propagation; certification stays Monte Carlo)."""
+    targets = sorted(float(p) for p in np.atleast_1d(p_target))
     t0 = time.perf_counter()
     timings = {}
     reach = structure_reach(mask, grid, model, settings)
@@ -135,102 +220,95 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, p_target: float, 
     tm = TrialModel(model, crop, sdf, grid)
 
     t1 = time.perf_counter()
-    sA = model.stream("rank", settings.trials)
-    sB = model.stream("stop", settings.trials)
-    uA, uB = ShellUnion(settings.trials), ShellUnion(settings.trials)
+    if method == "analytic":
+        from .analytic import AnalyticScorer
+        scorer = AnalyticScorer(tm, settings, S, sdf)
+    else:
+        scorer = MonteCarloScorer(tm, settings)
     occupied = S.copy()
     in_shell = shell_mod.initial_shell(occupied, allowed, settings.connectivity)
     shell_idx = np.argwhere(in_shell)                     # rows in flat order
-    cache: dict[int, tuple] = {}                          # flat crop index -> (FailSet A, FailSet B)
-    evaluations = 0
-
-    def enter(rows: np.ndarray) -> None:
-        nonlocal evaluations
-        if len(rows) == 0:
-            return
-        fa = tm.fail_sets(rows, sA)
-        fb = tm.fail_sets(rows, sB)
-        evaluations += 2 * len(rows) * settings.trials
-        flat = np.ravel_multi_index(rows.T, S.shape)
-        for f, a, b in zip(flat, fa, fb):
-            cache[int(f)] = (a, b)
-            uA.add(a)
-            uB.add(b)
-
-    enter(shell_idx)
+    scorer.enter(shell_idx, np.ravel_multi_index(shell_idx.T, S.shape))
     timings["first_shell_s"] = time.perf_counter() - t1
-    n_valid = settings.validation_count(p_target)
     history: list[dict] = []
-    validation: Certification | None = None
-    rounds = 0
-    validated_at = -1
+    levels: list[Level] = []
+    evaluations = 0
     iteration = 0
-    converged = False
-    stop_reason = "max_iterations"
-    while True:
-        hist = {"iteration": iteration, "margin_voxels": int(occupied.sum() - S.sum()),
-                "shell_voxels": int(len(shell_idx)), "preservation_rank": uA.estimate,
-                "preservation_stop": uB.estimate}
-        history.append(hist)
-        if progress:
-            progress(name, iteration, uB.estimate, p_target)
-        if len(shell_idx) == 0:
-            stop_reason = "region_exhausted"
-            break
-        if uB.estimate >= p_target and (not settings.certify
-                                        or lower_bound(round(uB.estimate * n_valid), n_valid,
-                                                       settings.confidence) >= p_target):
-            if not settings.certify:
-                converged, stop_reason = True, "stop_stream_reached_target"
+    level_start = 0
+    while len(levels) < len(targets):
+        p_now = targets[len(levels)]
+        n_valid = settings.validation_count(p_now)
+        validation: Certification | None = None
+        rounds = 0
+        validated_at = -1
+        converged = False
+        stop_reason = "max_iterations"
+        while True:
+            hist = {"iteration": iteration, "level": len(levels), "margin_voxels": int(occupied.sum() - S.sum()),
+                    "shell_voxels": int(len(shell_idx)), "preservation_rank": scorer.in_sample_rank,
+                    "preservation_stop": scorer.preservation}
+            history.append(hist)
+            if progress:
+                progress(name, iteration, scorer.preservation, p_now)
+            if len(shell_idx) == 0:
+                stop_reason = "region_exhausted"
                 break
+            if scorer.ready(p_now, n_valid):
+                if not settings.certify:
+                    converged, stop_reason = True, "stop_estimate_reached_target"
+                    break
+                rounds += 1
+                tc = time.perf_counter()
+                validation = certify(tm, shell_idx, n_valid, len(levels) * 1000 + rounds, p_now,
+                                     settings.confidence)
+                validated_at = iteration
+                timings["certification_s"] = timings.get("certification_s", 0.0) + time.perf_counter() - tc
+                evaluations += len(shell_idx) * n_valid
+                hist["certification"] = {"round": rounds, "estimate": validation.estimate,
+                                         "lower_bound": validation.lower_bound}
+                if validation.certified:
+                    converged, stop_reason = True, "certified"
+                    break
+            if iteration >= settings.max_iterations:
+                break
+            # rank: risk desc, then distance to S asc, then flat index asc (deterministic ties)
+            flat = np.ravel_multi_index(shell_idx.T, S.shape)
+            order = np.lexsort((flat, sdf[tuple(shell_idx.T)], -scorer.risk(flat)))
+            k = max(1, int(math.ceil(settings.add_fraction * len(shell_idx))))
+            chosen = shell_idx[order[:k]]
+            occupied[tuple(chosen.T)] = True
+            in_shell[tuple(chosen.T)] = False
+            scorer.leave(flat[order[:k]])
+            new = shell_mod.new_neighbours(chosen, occupied, in_shell, allowed, settings.connectivity)
+            if len(new):
+                in_shell[tuple(new.T)] = True
+            scorer.enter(new, np.ravel_multi_index(new.T, S.shape) if len(new) else np.zeros(0, int))
+            shell_idx = np.argwhere(in_shell)
+            iteration += 1
+        if validated_at != iteration:
+            # Growth ended without certifying this final shell (iteration cap, region exhausted,
+            # or certification off): report its independent estimate anyway; nothing decides on it.
             rounds += 1
             tc = time.perf_counter()
-            validation = certify(tm, shell_idx, n_valid, rounds, p_target, settings.confidence)
-            validated_at = iteration
+            validation = certify(tm, shell_idx, n_valid, len(levels) * 1000 + rounds, p_now,
+                                 settings.confidence)
             timings["certification_s"] = timings.get("certification_s", 0.0) + time.perf_counter() - tc
             evaluations += len(shell_idx) * n_valid
-            hist["certification"] = {"round": rounds, "estimate": validation.estimate,
-                                     "lower_bound": validation.lower_bound}
-            if validation.certified:
-                converged, stop_reason = True, "certified"
-                break
-        if iteration >= settings.max_iterations:
-            break
-        # rank on stream A: risk desc, then distance to S asc, then flat index asc
-        flat = np.ravel_multi_index(shell_idx.T, S.shape)
-        risk = np.fromiter((cache[int(f)][0].count for f in flat), dtype=np.int64, count=len(flat))
-        order = np.lexsort((flat, sdf[tuple(shell_idx.T)], -risk))
-        k = max(1, int(math.ceil(settings.add_fraction * len(shell_idx))))
-        chosen = shell_idx[order[:k]]
-        occupied[tuple(chosen.T)] = True
-        in_shell[tuple(chosen.T)] = False
-        for f in flat[order[:k]]:
-            a, b = cache.pop(int(f))
-            uA.remove(a)
-            uB.remove(b)
-        new = shell_mod.new_neighbours(chosen, occupied, in_shell, allowed, settings.connectivity)
-        if len(new):
-            in_shell[tuple(new.T)] = True
-        enter(new)
-        shell_idx = np.argwhere(in_shell)
-        iteration += 1
-    if validated_at != iteration:
-        # Growth ended without certifying this final shell (iteration cap, region exhausted, or
-        # certification switched off): report its independent estimate anyway; nothing decides on it.
-        rounds += 1
-        tc = time.perf_counter()
-        validation = certify(tm, shell_idx, n_valid, rounds, p_target, settings.confidence)
-        timings["certification_s"] = timings.get("certification_s", 0.0) + time.perf_counter() - tc
-        evaluations += len(shell_idx) * n_valid
+        levels.append(Level(p_now, occupied & ~S, shell_idx.copy(), iteration - level_start, converged,
+                            stop_reason, scorer.in_sample_rank, scorer.preservation, validation, rounds))
+        level_start = iteration
+        if not converged:
+            break          # an outer level cannot be grown from an inner one that failed
     timings["growth_s"] = time.perf_counter() - t1 - timings.get("certification_s", 0.0)
-    margin = occupied & ~S
+    last = levels[-1]
     return StructureResult(
-        name=name, p_target=p_target, crop=crop, margin=margin, structure=S, shell=shell_idx, sdf=sdf,
-        iterations=iteration, converged=converged, stop_reason=stop_reason,
-        region=region_note,
-        in_sample_rank=uA.estimate, in_sample_stop=uB.estimate, validation=validation,
-        certification_rounds=rounds, history=history, reach_mm=reach, timings=timings,
-        evaluations=evaluations)
+        name=name, p_target=targets[-1], crop=crop, margin=last.margin, structure=S, shell=last.shell,
+        sdf=sdf, iterations=iteration, converged=last.converged and len(levels) == len(targets),
+        stop_reason=last.stop_reason, region=region_note, in_sample_rank=last.in_sample_rank,
+        in_sample_stop=last.in_sample_stop, validation=last.validation,
+        certification_rounds=sum(lv.certification_rounds for lv in levels), history=history, reach_mm=reach,
+        timings=timings, evaluations=evaluations + scorer.evaluations, levels=levels, method=scorer.method,
+        targets=targets)
 
 
 def thickness(result: StructureResult) -> tuple[np.ndarray, np.ndarray]:

@@ -14,29 +14,38 @@ extruded across that face), so the SDF is that of the clamped point along that a
 
 Per-point draws
 ---------------
-A voxel's per-trial hash is ``base = mix(mix(stream key + voxel id * G) + trial * M1)`` and column
-c of it is ``h = mix(base ^ colkey[c])`` (``mix``: the splitmix64 finaliser). The families:
+A voxel's hash base in one trial is ``base = mix(mix(stream key + voxel id * G) + trial * M1)``
+(``mix``: the splitmix64 finaliser, G the golden-ratio constant). Column c with key k uses
+``h = mix(base ^ k)`` and, where it needs a second number, ``h' = mix(base ^ (k + G))``:
 
-* uniform on [-1, 1]: ``2 u - 1`` with ``u = (h >> 11 + 0.5) / 2^53`` (53 bits, never 0 or 1);
-* sign: the top bit of h;
-* normal: the Marsaglia-Tsang ziggurat with 256 layers on one hash (bits 0-7 layer, bit 8 sign,
-  bits 12-63 a 52-bit uniform, as numpy's own ziggurat). 99 % of draws are accepted at once; the
-  others (wedges, the tail beyond r = 3.654) continue deterministically with the further hashes
-  ``mix(base ^ (colkey[c] + j * G))``, j = 1, 2, ..., so a draw is still a fixed function of
-  (stream, voxel, trial, column). The method is exact: its only approximations are the layer
-  tables (each layer's area equals the others' to 4e-14, relative) and the 52-bit uniform;
-* sphere (three columns): three such normals, divided by their norm.
+* uniform on [-1, 1]: ``(2 n + 1 - 2^53) / 2^53`` with ``n = h >> 11`` (53 bits): the odd
+  multiples of 2^-53 in (-1, 1), all equally likely, exactly symmetric;
+* sign: the top bit of h, +1 or -1;
+* normal: Box-Muller, ``sqrt(-2 log u) cos(2 pi w)`` with ``u = (n + 1/2) / 2^52`` from the top
+  52 bits of h (never 0 or 1; the largest |z| is 8.6, P(|Z| > 8.6) ~ 1e-17) and w from 53 bits of
+  h' (2 bits of quadrant, 51 of fraction, reduced exactly in integers);
+* sphere (three columns, a uniformly random unit vector): Archimedes, ``z`` uniform on [-1, 1]
+  from h, the azimuth from h', ``(sqrt(1 - z^2) cos phi, sqrt(1 - z^2) sin phi, z)``.
+
+Every transform is an exact method, so the families are exactly standard normal, uniform on
+[-1, 1], +-1 with equal odds and uniform on the sphere up to the 52/53-bit resolution of the
+uniforms and the ~1 ulp accuracy of log, sin and cos (tests/test_kernel_fallback.py checks moments,
+KS, tail frequencies and independence). Box-Muller needs no rejection and no table, so the whole
+draw vectorises; log, sin and cos are the polynomials below, in plain arithmetic.
 
 Two implementations
 -------------------
-The numba kernel (default) works on blocks of `BLOCK` trials of one voxel with loops LLVM turns
-into AVX-512/AVX2 code: shared part, hashes, the ziggurat's fast path, trilinear SDF and the test;
-the rare slow ziggurat draws are finished in a scalar pass. ``MARGIN_KERNEL=numpy`` selects a pure
-numpy implementation of the same arithmetic (no numba anywhere on that path). Both evaluate every
-floating-point operation in the same order, without fast-math and without fused multiply-add,
-and the only transcendental functions they use (exp and log in the ziggurat's slow paths) are the
-pure-arithmetic `_exp_poly`/`_log_series` below, shared by both, so their damage booleans and
-draws are bit-identical (tests/test_kernel_fallback.py). sqrt is IEEE correctly rounded in both.
+The numba kernel (default) works on blocks of `BLOCK` trials of one voxel, in loops LLVM turns
+into AVX-512/AVX2 code (shared part, hashes and draws, trilinear SDF and test). ``MARGIN_KERNEL=numpy``
+selects a pure numpy implementation of the same arithmetic (no numba on that path). Both evaluate
+every floating-point operation in the same order, without fast-math and without fused
+multiply-add, and use the same pure-arithmetic log/sin/cos (`_log_series`, `_sin_poly`,
+`_cos_poly`; sqrt is correctly rounded in both), so their damage booleans and draws are
+bit-identical (tests/test_kernel_fallback.py).
+
+Keep numba's parallel alias analysis happy: the prange body must not read boolean arrays or unpack
+tuples holding booleans, or numba drops the `noalias` flag and LLVM no longer vectorises the
+gathers of the trilinear interpolation (about 2x slower).
 
 `point_draws` gives the same draws as an array (pilot sampling, the tests' reference).
 """
@@ -50,121 +59,97 @@ import numpy as np
 
 from errormodels.base import NORMAL, SIGN, SPHERE, UNIFORM
 
-try:  # numba is a dependency; the numpy path below does not need it
+try:  # numba is a dependency; the numpy path does not need it
     import numba as nb
+    from llvmlite import ir as _llir
+    from numba.core import types as _nbt
+    from numba.extending import intrinsic as _intrinsic
 except ImportError:  # pragma: no cover
     nb = None
 
-# --- hash constants ------------------------------------------------------------------------------
+# --- constants -----------------------------------------------------------------------------------
+_MASK = (1 << 64) - 1
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
 _G = np.uint64(0x9E3779B97F4A7C15)
-_S30 = np.uint64(30)
-_S27 = np.uint64(27)
-_S31 = np.uint64(31)
 _S11 = np.uint64(11)
 _S12 = np.uint64(12)
-_S8 = np.uint64(8)
+_S27 = np.uint64(27)
+_S30 = np.uint64(30)
+_S31 = np.uint64(31)
+_S50 = np.uint64(50)
+_S52 = np.uint64(52)
+_S62 = np.uint64(62)
 _S63 = np.uint64(63)
+_ZERO = np.uint64(0)
 _ONE = np.uint64(1)
-_B255 = np.uint64(255)
-_INV53 = 1.0 / 9007199254740992.0
+_TWO = np.uint64(2)
+_M51 = np.uint64((1 << 51) - 1)
+_MANT = np.uint64((1 << 52) - 1)
+_TWO53 = np.int64(1 << 53)
+_I1023 = np.int64(1023)
+_INV51 = 2.0 ** -51
+_INV52 = 2.0 ** -52
+_INV53 = 2.0 ** -53
+_HALFPI = 1.5707963267948966
 
-# Trials per block of the numba kernel (its scratch, ~7 x BLOCK doubles, stays in L1).
+# Trials per block of the numba kernel (its scratch, 7 x BLOCK numbers, stays in L1).
 BLOCK = 512
 ENV = "MARGIN_KERNEL"
 
 # --- elementary functions in plain arithmetic ----------------------------------------------------
-# Written once and used by both implementations (numba compiles these very functions; numpy runs
-# them on arrays), so both round alike. Accurate to 1 ulp on the ranges used.
-_LN2HI = 6.93147180369123816490e-01    # fdlibm's split of log(2)
+# fdlibm's (musl's) log kernel and sin/cos kernels on |a| <= pi/4, written once and used by both
+# implementations (numba compiles these very functions, numpy runs them on arrays), so both round
+# alike. Each is within 1 ulp (checked against mpmath in tests/test_kernel_fallback.py).
+_LN2HI = 6.93147180369123816490e-01
 _LN2LO = 1.90821492927058770002e-10
-_INVLN2 = 1.44269504088896338700e+00
-_SQRTH = 0.70710678118654752440
-_E2, _E3, _E4, _E5, _E6, _E7, _E8 = 1 / 2, 1 / 6, 1 / 24, 1 / 120, 1 / 720, 1 / 5040, 1 / 40320
-_E9, _E10, _E11, _E12, _E13 = 1 / 362880, 1 / 3628800, 1 / 39916800, 1 / 479001600, 1 / 6227020800
-_L3, _L5, _L7, _L9, _L11, _L13 = 2 / 3, 2 / 5, 2 / 7, 2 / 9, 2 / 11, 2 / 13
-_L15, _L17, _L19, _L21, _L23 = 2 / 15, 2 / 17, 2 / 19, 2 / 21, 2 / 23
+_LG1, _LG2, _LG3 = 6.666666666666735130e-01, 3.999999999940941908e-01, 2.857142874366239149e-01
+_LG4, _LG5 = 2.222219843214978396e-01, 1.818357216161805012e-01
+_LG6, _LG7 = 1.531383769920937332e-01, 1.479819860511658591e-01
+_SN1, _SN2 = -1.66666666666666324348e-01, 8.33333333332248946124e-03
+_SN3, _SN4 = -1.98412698298579493134e-04, 2.75573137070700676789e-06
+_SN5, _SN6 = -2.50507602534068634195e-08, 1.58969099521155010221e-10
+_CS1, _CS2 = 4.16666666666666019037e-02, -1.38888888888741095749e-03
+_CS3, _CS4 = 2.48015872894767294178e-05, -2.75573143513906633035e-07
+_CS5, _CS6 = 2.08757232129817482790e-09, -1.13596475577881948265e-11
+# log's reduction in integers: the mantissa moves into [sqrt(2)/2, sqrt(2)), the exponent follows
+_LOG_ADJ = np.uint64((0x3FF00000 - 0x3FE6A09E) << 32)
+_LOG_BASE = np.uint64(0x3FE6A09E << 32)
 
 
-def _exp_poly(r):
-    """e^r for |r| <= log(2)/2 (Taylor to degree 13, error < 1e-17)."""
-    return 1.0 + r * (1.0 + r * (_E2 + r * (_E3 + r * (_E4 + r * (_E5 + r * (_E6 + r * (
-        _E7 + r * (_E8 + r * (_E9 + r * (_E10 + r * (_E11 + r * (_E12 + r * _E13))))))))))))
+def _log_kernel(x, dk):
+    """log(x 2^dk) for x in [sqrt(2)/2, sqrt(2)), dk integral (fdlibm)."""
+    f = x - 1.0
+    hfsq = 0.5 * f * f
+    s = f / (2.0 + f)
+    z = s * s
+    w = z * z
+    t1 = w * (_LG2 + w * (_LG4 + w * _LG6))
+    t2 = z * (_LG1 + w * (_LG3 + w * (_LG5 + w * _LG7)))
+    return s * (hfsq + (t2 + t1)) + dk * _LN2LO - hfsq + f + dk * _LN2HI
 
 
-def _exp_reduce(z, k):
-    """z - k log 2 (Cody-Waite), k integral."""
-    return (z - k * _LN2HI) - k * _LN2LO
+def _sin_kernel(a):
+    """sin(a), |a| <= pi/4 (fdlibm)."""
+    z = a * a
+    w = z * z
+    r = _SN2 + z * (_SN3 + z * _SN4) + z * w * (_SN5 + z * _SN6)
+    return a + (z * a) * (_SN1 + z * r)
 
 
-def _log_series(m, e):
-    """log(m 2^e) for m in [sqrt(1/2), sqrt(2)): 2 atanh((m-1)/(m+1)), 12 terms."""
-    s = (m - 1.0) / (m + 1.0)
-    s2 = s * s
-    q = _L3 + s2 * (_L5 + s2 * (_L7 + s2 * (_L9 + s2 * (_L11 + s2 * (_L13 + s2 * (
-        _L15 + s2 * (_L17 + s2 * (_L19 + s2 * (_L21 + s2 * _L23)))))))))
-    return e * _LN2HI + (e * _LN2LO + (s + s + s * s2 * q))
+def _cos_kernel(a):
+    """cos(a), |a| <= pi/4 (fdlibm)."""
+    z = a * a
+    w = z * z
+    r = z * (_CS1 + z * (_CS2 + z * _CS3)) + w * w * (_CS4 + z * (_CS5 + z * _CS6))
+    hz = 0.5 * z
+    v = 1.0 - hz
+    return v + (((1.0 - v) - hz) + z * r)
 
 
-def _exp_scalar(z):
-    k = math.floor(z * _INVLN2 + 0.5)
-    return math.ldexp(_exp_poly(_exp_reduce(z, float(k))), int(k))
-
-
-def _log_scalar(u):
-    m, e = math.frexp(u)
-    if m < _SQRTH:
-        m = m + m
-        e -= 1
-    return _log_series(m, float(e))
-
-
-def _exp_np(z):
-    k = np.floor(z * _INVLN2 + 0.5)
-    return np.ldexp(_exp_poly(_exp_reduce(z, k)), k.astype(np.int64))
-
-
-def _log_np(u):
-    m, e = np.frexp(u)
-    low = m < _SQRTH
-    m = np.where(low, m + m, m)
-    e = np.where(low, e - 1, e).astype(np.float64)
-    return _log_series(m, e)
-
-
-# --- ziggurat tables -----------------------------------------------------------------------------
-ZIG_R = 3.654152885361009          # start of the tail, 256 layers (solved to 40 digits)
-ZIG_V = 0.004928673233974655       # area of every layer: r f(r) + int_r^inf f, f(x) = exp(-x^2/2)
-
-
-def _ziggurat_tables():
-    """W (layer width / 2^52), K (quick-accept threshold on the 52-bit integer), FLO, FD (f at the
-    layer's lower edge, and the layer's height). Layer 0: the base strip [0, v/f(r)] x [0, f(r)]
-    with the tail; layer i >= 1: [0, x_i] x [f(x_i), f(x_{i+1})], x_1 = r, x_256 = 0. Computed with
-    the functions above only, so the tables are the same bits on every IEEE-754 machine."""
-    x = [0.0] * 257
-    x[1] = ZIG_R
-    for i in range(1, 255):
-        x[i + 1] = math.sqrt(-2.0 * _log_scalar(ZIG_V / x[i] + _exp_scalar(-0.5 * x[i] * x[i])))
-    f = [1.0] + [_exp_scalar(-0.5 * x[i] * x[i]) for i in range(1, 256)] + [1.0]
-    two52 = 4503599627370496.0
-    W = np.empty(256)
-    K = np.empty(256, dtype=np.uint64)
-    FLO = np.zeros(256)
-    FD = np.zeros(256)
-    W[0] = ZIG_V / f[1] / two52
-    K[0] = int(math.floor(two52 * (ZIG_R * f[1] / ZIG_V)))
-    for i in range(1, 256):
-        W[i] = x[i] / two52
-        K[i] = int(math.floor(two52 * (x[i + 1] / x[i])))
-        FLO[i] = f[i]
-        FD[i] = f[i + 1] - f[i]
-    return W, K, FLO, FD
-
-
-ZIG_W, ZIG_K, ZIG_FLO, ZIG_FD = _ziggurat_tables()
-_INV_R = 1.0 / ZIG_R
+def _second_key(key):
+    """Key of a column's second hash: key + G (mod 2^64)."""
+    return np.uint64((int(key) + int(_G)) & _MASK)
 
 
 # --- numpy implementation ------------------------------------------------------------------------
@@ -174,14 +159,9 @@ def _mix_np(x):
     return x ^ (x >> _S31)
 
 
-def _unif_np(h):
-    return ((h >> _S11).astype(np.float64) + 0.5) * _INV53
-
-
 def voxel_keys(vids, skey) -> np.ndarray:
     """Per-voxel part of the hash: mix(stream key + voxel id * G)."""
-    with np.errstate(over="ignore"):
-        return _mix_np(np.uint64(skey) + np.asarray(vids, dtype=np.uint64) * _G)
+    return _mix_np(np.uint64(skey) + np.asarray(vids, dtype=np.uint64) * _G)
 
 
 def _trial_bases_np(vkey, trials):
@@ -189,67 +169,44 @@ def _trial_bases_np(vkey, trials):
     return _mix_np(vkey[:, None] + trials.astype(np.uint64)[None, :] * _M1)
 
 
+def _pm1_np(h):
+    """Uniform on [-1, 1] from hash h (see the module docstring)."""
+    return ((((h >> _S11) << _ONE) | _ONE).astype(np.int64) - _TWO53).astype(np.float64) * _INV53
+
+
+def _log01_np(u):
+    b = u.view(np.uint64) + _LOG_ADJ
+    dk = ((b >> _S52).astype(np.int64) - _I1023).astype(np.float64)
+    return _log_kernel(((b & _MANT) + _LOG_BASE).view(np.float64), dk)
+
+
+def _cos_sin_np(h):
+    """cos and sin of 2 pi w, w = (quadrant + fraction) / 4 uniform in (0, 1) from 53 bits of h;
+    the fraction is reflected into (0, 1/2) in integers, so the polynomials see |a| < pi/4."""
+    q = h >> _S62
+    g = (h >> _S11) & _M51
+    hb = (g >> _S50) & _ONE
+    r = (np.where(hb == _ONE, _M51 - g, g).astype(np.float64) + 0.5) * _INV51
+    a = r * _HALFPI
+    C = _cos_kernel(a)
+    S = _sin_kernel(a)
+    sel = ((q & _ONE) ^ hb) == _ONE
+    sgn_c = 1.0 - 2.0 * ((q ^ (q >> _ONE)) & _ONE).astype(np.float64)
+    sgn_s = 1.0 - 2.0 * (q >> _ONE).astype(np.float64)
+    return sgn_c * np.where(sel, S, C), sgn_s * np.where(sel, C, S)
+
+
 def _normal_np(base, key):
-    """Standard normals for an array of hash bases and one column key (same draws as numba)."""
-    h = _mix_np(base ^ key)
-    i = (h & _B255).astype(np.intp)
-    neg = ((h >> _S8) & _ONE) == _ONE
-    rabs = h >> _S12
-    x = rabs.astype(np.float64) * ZIG_W[i]
-    bad = rabs >= ZIG_K[i]
-    if bad.any():
-        pos = np.flatnonzero(bad.ravel())
-        x.ravel()[pos] = _normal_slow_np(base.ravel()[pos], key, h.ravel()[pos])
-        neg.ravel()[pos] = False
-    return np.where(neg, -x, x)
+    u = ((_mix_np(base ^ key) >> _S12).astype(np.float64) + 0.5) * _INV52
+    rad = np.sqrt(-2.0 * _log01_np(u))
+    return rad * _cos_sin_np(_mix_np(base ^ _second_key(key)))[0]
 
 
-def _normal_slow_np(base, key, h):
-    """The ziggurat's slow path for the draws whose first try was not accepted at once: exactly
-    the sequence of `_normal_slow` (numba), one step for all pending draws at a time."""
-    out = np.empty(len(base))
-    pend = np.arange(len(base))
-    j = np.ones(len(base), dtype=np.uint64)            # next sub-counter of each draw
-    first = True
-    while pend.size:
-        i = (h & _B255).astype(np.intp)
-        neg = ((h >> _S8) & _ONE) == _ONE
-        rabs = h >> _S12
-        x = rabs.astype(np.float64) * ZIG_W[i]
-        acc = np.zeros(pend.size, dtype=bool) if first else rabs < ZIG_K[i]
-        first = False
-        res = np.where(neg, -x, x)
-        wedge = ~acc & (i != 0)
-        tail = ~acc & (i == 0)
-        if wedge.any():
-            w = np.flatnonzero(wedge)
-            u = _unif_np(_mix_np(base[w] ^ (key + j[w] * _G)))
-            j[w] += _ONE
-            y = ZIG_FLO[i[w]] + u * ZIG_FD[i[w]]
-            xw = x[w]
-            acc[w] = y < _exp_np(-0.5 * xw * xw)
-        if tail.any():
-            tl = np.flatnonzero(tail)
-            bt, jt = base[tl], j[tl]
-            val = np.empty(tl.size)
-            todo = np.arange(tl.size)
-            while todo.size:
-                u1 = _unif_np(_mix_np(bt[todo] ^ (key + jt[todo] * _G)))
-                u2 = _unif_np(_mix_np(bt[todo] ^ (key + (jt[todo] + _ONE) * _G)))
-                jt[todo] += np.uint64(2)
-                xx = -_log_np(u1) * _INV_R
-                yy = -_log_np(u2)
-                ok = yy + yy > xx * xx
-                val[todo[ok]] = ZIG_R + xx[ok]
-                todo = todo[~ok]
-            res[tl] = np.where(neg[tl], -val, val)
-            acc[tl] = True
-        out[pend[acc]] = res[acc]
-        keep = ~acc
-        pend, base, j = pend[keep], base[keep], j[keep]
-        h = _mix_np(base ^ (key + j * _G))
-        j += _ONE
-    return out
+def _sphere_np(base, key):
+    z = _pm1_np(_mix_np(base ^ key))
+    rho = np.sqrt((1.0 - z) * (1.0 + z))
+    c, s = _cos_sin_np(_mix_np(base ^ _second_key(key)))
+    return rho * c, rho * s, z
 
 
 def _point_columns_np(base, fam, colkey):
@@ -263,21 +220,13 @@ def _point_columns_np(base, fam, colkey):
             cols.append(_normal_np(base, colkey[c]))
             c += 1
         elif f == UNIFORM:
-            cols.append(2.0 * _unif_np(_mix_np(base ^ colkey[c])) - 1.0)
+            cols.append(_pm1_np(_mix_np(base ^ colkey[c])))
             c += 1
         elif f == SIGN:
             cols.append(np.where((_mix_np(base ^ colkey[c]) >> _S63) == _ONE, 1.0, -1.0))
             c += 1
         else:
-            a = _normal_np(base, colkey[c])
-            b = _normal_np(base, colkey[c + 1])
-            z = _normal_np(base, colkey[c + 2])
-            n = np.sqrt(a * a + b * b + z * z)
-            zero = n == 0.0
-            if zero.any():
-                a, b, z, n = (np.where(zero, 1.0, a), np.where(zero, 0.0, b), np.where(zero, 0.0, z),
-                              np.where(zero, 1.0, n))
-            cols.extend([a / n, b / n, z / n])
+            cols.extend(_sphere_np(base, colkey[c]))
             c += 3
     return cols
 
@@ -285,42 +234,39 @@ def _point_columns_np(base, fam, colkey):
 def _sdf_np(sdf, q, spacing, extrude):
     """Trilinear SDF at continuous crop indices q = (q0, q1, q2) (arrays), out-of-crop rules."""
     n = sdf.shape
-    cs, ii, out2 = [], [], None
+    fs, ii, out2 = [], [], None
     for a in range(3):
         v = q[a]
         hi = n[a] - 1.0
         c = np.where(v < 0.0, 0.0, np.where(v > hi, hi, v))
-        dlo = 0.0 if extrude[a, 0] else 1.0
-        dhi = 0.0 if extrude[a, 1] else 1.0
-        dist = np.where(v < 0.0, (v * spacing[a]) * dlo, np.where(v > hi, ((v - hi) * spacing[a]) * dhi, 0.0))
+        flo = 0.0 if extrude[a, 0] else 1.0
+        fhi = 0.0 if extrude[a, 1] else 1.0
+        dist = np.where(v < 0.0, (v * spacing[a]) * flo,
+                        np.where(v > hi, ((v - hi) * spacing[a]) * fhi, 0.0))
         o = dist * dist
         out2 = o if out2 is None else out2 + o
         i = np.minimum(c.astype(np.int64), n[a] - 2)
-        cs.append(c - i)
+        fs.append(c - i)
         ii.append(i)
-    f0, f1, f2 = cs
+    f0, f1, f2 = fs
     i0, i1, i2 = ii
-    g0 = 1.0 - f0
-    a00 = sdf[i0, i1, i2] * g0 + sdf[i0 + 1, i1, i2] * f0
-    a10 = sdf[i0, i1 + 1, i2] * g0 + sdf[i0 + 1, i1 + 1, i2] * f0
-    a01 = sdf[i0, i1, i2 + 1] * g0 + sdf[i0 + 1, i1, i2 + 1] * f0
-    a11 = sdf[i0, i1 + 1, i2 + 1] * g0 + sdf[i0 + 1, i1 + 1, i2 + 1] * f0
+    w0 = 1.0 - f0
+    a00 = sdf[i0, i1, i2] * w0 + sdf[i0 + 1, i1, i2] * f0
+    a10 = sdf[i0, i1 + 1, i2] * w0 + sdf[i0 + 1, i1 + 1, i2] * f0
+    a01 = sdf[i0, i1, i2 + 1] * w0 + sdf[i0 + 1, i1, i2 + 1] * f0
+    a11 = sdf[i0, i1 + 1, i2 + 1] * w0 + sdf[i0 + 1, i1 + 1, i2 + 1] * f0
     b0 = a00 + (a10 - a00) * f1
     b1 = a01 + (a11 - a01) * f1
-    val = b0 + (b1 - b0) * f2
-    return val - np.sqrt(out2)
+    return (b0 + (b1 - b0) * f2) - np.sqrt(out2)
 
 
-# Voxel-trial pairs per numpy step (bounds the fallback's temporaries to ~100 MB).
+# Voxel-trial pairs per numpy step: bounds the fallback's temporaries (~40 arrays of 8 MB).
 _NP_PAIRS = 1 << 20
 
 
 def _damage_numpy(idx, vkey, Gi, theta, Li, fam, colkey, trial0, thresh, sdf, spacing, extrude, out):
     P, T = out.shape
     m = theta.shape[1]
-    d = len(fam)
-    if P == 0 or T == 0:
-        return
     tb = max(1, min(T, _NP_PAIRS))
     pb = max(1, _NP_PAIRS // tb)
     for a0 in range(0, P, pb):
@@ -337,33 +283,51 @@ def _damage_numpy(idx, vkey, Gi, theta, Li, fam, colkey, trial0, thresh, sdf, sp
                 else:
                     ea = np.zeros((a1 - a0, t1 - t0))
                 e.append(ea)
-            if d:
+            if len(fam):
                 base = _trial_bases_np(vkey[a0:a1], np.arange(trial0 + t0, trial0 + t1, dtype=np.int64))
                 for c, x in enumerate(_point_columns_np(base, fam, colkey)):
                     for a in range(3):
                         L = Li[a0:a1, a, c, None]
-                        if np.any(L != 0.0):       # adding 0 * x changes no bit that matters
+                        if np.any(L != 0.0):   # e + 0 * x == e for finite x: skipping changes nothing
                             e[a] = e[a] + L * x
             q = [idx[a0:a1, a, None] + e[a] for a in range(3)]
-            val = _sdf_np(sdf, q, spacing, extrude)
-            out[a0:a1, t0:t1] = val < thresh[None, t0:t1]
+            out[a0:a1, t0:t1] = _sdf_np(sdf, q, spacing, extrude) < thresh[None, t0:t1]
 
 
 def _point_draws_np(vkey, trials, fam, colkey):
-    base = _trial_bases_np(vkey, trials)              # (P, T)
-    cols = _point_columns_np(base, fam, colkey)
     out = np.empty((len(trials), len(vkey), len(fam)))
-    for c, x in enumerate(cols):
-        out[:, :, c] = x.T
+    if len(vkey) and len(trials):
+        for c, x in enumerate(_point_columns_np(_trial_bases_np(vkey, trials), fam, colkey)):
+            out[:, :, c] = x.T
     return out
 
 
 # --- numba implementation ------------------------------------------------------------------------
 if nb is not None:
+    @_intrinsic
+    def _bits(typingctx, x):
+        """The IEEE bits of a float64, as uint64 (a no-op bitcast)."""
+        if not (isinstance(x, _nbt.Float) and x.bitwidth == 64):
+            return None
+
+        def codegen(context, builder, signature, args):
+            return builder.bitcast(args[0], _llir.IntType(64))
+        return _nbt.uint64(x), codegen
+
+    @_intrinsic
+    def _float(typingctx, x):
+        """The float64 with IEEE bits x (uint64)."""
+        if not (isinstance(x, _nbt.Integer) and x.bitwidth == 64):
+            return None
+
+        def codegen(context, builder, signature, args):
+            return builder.bitcast(args[0], _llir.DoubleType())
+        return _nbt.float64(x), codegen
+
     _jit = nb.njit(cache=True, inline="always")
-    _exp_poly_nb = _jit(_exp_poly)
-    _exp_reduce_nb = _jit(_exp_reduce)
-    _log_series_nb = _jit(_log_series)
+    _log_kernel_nb = _jit(_log_kernel)
+    _sin_kernel_nb = _jit(_sin_kernel)
+    _cos_kernel_nb = _jit(_cos_kernel)
 
     @_jit
     def _mix(x):
@@ -372,82 +336,38 @@ if nb is not None:
         return x ^ (x >> _S31)
 
     @_jit
-    def _unif(h):
-        return (np.float64(h >> _S11) + 0.5) * _INV53
+    def _pm1(h):
+        return np.float64(np.int64(((h >> _S11) << _ONE) | _ONE) - _TWO53) * _INV53
 
     @_jit
-    def _exp_nb(z):
-        k = math.floor(z * _INVLN2 + 0.5)
-        return math.ldexp(_exp_poly_nb(_exp_reduce_nb(z, float(k))), int(k))
+    def _log01(u):
+        b = _bits(u) + _LOG_ADJ
+        dk = np.float64(np.int64(b >> _S52) - _I1023)
+        return _log_kernel_nb(_float((b & _MANT) + _LOG_BASE), dk)
 
     @_jit
-    def _log_nb(u):
-        m, e = math.frexp(u)
-        if m < _SQRTH:
-            m = m + m
-            e -= 1
-        return _log_series_nb(m, float(e))
-
-    @nb.njit(cache=True)
-    def _normal_slow(base, key, h, W, K, FLO, FD):
-        """Finish a ziggurat draw whose first try (hash h) was not accepted at once."""
-        j = _ONE
-        first = True
-        while True:
-            i = h & _B255
-            neg = ((h >> _S8) & _ONE) == _ONE
-            rabs = h >> _S12
-            x = np.float64(rabs) * W[i]
-            if not first and rabs < K[i]:
-                return -x if neg else x
-            first = False
-            if i == 0:
-                while True:
-                    u1 = _unif(_mix(base ^ (key + j * _G)))
-                    u2 = _unif(_mix(base ^ (key + (j + _ONE) * _G)))
-                    j += np.uint64(2)
-                    xx = -_log_nb(u1) * _INV_R
-                    yy = -_log_nb(u2)
-                    if yy + yy > xx * xx:
-                        v = ZIG_R + xx
-                        return -v if neg else v
-            u = _unif(_mix(base ^ (key + j * _G)))
-            j += _ONE
-            y = FLO[i] + u * FD[i]
-            if y < _exp_nb(-0.5 * x * x):
-                return -x if neg else x
-            h = _mix(base ^ (key + j * _G))
-            j += _ONE
+    def _phase(h):
+        """(C, S, sel_cos, sgn_cos, sgn_sin): cos 2 pi w = sgn_cos * (S if sel_cos else C) and
+        sin 2 pi w = sgn_sin * (C if sel_cos else S); w = (quadrant + fraction) / 4 from h."""
+        q = h >> _S62
+        g = (h >> _S11) & _M51
+        hb = (g >> _S50) & _ONE
+        r = (np.float64(_M51 - g if hb == _ONE else g) + 0.5) * _INV51
+        a = r * _HALFPI
+        sel = (q & _ONE) ^ hb
+        sgn_c = 1.0 - 2.0 * np.float64((q ^ (q >> _ONE)) & _ONE)
+        sgn_s = 1.0 - 2.0 * np.float64(q >> _ONE)
+        return _cos_kernel_nb(a), _sin_kernel_nb(a), sel, sgn_c, sgn_s
 
     @_jit
-    def _normal_first(h, W):
-        """The ziggurat's first try on hash h: accepted at once iff (h >> 12) < K[h & 255]."""
-        x = np.float64(h >> _S12) * W[h & _B255]
-        return -x if (h >> _S8) & _ONE else x
-
-    @nb.njit(cache=True)
-    def _normal_scalar(base, key, W, K, FLO, FD):
-        h = _mix(base ^ key)
-        if (h >> _S12) < K[h & _B255]:
-            return _normal_first(h, W)
-        return _normal_slow(base, key, h, W, K, FLO, FD)
+    def _cos2pi(h):
+        C, S, sel, sgn_c, sgn_s = _phase(h)
+        return sgn_c * (S if sel == _ONE else C)
 
     @_jit
-    def _normal_block(base, n, key, W, K, FLO, FD, xb, bad):
-        """xb[:n] = normals of column `key` for the hash bases base[:n]: a vector loop for the
-        fast path, then a scalar pass over the ~1 % of draws it did not accept."""
-        nbad = 0
-        for t in range(n):
-            h = _mix(base[t] ^ key)
-            xb[t] = _normal_first(h, W)
-            b = (h >> _S12) >= K[h & _B255]
-            bad[t] = b
-            nbad += 1 if b else 0
-        if nbad:
-            for t in range(n):
-                if bad[t]:
-                    h = _mix(base[t] ^ key)
-                    xb[t] = _normal_slow(base[t], key, h, W, K, FLO, FD)
+    def _normal(base, key, key2):
+        u = (np.float64(_mix(base ^ key) >> _S12) + 0.5) * _INV52
+        return math.sqrt(-2.0 * _log01(u)) * _cos2pi(_mix(base ^ key2))
 
     @_jit
     def _axis(v, hi, h, flo, fhi):
@@ -457,9 +377,22 @@ if nb is not None:
         dist = (v * h) * flo if v < 0.0 else (((v - hi) * h) * fhi if v > hi else 0.0)
         return c, dist * dist
 
+    @_jit
+    def _accumulate(e0, e1, e2, x, l0, l1, l2, n):
+        """e_a += l_a * x, skipping l_a == 0 (adding 0 * x changes no value: x is finite)."""
+        if l0 != 0.0:
+            for t in range(n):
+                e0[t] += l0 * x[t]
+        if l1 != 0.0:
+            for t in range(n):
+                e1[t] += l1 * x[t]
+        if l2 != 0.0:
+            for t in range(n):
+                e2[t] += l2 * x[t]
+
     @nb.njit(cache=True, parallel=True)
-    def _damage_numba(idx, vkey, Gi, thetaT, Li, fam, colkey, trial0, thresh, sdf, spacing, extrude,
-                      W, K, FLO, FD, out):
+    def _damage_numba(idx, vkey, Gi, thetaT, Li, fam, colkey, colkey2, trial0, thresh, sdf,
+                      spacing, extrude, out):
         P = idx.shape[0]
         m = thetaT.shape[0]
         T = thetaT.shape[1]
@@ -477,21 +410,20 @@ if nb is not None:
         x2lo = 0.0 if extrude[2, 0] else 1.0
         x2hi = 0.0 if extrude[2, 1] else 1.0
         ngroups = min(P, 512)
-        for g in nb.prange(ngroups):
+        for grp in nb.prange(ngroups):
             e0 = np.empty(BLOCK)
             e1 = np.empty(BLOCK)
             e2 = np.empty(BLOCK)
             base = np.empty(BLOCK, dtype=np.uint64)
-            xa = np.empty(BLOCK)
-            xb = np.empty(BLOCK)
-            xc = np.empty(BLOCK)
-            bad = np.empty(BLOCK, dtype=np.bool_)
-            for p in range(g * P // ngroups, (g + 1) * P // ngroups):
+            xs = np.empty(BLOCK)
+            ys = np.empty(BLOCK)
+            zs = np.empty(BLOCK)
+            for p in range(grp * P // ngroups, (grp + 1) * P // ngroups):
                 vk = vkey[p]
                 p0, p1, p2 = idx[p, 0], idx[p, 1], idx[p, 2]
                 for t0 in range(0, T, BLOCK):
                     n = min(BLOCK, T - t0)
-                    # shared part
+                    # shared part (unsigned indices: no wraparound test, contiguous vector loads)
                     if m > 0:
                         g0, g1, g2 = Gi[p, 0, 0], Gi[p, 1, 0], Gi[p, 2, 0]
                         for t in range(n):
@@ -511,7 +443,7 @@ if nb is not None:
                             e0[t] = 0.0
                             e1[t] = 0.0
                             e2[t] = 0.0
-                    # per-point part
+                    # per-point part, column by column
                     if d > 0:
                         tr = np.uint64(trial0 + t0)
                         for t in range(n):
@@ -520,51 +452,39 @@ if nb is not None:
                         while c < d:
                             f = fam[c]
                             k = colkey[c]
-                            l0, l1, l2 = Li[p, 0, c], Li[p, 1, c], Li[p, 2, c]
-                            if f == 0:  # NORMAL
-                                _normal_block(base, n, k, W, K, FLO, FD, xa, bad)
-                                if l0 != 0.0:
-                                    for t in range(n):
-                                        e0[t] += l0 * xa[t]
-                                if l1 != 0.0:
-                                    for t in range(n):
-                                        e1[t] += l1 * xa[t]
-                                if l2 != 0.0:
-                                    for t in range(n):
-                                        e2[t] += l2 * xa[t]
+                            if f == 0:  # NORMAL: radius, then angle (two short loops spill less)
+                                k2 = colkey2[c]
+                                for t in range(n):
+                                    u = (np.float64(_mix(base[t] ^ k) >> _S12) + 0.5) * _INV52
+                                    xs[t] = math.sqrt(-2.0 * _log01(u))
+                                for t in range(n):
+                                    xs[t] = xs[t] * _cos2pi(_mix(base[t] ^ k2))
+                                _accumulate(e0, e1, e2, xs, Li[p, 0, c], Li[p, 1, c], Li[p, 2, c], n)
                                 c += 1
                             elif f == 1:  # UNIFORM on [-1, 1]
                                 for t in range(n):
-                                    x = 2.0 * _unif(_mix(base[t] ^ k)) - 1.0
-                                    e0[t] += l0 * x
-                                    e1[t] += l1 * x
-                                    e2[t] += l2 * x
+                                    xs[t] = _pm1(_mix(base[t] ^ k))
+                                _accumulate(e0, e1, e2, xs, Li[p, 0, c], Li[p, 1, c], Li[p, 2, c], n)
                                 c += 1
                             elif f == 2:  # SIGN
                                 for t in range(n):
-                                    x = 1.0 if (_mix(base[t] ^ k) >> _S63) == _ONE else -1.0
-                                    e0[t] += l0 * x
-                                    e1[t] += l1 * x
-                                    e2[t] += l2 * x
+                                    xs[t] = 1.0 if (_mix(base[t] ^ k) >> _S63) == _ONE else -1.0
+                                _accumulate(e0, e1, e2, xs, Li[p, 0, c], Li[p, 1, c], Li[p, 2, c], n)
                                 c += 1
                             else:  # SPHERE: three columns, a uniformly random unit vector
-                                _normal_block(base, n, k, W, K, FLO, FD, xa, bad)
-                                _normal_block(base, n, colkey[c + 1], W, K, FLO, FD, xb, bad)
-                                _normal_block(base, n, colkey[c + 2], W, K, FLO, FD, xc, bad)
-                                m0, m1, m2 = Li[p, 0, c + 1], Li[p, 1, c + 1], Li[p, 2, c + 1]
-                                r0, r1, r2 = Li[p, 0, c + 2], Li[p, 1, c + 2], Li[p, 2, c + 2]
+                                k2 = colkey2[c]
                                 for t in range(n):
-                                    a = xa[t]
-                                    b = xb[t]
-                                    z = xc[t]
-                                    nn = math.sqrt(a * a + b * b + z * z)
-                                    zero = nn == 0.0
-                                    a = 1.0 if zero else a / nn
-                                    b = 0.0 if zero else b / nn
-                                    z = 0.0 if zero else z / nn
-                                    e0[t] = ((e0[t] + l0 * a) + m0 * b) + r0 * z
-                                    e1[t] = ((e1[t] + l1 * a) + m1 * b) + r1 * z
-                                    e2[t] = ((e2[t] + l2 * a) + m2 * b) + r2 * z
+                                    z = _pm1(_mix(base[t] ^ k))
+                                    rho = math.sqrt((1.0 - z) * (1.0 + z))
+                                    C, S, sel, sgn_c, sgn_s = _phase(_mix(base[t] ^ k2))
+                                    xs[t] = rho * (sgn_c * (S if sel == _ONE else C))
+                                    ys[t] = rho * (sgn_s * (C if sel == _ONE else S))
+                                    zs[t] = z
+                                _accumulate(e0, e1, e2, xs, Li[p, 0, c], Li[p, 1, c], Li[p, 2, c], n)
+                                _accumulate(e0, e1, e2, ys, Li[p, 0, c + 1], Li[p, 1, c + 1],
+                                            Li[p, 2, c + 1], n)
+                                _accumulate(e0, e1, e2, zs, Li[p, 0, c + 2], Li[p, 1, c + 2],
+                                            Li[p, 2, c + 2], n)
                                 c += 3
                     # trilinear SDF and the test
                     for t in range(n):
@@ -590,7 +510,7 @@ if nb is not None:
                         out[p, u] = val < thresh[u]
 
     @nb.njit(cache=True)
-    def _point_draws_numba(vkey, trials, fam, colkey, W, K, FLO, FD, out):
+    def _point_draws_numba(vkey, trials, fam, colkey, colkey2, out):
         d = fam.shape[0]
         for p in range(vkey.shape[0]):
             for t in range(trials.shape[0]):
@@ -599,24 +519,21 @@ if nb is not None:
                 while c < d:
                     f = fam[c]
                     if f == 0:
-                        out[t, p, c] = _normal_scalar(base, colkey[c], W, K, FLO, FD)
+                        out[t, p, c] = _normal(base, colkey[c], colkey2[c])
                         c += 1
                     elif f == 1:
-                        out[t, p, c] = 2.0 * _unif(_mix(base ^ colkey[c])) - 1.0
+                        out[t, p, c] = _pm1(_mix(base ^ colkey[c]))
                         c += 1
                     elif f == 2:
                         out[t, p, c] = 1.0 if (_mix(base ^ colkey[c]) >> _S63) == _ONE else -1.0
                         c += 1
                     else:
-                        a = _normal_scalar(base, colkey[c], W, K, FLO, FD)
-                        b = _normal_scalar(base, colkey[c + 1], W, K, FLO, FD)
-                        z = _normal_scalar(base, colkey[c + 2], W, K, FLO, FD)
-                        nn = math.sqrt(a * a + b * b + z * z)
-                        if nn == 0.0:
-                            a, b, z, nn = 1.0, 0.0, 0.0, 1.0
-                        out[t, p, c] = a / nn
-                        out[t, p, c + 1] = b / nn
-                        out[t, p, c + 2] = z / nn
+                        z = _pm1(_mix(base ^ colkey[c]))
+                        rho = math.sqrt((1.0 - z) * (1.0 + z))
+                        C, S, sel, sgn_c, sgn_s = _phase(_mix(base ^ colkey2[c]))
+                        out[t, p, c] = rho * (sgn_c * (S if sel == _ONE else C))
+                        out[t, p, c + 1] = rho * (sgn_s * (C if sel == _ONE else S))
+                        out[t, p, c + 2] = z
                         c += 3
 
 
@@ -629,17 +546,23 @@ def backend() -> str:
     return "numpy" if nb is None else choice
 
 
+def _second_keys(colkey):
+    return np.array([_second_key(k) for k in colkey], dtype=np.uint64)
+
+
 def damage_kernel(idx, vids, Gi, theta, Li, fam, colkey, skey, trial0, thresh, sdf, spacing,
                   extrude, out, kernel: str | None = None):
     """out[p, t] = True when targeting voxel p in trial trial0 + t damages the structure.
 
     idx (P,3) crop index of the voxels; vids (P,) grid-wide voxel ids (uint64); Gi (P,3,m) shared
     sensitivity in index units; theta (T,m); Li (P,3,d) per-point scales in index units; fam, colkey
-    (d,) family codes and column keys; thresh (T,) burr radius + boundary shift per trial.
-    `kernel` overrides the MARGIN_KERNEL choice ('numba' or 'numpy')."""
+    (d,) family codes and column keys; thresh (T,) burr radius + boundary shift per trial; out (P,T)
+    boolean, C-contiguous. `kernel` overrides MARGIN_KERNEL ('numba' or 'numpy')."""
     P, T = out.shape
     if P == 0 or T == 0:
         return
+    if not (out.flags.c_contiguous and out.dtype == np.bool_):
+        raise ValueError("out must be a C-contiguous boolean array")
     idx = np.ascontiguousarray(idx, dtype=np.float64)
     vkey = voxel_keys(vids, skey)
     Gi = np.ascontiguousarray(Gi, dtype=np.float64)
@@ -655,10 +578,8 @@ def damage_kernel(idx, vids, Gi, theta, Li, fam, colkey, skey, trial0, thresh, s
         _damage_numpy(idx, vkey, Gi, theta, Li, fam, colkey, int(trial0), thresh, sdf, spacing,
                       extrude, out)
         return
-    if not (out.flags.c_contiguous and out.dtype == np.bool_):
-        raise ValueError("out must be a C-contiguous boolean array")
-    _damage_numba(idx, vkey, Gi, np.ascontiguousarray(theta.T), Li, fam, colkey, np.int64(trial0),
-                  thresh, sdf, spacing, extrude, ZIG_W, ZIG_K, ZIG_FLO, ZIG_FD, out)
+    _damage_numba(idx, vkey, Gi, np.ascontiguousarray(theta.T), Li, fam, colkey, _second_keys(colkey),
+                  np.int64(trial0), thresh, sdf, spacing, extrude, out)
 
 
 def point_draws(vids, trials, fam, colkey, skey, kernel: str | None = None) -> np.ndarray:
@@ -670,9 +591,9 @@ def point_draws(vids, trials, fam, colkey, skey, kernel: str | None = None) -> n
     if (kernel or backend()) == "numpy":
         return _point_draws_np(vkey, trials, fam, colkey)
     out = np.empty((len(trials), len(vkey), len(fam)))
-    _point_draws_numba(vkey, trials, fam, colkey, ZIG_W, ZIG_K, ZIG_FLO, ZIG_FD, out)
+    _point_draws_numba(vkey, trials, fam, colkey, _second_keys(colkey), out)
     return out
 
 
-__all__ = ["damage_kernel", "point_draws", "backend", "voxel_keys", "NORMAL", "UNIFORM", "SIGN",
-           "SPHERE"]
+__all__ = ["damage_kernel", "point_draws", "backend", "voxel_keys", "BLOCK", "ENV", "NORMAL",
+           "UNIFORM", "SIGN", "SPHERE"]

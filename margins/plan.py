@@ -56,7 +56,8 @@ def run_plan(case: Case, progress=None) -> PlanResult:
     plans = []
     shape = case.grid.size
     for s in case.structures:
-        res = grow(s.name, s.mask, case.grid, model, s.preservation, case.settings, case.target, progress)
+        res = grow(s.name, s.mask, case.grid, model, s.levels, case.settings, case.target, progress,
+                   method=case.settings.method)
         values, tmap = thickness(res)
         centre = case.grid.index_to_physical(np.argwhere(s.mask).mean(0, keepdims=True))
         plans.append(StructurePlan(s, res, _embed(res.margin, res.crop, shape, bool), values,

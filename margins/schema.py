@@ -8,6 +8,7 @@ Every message has the form ``<file>: <field path>: <what is wrong>``, e.g.
 from __future__ import annotations
 
 import difflib
+import re
 import typing
 from pathlib import Path
 
@@ -59,6 +60,15 @@ class FieldError(ValueError):
     def __init__(self, loc, message: str):
         self.loc = tuple(loc)
         super().__init__(message)
+
+
+_UNION_TAG = re.compile(r"^(constrained-|function-|tagged-union|list\[|dict\[|tuple\[|set\[)|"
+                        r"^(str|int|float|bool|dict|list|tuple|none)$")
+
+
+def _is_union_tag(part) -> bool:
+    """pydantic names the member of a Union that failed inside `loc`; it is not a field."""
+    return isinstance(part, str) and bool(_UNION_TAG.match(part))
 
 
 def field_path(loc) -> str:
@@ -127,10 +137,14 @@ def validate(model: type[BaseModel], data, source: str, prefix: str = ""):
     try:
         return model.model_validate(data)
     except ValidationError as exc:
-        errors = exc.errors()
+        errors = [{**e, "loc": tuple(p for p in e["loc"] if not _is_union_tag(p))} for e in exc.errors()]
         # An unknown key explains a "missing" one next to it (a misspelling): report it first.
-        err = next((e for e in errors if e["type"] == "extra_forbidden"), errors[0])
-        loc = [p for p in err["loc"] if not (isinstance(p, str) and p.startswith(("function-", "tagged-union")))]
+        # Otherwise the first error, or a deeper one at the same field (the union member that fits).
+        err = next((e for e in errors if e["type"] == "extra_forbidden"), None)
+        if err is None:
+            head = errors[0]["loc"]
+            err = max((e for e in errors if e["loc"][:len(head)] == head), key=lambda e: len(e["loc"]))
+        loc = list(err["loc"])
         ctx_err = err.get("ctx", {}).get("error")
         if isinstance(ctx_err, FieldError):
             loc = loc + list(ctx_err.loc)

@@ -29,7 +29,7 @@ def test_estimate_grows_with_trials_and_covers_the_real_peak(tmp_path):
     r = subprocess.run([sys.executable, "-c", code, str(case)], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     peak_bytes = int(r.stdout.strip().splitlines()[-1]) * 1024
-    baseline = 600 * 2 ** 20   # python + numpy + scipy + SimpleITK + numba, measured ~350-450 MB
+    baseline = 1024 * 2 ** 20  # interpreter and libraries ~400 MB, plus LLVM when numba compiles
     assert peak_bytes < baseline + a["bytes"]
 
 
