@@ -311,18 +311,20 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, p_target, setting
         targets=targets)
 
 
-def thickness(result: StructureResult) -> tuple[np.ndarray, np.ndarray]:
+def thickness(result: StructureResult, level: "Level | None" = None) -> tuple[np.ndarray, np.ndarray]:
     """Margin thickness: the distance (mm) to the structure of the drillable voxels that bound the
-    margin (the final shell), and a crop-shaped map giving each margin voxel the thickness of its
-    nearest shell voxel."""
+    margin (the final shell of the result, or of one nested level), and a crop-shaped map giving
+    each margin voxel the thickness of its nearest shell voxel."""
     from scipy import ndimage
-    values = result.sdf[tuple(result.shell.T)] if len(result.shell) else np.zeros(0)
-    tmap = np.zeros(result.margin.shape, dtype=np.float32)
-    if len(result.shell) and result.margin.any():
-        marker = np.ones(result.margin.shape, dtype=bool)
-        marker[tuple(result.shell.T)] = False
+    shell = result.shell if level is None else level.shell
+    margin = result.margin if level is None else level.margin
+    values = result.sdf[tuple(shell.T)] if len(shell) else np.zeros(0)
+    tmap = np.zeros(margin.shape, dtype=np.float32)
+    if len(shell) and margin.any():
+        marker = np.ones(margin.shape, dtype=bool)
+        marker[tuple(shell.T)] = False
         _, nearest = ndimage.distance_transform_edt(marker, sampling=result.crop.grid.spacing,
                                                    return_indices=True)
         near_sdf = result.sdf[tuple(nearest)]
-        tmap[result.margin] = near_sdf[result.margin]
+        tmap[margin] = near_sdf[margin]
     return values, tmap

@@ -71,6 +71,9 @@ def write_outputs(plan: PlanResult, out: Path) -> dict:
             n = p.structure.name
             write_image(tmp / f"margin_{n}.nii.gz", p.margin.astype(np.uint8), grid, f"margin of {n}")
             write_image(tmp / f"thickness_{n}.nii.gz", p.thickness_map, grid, f"margin thickness mm {n}")
+            if p.level_map is not None:
+                write_image(tmp / f"margin_{n}_levels.nii.gz", p.level_map, grid,
+                            f"nested levels of {n}: 1 = inner (least strict)")
         write_image(tmp / "margins.nii.gz", plan.margins_label, grid, "margins: label of structure")
         if plan.target_trimmed is not None:
             write_image(tmp / "target_trimmed.nii.gz", plan.target_trimmed.astype(np.uint8), grid,

@@ -21,6 +21,14 @@ class StructurePlan:
     thickness_values: np.ndarray    # mm, at the final shell
     thickness_map: np.ndarray       # float32 on the CT grid
     error_sources: list[dict] = field(default_factory=list)
+    level_map: np.ndarray | None = None   # uint8 on the CT grid: nested level k (1 = inner) per voxel
+    level_thickness: list = field(default_factory=list)   # thickness values per level
+
+    @property
+    def penalty(self) -> float:
+        """Haidegger's penalty eta = sum_k w_k P(level k violated), from the independent estimates."""
+        return float(sum(w * (1.0 - lv.validation.estimate)
+                         for w, lv in zip(self.structure.weights, self.result.levels) if lv.validation))
 
 
 @dataclass
@@ -60,9 +68,15 @@ def run_plan(case: Case, progress=None) -> PlanResult:
                    method=case.settings.method)
         values, tmap = thickness(res)
         centre = case.grid.index_to_physical(np.argwhere(s.mask).mean(0, keepdims=True))
-        plans.append(StructurePlan(s, res, _embed(res.margin, res.crop, shape, bool), values,
-                                   _embed(tmap, res.crop, shape, np.float32),
-                                   source_stats(model, case.grid, centre)))
+        plan = StructurePlan(s, res, _embed(res.margin, res.crop, shape, bool), values,
+                             _embed(tmap, res.crop, shape, np.float32), source_stats(model, case.grid, centre))
+        if len(s.levels) > 1:
+            levels = np.zeros(res.margin.shape, dtype=np.uint8)
+            for k, lv in reversed(list(enumerate(res.levels, start=1))):
+                levels[lv.margin] = k           # inner levels overwrite: each voxel gets its innermost level
+            plan.level_map = _embed(levels, res.crop, shape, np.uint8)
+            plan.level_thickness = [thickness(res, lv)[0] for lv in res.levels]
+        plans.append(plan)
     # Combined label map: the stricter preservation wins where margins overlap (ties: listed first).
     label = np.zeros(shape, dtype=np.uint16)
     order = sorted(plans, key=lambda p: (p.structure.preservation, -p.structure.index))

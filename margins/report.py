@@ -43,15 +43,9 @@ def structure_entry(plan, case) -> dict:
     vv = case.grid.voxel_volume_mm3
     margin_voxels = int(plan.margin.sum())
     overlap = int(((plan.margin | s.mask) & case.target).sum()) if case.target is not None else 0
-    t = plan.thickness_values
-    val = None
-    if r.validation is not None:
-        v = r.validation
-        val = {"trials": v.trials, "preserved": v.preserved, "estimate": _r(v.estimate),
-               "lower_bound": _r(v.lower_bound), "confidence": v.confidence, "certified": bool(v.certified),
-               "round": v.round}
-    return {
-        "name": s.name, "label": s.label, "preservation_target": s.preservation,
+    val = _validation(r.validation)
+    entry = {
+        "name": s.name, "label": s.label, "preservation_target": s.preservation, "method": r.method,
         "preservation_estimate": _r(r.in_sample_stop),
         "in_sample": {"rank_stream": _r(r.in_sample_rank), "stop_stream": _r(r.in_sample_stop),
                       "trials": case.settings.trials},
@@ -62,9 +56,7 @@ def structure_entry(plan, case) -> dict:
         "structure_volume_mm3": _r(s.voxels * vv, 3),
         "margin_voxels": margin_voxels,
         "margin_volume_mm3": _r(margin_voxels * vv, 3),
-        "thickness_mm": {"min": _r(t.min() if len(t) else 0.0, 4),
-                         "median": _r(np.median(t) if len(t) else 0.0, 4),
-                         "max": _r(t.max() if len(t) else 0.0, 4)},
+        "thickness_mm": _thickness(plan.thickness_values),
         "target_overlap_voxels": overlap,
         "target_overlap_mm3": _r(overlap * vv, 3),
         "iterations": r.iterations,
@@ -74,8 +66,35 @@ def structure_entry(plan, case) -> dict:
         "reach_mm": _r(r.reach_mm, 4),
         "shell_voxels": int(len(r.shell)),
         "error_sources": [_rounded(row) for row in plan.error_sources],
-        "history": [{k: (_r(v) if isinstance(v, float) else v) for k, v in h.items()} for h in r.history],
+        "history": [_rounded(h, 6) for h in r.history],
     }
+    if len(s.levels) > 1:
+        entry["levels"] = [_level_entry(lv, plan, k, vv) for k, lv in enumerate(r.levels)]
+        entry["penalty"] = {"weights": list(s.weights), "eta": _r(plan.penalty, 8),
+                            "definition": "sum_k w_k (1 - independent estimate of level k)  (H 25)"}
+    return entry
+
+
+def _validation(v) -> dict | None:
+    if v is None:
+        return None
+    return {"trials": v.trials, "preserved": v.preserved, "estimate": _r(v.estimate),
+            "lower_bound": _r(v.lower_bound), "confidence": v.confidence, "certified": bool(v.certified),
+            "round": v.round}
+
+
+def _thickness(t) -> dict:
+    return {"min": _r(t.min() if len(t) else 0.0, 4), "median": _r(np.median(t) if len(t) else 0.0, 4),
+            "max": _r(t.max() if len(t) else 0.0, 4)}
+
+
+def _level_entry(lv, plan, k: int, vv: float) -> dict:
+    n = int(lv.margin.sum())
+    return {"level": k + 1, "preservation_target": lv.p_target, "preservation_estimate": _r(lv.in_sample_stop),
+            "validation": _validation(lv.validation), "certified": lv.certified,
+            "certification_rounds": lv.certification_rounds, "margin_voxels": n,
+            "margin_volume_mm3": _r(n * vv, 3), "thickness_mm": _thickness(plan.level_thickness[k]),
+            "iterations": lv.iterations, "converged": bool(lv.converged), "stop_reason": lv.stop_reason}
 
 
 def build_report(plan: PlanResult) -> dict:
