@@ -107,18 +107,23 @@ class AnalyticScorer:
             f_chi = np.ones(len(rows))
         return f_chi, p_pp
 
-    def _whitened_distance(self, centres: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    def _whitened_distance(self, centres: np.ndarray, cov: np.ndarray, k: int = 48) -> np.ndarray:
         """min over surface points s of sqrt((s - c)^T cov^-1 (s - c)), exactly: only surface points
-        within |x0| sqrt(lmax / lmin) of the Euclidean-nearest x0 can be the minimum."""
-        out = np.empty(len(centres))
-        d0, _ = self.tree.query(centres)
-        for i, (c, C) in enumerate(zip(centres, cov)):
-            w, v = np.linalg.eigh(C)
-            w = np.maximum(w, 1e-18)
-            radius = d0[i] * np.sqrt(w.max() / w.min()) + 1e-9
-            cand = self.surface[self.tree.query_ball_point(c, radius)]
-            x = (cand - c) @ v / np.sqrt(w)
-            out[i] = np.sqrt((x ** 2).sum(1).min()) if len(cand) else np.inf
+        within |x0| sqrt(lmax / lmin) of the Euclidean-nearest x0 can be the minimum. The k nearest
+        surface points are searched for all voxels at once; a ball query serves the few voxels
+        whose bound reaches past them."""
+        w, v = np.linalg.eigh(cov)
+        w = np.maximum(w, 1e-18)
+        k = min(k, len(self.surface))
+        dist, idx = self.tree.query(centres, k=k)
+        dist, idx = dist.reshape(len(centres), k), idx.reshape(len(centres), k)
+        x = np.einsum("pkj,pji->pki", self.surface[idx] - centres[:, None, :], v) / np.sqrt(w)[:, None, :]
+        out = np.sqrt((x ** 2).sum(-1).min(axis=1))
+        radius = dist[:, 0] * np.sqrt(w.max(1) / w.min(1)) + 1e-9
+        for i in np.flatnonzero(radius > dist[:, -1]):
+            cand = self.surface[self.tree.query_ball_point(centres[i], radius[i])]
+            xi = (cand - centres[i]) @ v[i] / np.sqrt(w[i])
+            out[i] = min(out[i], np.sqrt((xi ** 2).sum(1).min()))
         return out
 
     def enter(self, rows: np.ndarray, flat: np.ndarray) -> None:

@@ -139,8 +139,7 @@ class MonteCarloScorer:
     def enter(self, rows: np.ndarray, flat: np.ndarray) -> None:
         if len(rows) == 0:
             return
-        fa = self.tm.fail_sets(rows, self.sA)
-        fb = self.tm.fail_sets(rows, self.sB)
+        fa, fb = self.tm.fail_sets(rows, self.sA, self.sB)
         self.evaluations += 2 * len(rows) * self.settings.trials
         for f, a, b in zip(flat, fa, fb):
             self.cache[int(f)] = (a, b)

@@ -108,28 +108,35 @@ class TrialModel:
     def voxel_ids(self, crop_idx: np.ndarray) -> np.ndarray:
         return self.grid.linear_ids(np.asarray(crop_idx) + self.crop.lo)
 
-    def damage_matrix(self, crop_idx: np.ndarray, stream: Stream) -> np.ndarray:
+    def index_form(self, crop_idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The voxels' linear form (Gi, Li) in crop index units."""
+        G, L = self.model.linear_form(self.crop.grid.index_to_physical(crop_idx))
+        return (np.ascontiguousarray(np.einsum("ij,pjm->pim", self.minv, G)),
+                np.ascontiguousarray(np.einsum("ij,pjd->pid", self.minv, L)))
+
+    def damage_matrix(self, crop_idx: np.ndarray, stream: Stream, form=None) -> np.ndarray:
         """Boolean (P, T): voxel p targeted in trial t damages the structure."""
         crop_idx = np.asarray(crop_idx, dtype=np.int64).reshape(-1, 3)
         P, T = len(crop_idx), stream.n_trials
         out = np.zeros((P, T), dtype=np.bool_)
         if P == 0:
             return out
-        G, L = self.model.linear_form(self.crop.grid.index_to_physical(crop_idx))
-        Gi = np.ascontiguousarray(np.einsum("ij,pjm->pim", self.minv, G))
-        Li = np.ascontiguousarray(np.einsum("ij,pjd->pid", self.minv, L))
+        Gi, Li = form if form is not None else self.index_form(crop_idx)
         damage_kernel(np.ascontiguousarray(crop_idx, dtype=np.float64), self.voxel_ids(crop_idx), Gi,
                       stream.theta, Li, self.model.fam, self.model.colkey, np.uint64(stream.key), 0,
                       np.ascontiguousarray(stream.thresh), self.sdf, self.spacing,
                       np.ascontiguousarray(self.crop.extrude), out)
         return out
 
-    def fail_sets(self, crop_idx: np.ndarray, stream: Stream) -> list[FailSet]:
-        """Failing trials of each voxel, computed in chunks that bound memory."""
+    def fail_sets(self, crop_idx: np.ndarray, *streams: Stream):
+        """Failing trials of each voxel on each stream (a list per stream; the list itself when one
+        stream is given), in chunks that bound memory; the linear form is built once per chunk."""
         crop_idx = np.asarray(crop_idx).reshape(-1, 3)
-        per = max(1, CHUNK_PAIRS // max(1, stream.n_trials))
-        result: list[FailSet] = []
+        per = max(1, CHUNK_PAIRS // max(1, max(s.n_trials for s in streams)))
+        result: list[list[FailSet]] = [[] for _ in streams]
         for a in range(0, len(crop_idx), per):
-            mat = self.damage_matrix(crop_idx[a:a + per], stream)
-            result.extend(FailSet.from_row(row) for row in mat)
-        return result
+            rows = crop_idx[a:a + per]
+            form = self.index_form(rows)
+            for out, stream in zip(result, streams):
+                out.extend(FailSet.from_row(row) for row in self.damage_matrix(rows, stream, form))
+        return result[0] if len(streams) == 1 else result
