@@ -36,6 +36,9 @@ def guarded():
     except InputError as exc:
         err.print(f"[bold red]error:[/] {escape(exc.text)}", soft_wrap=True)
         raise typer.Exit(1)
+    except OSError as exc:   # e.g. a full disk while writing: nothing was put in place
+        err.print(f"[bold red]error:[/] cannot write outputs: {escape(str(exc))}")
+        raise typer.Exit(1)
     except KeyboardInterrupt:
         err.print("interrupted: nothing was written")
         raise typer.Exit(130)
@@ -107,6 +110,8 @@ def errors(case: Path = typer.Argument(..., help="The case file (YAML)."),
 
 
 from . import tools  # noqa: E402,F401  (registers `tre`, `scanner`, `phantom`)
+from . import review  # noqa: E402,F401  (registers `sensitivity`)
+from . import batch  # noqa: E402,F401
 
 
 def main() -> None:

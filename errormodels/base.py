@@ -80,6 +80,7 @@ class ErrorSource:
         self.config = config
         self.context = context
         self.name = config.name or config.type
+        self.input_files: list[Path] = []   # files the source read (hashed into the report)
 
     # --- coupling --------------------------------------------------------------------------
     @property

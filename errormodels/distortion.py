@@ -134,14 +134,17 @@ class ImageDistortion(ErrorSource):
         mean_key = _MEAN_KEY[config.mode]
         if config.scanner is not None:
             self.A_mean, self.A_std = read_scanner_json(Path(context.base_dir) / config.scanner)
+            self.input_files.append(Path(context.base_dir) / config.scanner)
         else:
             self.A_mean = np.asarray(getattr(config, mean_key), dtype=float)
             self.A_std = np.asarray(config.A_std, dtype=float)
         if config.centre_mm is not None:
             self.centre = np.asarray(config.centre_mm, dtype=float)
         else:
-            pts, _ = resolve_points(config.fiducials, context.base_dir)
+            pts, csv_path = resolve_points(config.fiducials, context.base_dir)
             self.centre = pts.mean(axis=0)
+            if csv_path is not None:
+                self.input_files.append(Path(csv_path))
         self.A_inv = np.linalg.inv(self.A_mean)
 
     def draw_matrices(self, rng: np.random.Generator, n_trials: int) -> np.ndarray:

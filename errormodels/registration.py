@@ -164,6 +164,7 @@ class Registration(ErrorSource):
         pts, csv_path = resolve_points(config.fiducials, context.base_dir)
         if csv_path is not None:
             pts = check_fiducials(pts, csv_path)
+            self.input_files.append(Path(csv_path))
         self.fiducials = pts
         self.centre = pts.mean(axis=0)
         n = len(pts)

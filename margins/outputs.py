@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import uuid
 from contextlib import contextmanager
 from pathlib import Path
@@ -52,11 +53,25 @@ def atomic_folder(out: Path):
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    # The swap: signals are held back between moving the old output aside and moving the new one
+    # in, so an interruption can never leave neither in place.
     old = None
-    if out.exists():
-        old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
-        os.rename(out, old)
-    os.rename(tmp, out)
+    mask = getattr(signal, "pthread_sigmask", None)          # POSIX; elsewhere the rollback remains
+    blocked = mask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM}) if mask else None
+    try:
+        if out.exists():
+            old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
+            os.rename(out, old)
+        os.rename(tmp, out)
+    except BaseException:
+        if old is not None and old.exists() and not out.exists():
+            os.rename(old, out)          # roll back: the good output stays in place
+            old = None
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    finally:
+        if mask:
+            mask(signal.SIG_SETMASK, blocked)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
 
@@ -82,4 +97,8 @@ def write_outputs(plan: PlanResult, out: Path) -> dict:
                         "target voxels removed by the plan")
         (tmp / "report.json").write_text(json.dumps(report, indent=2) + "\n")
         (tmp / "report.md").write_text(markdown(report))
+        from .htmlreport import write_html_report   # issue 8: report.html and viewer files
+        from .viewers import write_viewer_files
+        write_html_report(plan, report, tmp / "report.html")
+        write_viewer_files(plan, tmp)
     return report
