@@ -30,6 +30,8 @@ class _Translation(ErrorSource):
     """A translation scaled per axis: shared (theta = scale * xi_k) or per point (L = diag(scale))."""
 
     family = "normal"
+    scale_key = "sigma_mm"        # the config key holding the per-axis scale
+    label = "gaussian sigma"
 
     def __init__(self, config, context):
         super().__init__(config, context)
@@ -39,7 +41,10 @@ class _Translation(ErrorSource):
         self.has_point_terms = not shared
 
     def _scale_value(self):
-        raise NotImplementedError
+        return getattr(self.config, self.scale_key)
+
+    def describe(self):
+        return f"{self.label} {np.round(self.scale, 4).tolist()} mm, {self.config.coupling}"
 
     def _standard(self, rng: np.random.Generator, n: int) -> np.ndarray:
         if self.family == "normal":
@@ -86,12 +91,6 @@ class Gaussian(_Translation):
     Config = GaussianConfig
     family = "normal"
 
-    def _scale_value(self):
-        return self.config.sigma_mm
-
-    def describe(self):
-        return f"gaussian sigma {np.round(self.scale, 4).tolist()} mm, {self.config.coupling}"
-
 
 class UniformConfig(SourceConfig):
     type: Literal["uniform"]
@@ -111,9 +110,5 @@ class Uniform(_Translation):
     type_name = "uniform"
     Config = UniformConfig
     family = "uniform"
-
-    def _scale_value(self):
-        return self.config.half_width_mm
-
-    def describe(self):
-        return f"uniform half width {np.round(self.scale, 4).tolist()} mm, {self.config.coupling}"
+    scale_key = "half_width_mm"
+    label = "uniform half width"

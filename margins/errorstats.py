@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from errormodels.navigation import principal_axes
+
 from .trial import ErrorModel
 
 
@@ -17,17 +19,11 @@ def displacement_stats(e: np.ndarray) -> dict:
     over smallest principal std) and the share of variance of the first two components (H 4.4)."""
     flat = e.reshape(-1, 3)
     length = np.linalg.norm(flat, axis=1)
-    cov = np.cov(flat.T) if len(flat) > 1 else np.zeros((3, 3))
-    w, v = np.linalg.eigh(cov)
-    order = np.argsort(w)[::-1]
-    w = np.clip(w[order], 0.0, None)
-    v = v[:, order]
-    std = np.sqrt(w)
-    total = float(w.sum())
+    std, share, v = principal_axes(flat, return_axes=True)
     return {"rms_mm": float(np.sqrt((length ** 2).mean())), "mean_mm": float(length.mean()),
             "principal_std_mm": std.tolist(), "principal_axes": v.T.tolist(),
             "anisotropy": float(std[0] / std[2]) if std[2] > 0 else float("inf"),
-            "share_first_two": float((w[0] + w[1]) / total) if total > 0 else 1.0}
+            "share_first_two": share}
 
 
 def source_stats(model: ErrorModel, grid, points: np.ndarray, n_trials: int = 4000) -> list[dict]:
