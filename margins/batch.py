@@ -39,6 +39,7 @@ RESERVED = {"batch.csv", "batch.json", "sweep.csv", "sweep.json", "sweep.png", "
 STATUSES = ("ok", "not_reached", "skipped", "error")
 
 _threads: int | None = None             # numba threads per worker process (set by _init_worker)
+_in_task = False                        # a pool worker is inside a task (SIGTERM then cleans up)
 
 
 # --- resumability ---------------------------------------------------------------------------
@@ -72,8 +73,10 @@ def case_key(case) -> dict:
     """The resume key of a loaded case: hash of input contents, effective settings, version."""
     from .case import sha256_of
     inputs = {role: sha256_of(p) for role, p in sorted(case.inputs.items())}
-    for p in budget_files(case.budget):
-        inputs.setdefault(f"budget:{p.resolve()}", sha256_of(p))
+    known = {Path(p).resolve() for p in case.inputs.values()}
+    for p in budget_files(case.budget):      # files a budget names that its sources did not declare
+        if p.resolve() not in known:
+            inputs[f"budget:{p.resolve()}"] = sha256_of(p)
     doc = {"version": __version__, "settings": asdict(case.settings), "inputs": inputs}
     key = hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
     return {"key": key, **doc}
@@ -118,17 +121,34 @@ def completed_report(folder: Path, key: str) -> dict | None:
 # --- the worker function ----------------------------------------------------------------------
 
 def _init_worker(threads: int | None) -> None:
-    """Process-pool initializer: numba threads per worker; SIGTERM cleans up like SIGINT."""
+    """Process-pool initializer: numba threads per worker. Ctrl-C is the driver's business (it
+    terminates the workers); SIGTERM inside a task raises, so the temporary folder is removed."""
     import signal
-    from .errors import Interrupted
     global _threads
     _threads = threads
     if threads:
         os.environ.setdefault("NUMBA_NUM_THREADS", str(threads))
 
     def on_term(signum, frame):
-        raise Interrupted(143)
+        if _in_task:
+            from .errors import Interrupted
+            raise Interrupted(143)
+        os._exit(143)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, on_term)
+
+
+def _pool_task(*args) -> dict:
+    """plan_case in a pool worker: an interrupted task cleans up and ends the process quietly."""
+    from .errors import Interrupted
+    global _in_task
+    _in_task = True
+    try:
+        return plan_case(*args)
+    except Interrupted:
+        os._exit(143)
+    finally:
+        _in_task = False
 
 
 def _apply_threads() -> None:
@@ -334,7 +354,7 @@ def _run_pool(tasks: list[Task], jobs: int, done) -> None:
                                    initializer=_init_worker, initargs=(threads,))
         broken = []
         try:
-            futures = {pool.submit(plan_case, *tasks[i].args()): i for i in pending}
+            futures = {pool.submit(_pool_task, *tasks[i].args()): i for i in pending}
             for fut in as_completed(futures):
                 i = futures[fut]
                 try:
@@ -361,10 +381,16 @@ def _run_dask(tasks: list[Task], kind: str, arg, done) -> None:
     cluster = None
     try:
         if kind == "local":
+            import signal
             threads = max(1, _cpus() // arg)
-            cluster = distributed.LocalCluster(n_workers=arg, threads_per_worker=1, processes=True,
-                                               dashboard_address=None,
-                                               env={"NUMBA_NUM_THREADS": str(threads)})
+            # The workers inherit an ignored SIGINT: Ctrl-C is the driver's, which closes the cluster.
+            previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+            try:
+                cluster = distributed.LocalCluster(n_workers=arg, threads_per_worker=1, processes=True,
+                                                   dashboard_address=":0",
+                                                   env={"NUMBA_NUM_THREADS": str(threads)})
+            finally:
+                signal.signal(signal.SIGINT, previous)
             client = distributed.Client(cluster)
         else:
             try:
@@ -462,8 +488,7 @@ def check_root(root: Path) -> Path:
     root = Path(root).expanduser().resolve()
     if root.exists() and not root.is_dir():
         raise InputError("--output-root", f"{root} exists and is not a folder")
-    root.mkdir(parents=True, exist_ok=True)
-    return root
+    return root                  # created by the first output written into it
 
 
 def run_batch(cases: list[Path], output_root: Path, jobs: int = 2, scheduler: str | None = None,
@@ -482,6 +507,7 @@ def run_batch(cases: list[Path], output_root: Path, jobs: int = 2, scheduler: st
            "wall_s": round(wall, 3), "exit_code": code, "notes": notes,
            "counts": {s: sum(r["status"] == s for r in results) for s in STATUSES},
            "cases": results}
+    root.mkdir(parents=True, exist_ok=True)
     write_table(table_rows(results), BATCH_COLUMNS, root / "batch.csv")
     write_json(doc, root / "batch.json")
     return doc

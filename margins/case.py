@@ -240,8 +240,8 @@ def load_case(path: Path, output: Path | None = None, trials: int | None = None,
     budget = load_budget(spec.errors, path, SourceContext(grid=ct_grid, image=ct, base_dir=base))
     if isinstance(spec.errors, str):
         inputs["errors"] = Path(budget.source_file)
-    for i, src in enumerate(budget.sources):
-        for k, f in enumerate(src.input_files):
+    for i, source in enumerate(budget.sources):
+        for k, f in enumerate(source.input_files):
             inputs[f"errors.sources[{i}].file{k + 1}"] = Path(f)
 
     sim = spec.simulation

@@ -17,7 +17,6 @@ import copy
 import itertools
 import json
 import math
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -190,14 +189,18 @@ def derive(case_path: Path, params: list[Param], trials=None, seed=None) -> list
 
     derived = copy.deepcopy(data)
     derived.pop("output", None)
-    derived["image"] = str((base / data["image"]).resolve())
+    def absolute(v: str) -> str:
+        p = Path(v).expanduser()
+        return str((p if p.is_absolute() else base / p).resolve())
+
+    derived["image"] = absolute(data["image"])
     if data.get("labels") is not None:
-        derived["labels"] = str((base / data["labels"]).resolve())
+        derived["labels"] = absolute(data["labels"])
     for s in derived["structures"]:
         if s.get("file") is not None:
-            s["file"] = str((base / s["file"]).resolve())
+            s["file"] = absolute(s["file"])
     if isinstance(derived.get("target"), dict) and derived["target"].get("file") is not None:
-        derived["target"]["file"] = str((base / derived["target"]["file"]).resolve())
+        derived["target"]["file"] = absolute(derived["target"]["file"])
     derived["errors"] = budget
     derived.setdefault("simulation", {})
     if derived["simulation"] is None:
@@ -280,6 +283,7 @@ def run_sweep(case_path: Path, sets: list[str], output_root: Path, jobs: int = 2
     by_name = {v.name: v for v in variants}
     rows = table_rows(results, extra=lambda r: {"variant": r["name"],
                                                 **{k: _value_text(x) for k, x in by_name[r["name"]].values.items()}})
+    root.mkdir(parents=True, exist_ok=True)
     write_table(rows, SWEEP_FIXED[:1] + texts + SWEEP_FIXED[1:], root / "sweep.csv")
     write_json(doc, root / "sweep.json")
     plot_sweep(doc, root / "sweep.png")
@@ -332,7 +336,8 @@ def plot_sweep(doc: dict, path: Path) -> None:
                 pts.append((xpos[_value_text(v["values"][first])],
                             s["margin_volume_mm3"] if s and v["status"] != "error" else float("nan")))
             ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", label=name)
-        removed = [(xpos[_value_text(v["values"][first])], v.get("target_removed_mm3")) for v in rows]
+        removed = [(xpos[_value_text(v["values"][first])],
+                    v.get("target_removed_mm3") if v["status"] != "error" else None) for v in rows]
         if any(r is not None for _, r in removed):
             ax.plot([p[0] for p in removed], [float("nan") if p[1] is None else p[1] for p in removed],
                     linestyle="--", color="grey", marker=".", label="target removed")

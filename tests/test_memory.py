@@ -22,16 +22,26 @@ def test_estimate_grows_with_trials_and_covers_the_real_peak(tmp_path):
     a = memory.estimate(small, error_model(small))
     b = memory.estimate(large, error_model(large))
     assert b["bytes"] > a["bytes"]
-    # a real plan of this case in a fresh process stays below the estimate plus the interpreter
-    code = ("import resource, sys; from cli.app import main; sys.argv=['margin','plan',sys.argv[1],'--quiet',"
-            "'--trials','1000'];\ntry:\n main()\nexcept SystemExit: pass\n"
-            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+    # a real plan in a fresh process: after a warm-up plan (imports, numba compilation), the peak
+    # resident memory of a second plan, above what the process held before it, is within the estimate
+    code = """
+import sys
+from pathlib import Path
+from margins.case import load_case
+from margins.plan import run_plan
+def status(key):
+    for line in open('/proc/self/status'):
+        if line.startswith(key):
+            return int(line.split()[1]) * 1024
+run_plan(load_case(Path(sys.argv[1]), trials=1000))
+before = status('VmRSS:')
+open('/proc/self/clear_refs', 'w').write('5')   # reset the peak (VmHWM)
+run_plan(load_case(Path(sys.argv[1]), trials=1000))
+print(status('VmHWM:') - before)
+"""
     r = subprocess.run([sys.executable, "-c", code, str(case)], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
-    peak_bytes = int(r.stdout.strip().splitlines()[-1]) * 1024
-    baseline = 1024 * 2 ** 20  # interpreter and libraries ~400 MB, plus LLVM when numba compiles
-    assert peak_bytes < baseline + a["bytes"]
-
+    assert int(r.stdout.strip().splitlines()[-1]) < a["bytes"]
 
 def test_plan_refuses_when_memory_is_short(tmp_path, monkeypatch):
     case = ck.write_case(tmp_path)
