@@ -144,11 +144,12 @@ def slices_figure(plan, sp, view: LPSView, ct_l: np.ndarray, masks_l: list, wind
              ("sagittal", lambda v: v[cx, lo[1]:hi[1], lo[2]:hi[2]].T, 1, 2, False)]
     letters = {0: ("R", "L"), 1: ("A", "P"), 2: ("I", "S")}
     names = {0: "x", 1: "y", 2: "z"}
-    fig = _figure(13.5, 4.8)
+    fig = _figure(13.5, 5.0)
+    shown: set[str] = {s.name, viewers.margin_name(s.name)}
     widths = [(hi[h] - lo[h]) * view.spacing[h] for _, _, h, _, _ in views]
     heights = [(hi[v] - lo[v]) * view.spacing[v] for _, _, _, v, _ in views]
     gs = fig.add_gridspec(1, 3, width_ratios=[w / max(hh, 1e-9) for w, hh in zip(widths, heights)],
-                          left=0.05, right=0.99, bottom=0.13, top=0.88, wspace=0.25)
+                          left=0.05, right=0.99, bottom=0.12, top=0.84, wspace=0.25)
     where = {"axial": f"z = {view.coord(2, cz):.2f} mm", "coronal": f"y = {view.coord(1, cy):.2f} mm",
              "sagittal": f"x = {view.coord(0, cx):.2f} mm"}
     for n, (title, sel, h, v, flip) in enumerate(views):
@@ -159,7 +160,8 @@ def slices_figure(plan, sp, view: LPSView, ct_l: np.ndarray, masks_l: list, wind
         origin = "upper" if flip else "lower"
         ax.imshow(sel(ct_l), cmap="gray", vmin=vmin, vmax=vmax, extent=extent, origin=origin,
                   interpolation="nearest", aspect="equal")
-        layers = [(sel(m), rgb, a) for m, rgb, a in masks_l]
+        layers = [(sel(m), rgb, a) for m, rgb, a, _ in masks_l]
+        shown |= {name for (m2, _, _), (_, _, _, name) in zip(layers, masks_l) if m2.any()}
         ax.imshow(_rgba_overlay(layers), extent=extent, origin=origin, interpolation="nearest", aspect="equal")
         outline = sel(box).astype(float)
         if outline.any() and outline.shape[0] > 1 and outline.shape[1] > 1:
@@ -179,11 +181,8 @@ def slices_figure(plan, sp, view: LPSView, ct_l: np.ndarray, masks_l: list, wind
             ax.text(*xy, txt, transform=ax.transAxes, ha=ha, va=va, color="white", fontsize=9,
                     fontweight="bold")
     from matplotlib.patches import Patch
-    handles = [Patch(color=viewers.structure_colour(s.index), label=s.name),
-               Patch(color=viewers.margin_colour(s.index), label=viewers.margin_name(s.name))]
-    if plan.target_trimmed is not None:
-        handles.append(Patch(color=viewers.TARGET_COLOUR, label="target_trimmed"))
-    fig.legend(handles=handles, loc="upper center", ncol=len(handles), fontsize=8, frameon=False,
+    handles = [Patch(color=rgb, label=name) for _, rgb, _, name in masks_l[::-1] if name in shown]
+    fig.legend(handles=handles, loc="upper center", ncol=min(len(handles), 6), fontsize=8, frameon=False,
                bbox_to_anchor=(0.5, 1.0))
     return png_bytes(fig)
 
@@ -224,20 +223,42 @@ def convergence_figure(sp, trials: int) -> bytes:
             label="stop stream (decides)")
     ax.plot(it, [clip(h["preservation_rank"]) for h in hist], "--", color="grey", lw=1,
             label="rank stream")
-    ax.axhline(r.p_target, color="tab:green", lw=1.2, label=f"wanted {r.p_target}")
+    targets = list(getattr(r, "targets", None) or [r.p_target])
+    for n, p in enumerate(targets):
+        ax.axhline(p, color="tab:green", lw=1.2, ls="-" if p == max(targets) else ":",
+                   label=f"wanted {', '.join(str(t) for t in targets)}" if n == 0 else None)
     cert = [(h["iteration"], h["certification"]) for h in hist if "certification" in h]
+    # Final independent evaluations that no history entry shows (growth ended uncertified).
+    finals, end = [], 0
+    for lv in (getattr(r, "levels", None) or []):
+        end += int(getattr(lv, "iterations", 0))
+        if getattr(lv, "validation", None) is not None:
+            finals.append((end, lv.validation))
+    if not finals and r.validation is not None:
+        finals = [(r.iterations, r.validation)]
+    for i, v in finals:
+        if not any(abs(c["estimate"] - v.estimate) < 1e-12 and abs(c["lower_bound"] - v.lower_bound) < 1e-12
+                   for _, c in cert):
+            cert.append((i, {"estimate": v.estimate, "lower_bound": v.lower_bound}))
     v = r.validation
-    if v is not None and not any(c["round"] == v.round for _, c in cert):
-        cert.append((r.iterations, {"round": v.round, "estimate": v.estimate, "lower_bound": v.lower_bound}))
     for n, (i, c) in enumerate(cert):
         veps = 0.5 / max(v.trials if v else trials, 1)
         e, lb = (float(np.clip(x, veps, 1 - veps)) for x in (c["estimate"], c["lower_bound"]))
         ax.plot([i, i], [lb, e], color="tab:blue", lw=1.5)
         ax.plot(i, e, "D", color="tab:blue", ms=5, label="independent estimate" if n == 0 else None)
         ax.plot(i, lb, "v", color="tab:red", ms=6, label="95 % lower bound" if n == 0 else None)
-    lows = [clip(h["preservation_stop"]) for h in hist] + [r.p_target]
+    lows = [clip(h["preservation_stop"]) for h in hist] + list(targets)
     ax.set_yscale("logit")
-    ax.set_ylim(max(eps, min(lows) * 0.9), 1 - min(eps, (1 - r.p_target) / 5))
+    y0, y1 = max(eps, min(lows) * 0.9), 1 - min(eps, (1 - max(targets)) / 5)
+    ax.set_ylim(y0, y1)
+    from matplotlib.ticker import FixedLocator, FuncFormatter, NullFormatter, NullLocator
+    ticks = sorted({10.0 ** -k for k in range(1, 8)} | {0.5} | {1 - 10.0 ** -k for k in range(1, 8)})
+    ticks = [t for t in ticks if y0 <= t <= y1]
+    ax.yaxis.set_major_locator(FixedLocator(ticks))
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:.7f}".rstrip("0").rstrip(".")))
+    ax.yaxis.set_minor_locator(NullLocator())
+    ax.yaxis.set_minor_formatter(NullFormatter())
+    ax.grid(axis="y", color="0.9", lw=0.5)
     ax.set_xlabel("iteration", fontsize=9)
     ax.set_ylabel("preservation", fontsize=9)
     ax.set_title(f"{sp.structure.name}: convergence ({r.stop_reason})", fontsize=10)
@@ -373,11 +394,13 @@ def render_html(plan, report: dict) -> str:
     ct_l = view(case.image)
     masks_l = []                       # drawn bottom to top: target, margins, structures
     if plan.target_trimmed is not None:
-        masks_l.append((view(plan.target_trimmed), viewers.TARGET_COLOUR, 0.35))
-    for p in plan.structures:
-        masks_l.append((view(p.margin), viewers.margin_colour(p.structure.index), 0.6))
-    for p in plan.structures:
-        masks_l.append((view(p.structure.mask), viewers.structure_colour(p.structure.index), 0.9))
+        masks_l.append((view(plan.target_trimmed), viewers.TARGET_COLOUR, 0.35, "target_trimmed"))
+    for p in plan.structures[::-1]:
+        masks_l.append((view(p.margin), viewers.margin_colour(p.structure.index), 0.6,
+                        viewers.margin_name(p.structure.name)))
+    for p in plan.structures[::-1]:
+        masks_l.append((view(p.structure.mask), viewers.structure_colour(p.structure.index), 0.9,
+                        p.structure.name))
     ok = report["all_reached"]
     parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>Margin plan: {e(case.name)}</title>"
              f"<style>{CSS}</style></head><body>",

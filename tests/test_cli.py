@@ -22,8 +22,10 @@ from margins import __version__
 runner = CliRunner()
 MAIN = "from cli.app import main; main()"
 
+REVIEW_FILES = {"report.html", "plan.seg.nrrd", "margins.itksnap.txt", "margins.ctbl",   # issue 8
+                "margins_labels.csv"}
 EXPECTED_FILES = {"margin_nerve.nii.gz", "thickness_nerve.nii.gz", "margins.nii.gz",
-                  "target_trimmed.nii.gz", "removed_from_target.nii.gz", "report.json", "report.md"}
+                  "target_trimmed.nii.gz", "removed_from_target.nii.gz", "report.json", "report.md"} | REVIEW_FILES
 STRUCTURE_KEYS = {"name", "label", "preservation_target", "preservation_estimate", "validation",
                   "structure_voxels", "margin_voxels", "margin_volume_mm3", "thickness_mm",
                   "target_overlap_voxels", "target_overlap_mm3", "iterations", "converged"}
@@ -98,7 +100,7 @@ def test_plan_outputs_agree_with_report_and_ct_grid(planned):
     rep = report(out)
     s, t = rep["structures"][0], rep["target"]
     ct_geometry = ck.geometry(case.parent / "ct.nii.gz")
-    for f in EXPECTED_FILES - {"report.json", "report.md"}:
+    for f in EXPECTED_FILES - {"report.json", "report.md"} - REVIEW_FILES:
         g = ck.geometry(out / f)
         assert g[0] == ct_geometry[0], f
         for got, want in zip(g[1:], ct_geometry[1:]):
