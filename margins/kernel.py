@@ -29,23 +29,26 @@ A voxel's hash base in one trial is ``base = mix(mix(stream key + voxel id * G) 
 
 Every transform is an exact method, so the families are exactly standard normal, uniform on
 [-1, 1], +-1 with equal odds and uniform on the sphere up to the 52/53-bit resolution of the
-uniforms and the ~1 ulp accuracy of log, sin and cos (tests/test_kernel_fallback.py checks moments,
-KS, tail frequencies and independence). Box-Muller needs no rejection and no table, so the whole
-draw vectorises; log, sin and cos are the polynomials below, in plain arithmetic.
+uniforms and the <= 1 ulp error of log, sin and cos (tests/test_kernel_fallback.py checks moments,
+KS, tail frequencies and independence on 1.2e7 draws). Box-Muller needs no rejection and no table,
+so the whole draw vectorises (a 256-layer ziggurat was tried: its table lookups become gathers and
+its ~1.5 % slow draws need a scalar pass, and it was no faster here).
 
 Two implementations
 -------------------
 The numba kernel (default) works on blocks of `BLOCK` trials of one voxel, in loops LLVM turns
-into AVX-512/AVX2 code (shared part, hashes and draws, trilinear SDF and test). ``MARGIN_KERNEL=numpy``
-selects a pure numpy implementation of the same arithmetic (no numba on that path). Both evaluate
-every floating-point operation in the same order, without fast-math and without fused
-multiply-add, and use the same pure-arithmetic log/sin/cos (`_log_series`, `_sin_poly`,
-`_cos_poly`; sqrt is correctly rounded in both), so their damage booleans and draws are
-bit-identical (tests/test_kernel_fallback.py).
+into AVX-512/AVX2 code (shared part, hashes and draws, trilinear SDF and the test). With
+``MARGIN_KERNEL=numpy`` a pure numpy implementation of the same arithmetic runs instead (no numba
+on that path, some 20 times slower). Both evaluate every floating-point operation in the same
+order, with no fast-math and no fused multiply-add (numba contracts nothing without fastmath), and
+the only transcendental functions, log, sin and cos, are fdlibm's kernels written once below in
+plain arithmetic (`_log_kernel`, `_sin_kernel`, `_cos_kernel`) and run by both; sqrt is correctly
+rounded in both. So the draws and the damage booleans of the two are bit-identical
+(tests/test_kernel_fallback.py).
 
 Keep numba's parallel alias analysis happy: the prange body must not read boolean arrays or unpack
-tuples holding booleans, or numba drops the `noalias` flag and LLVM no longer vectorises the
-gathers of the trilinear interpolation (about 2x slower).
+tuples holding booleans, or numba drops the `noalias` flag of the parallel body and LLVM no longer
+vectorises the trilinear gathers and the draws (about 2x slower).
 
 `point_draws` gives the same draws as an array (pilot sampling, the tests' reference).
 """
@@ -100,7 +103,7 @@ ENV = "MARGIN_KERNEL"
 # --- elementary functions in plain arithmetic ----------------------------------------------------
 # fdlibm's (musl's) log kernel and sin/cos kernels on |a| <= pi/4, written once and used by both
 # implementations (numba compiles these very functions, numpy runs them on arrays), so both round
-# alike. Each is within 1 ulp (checked against mpmath in tests/test_kernel_fallback.py).
+# alike. Each is within 1 ulp (tests/test_kernel_fallback.py checks them against libm).
 _LN2HI = 6.93147180369123816490e-01
 _LN2LO = 1.90821492927058770002e-10
 _LG1, _LG2, _LG3 = 6.666666666666735130e-01, 3.999999999940941908e-01, 2.857142874366239149e-01
@@ -260,8 +263,8 @@ def _sdf_np(sdf, q, spacing, extrude):
     return (b0 + (b1 - b0) * f2) - np.sqrt(out2)
 
 
-# Voxel-trial pairs per numpy step: bounds the fallback's temporaries (~40 arrays of 8 MB).
-_NP_PAIRS = 1 << 20
+# Voxel-trial pairs per numpy step: bounds the fallback's temporaries (~40 arrays of 2 MB).
+_NP_PAIRS = 1 << 18
 
 
 def _damage_numpy(idx, vkey, Gi, theta, Li, fam, colkey, trial0, thresh, sdf, spacing, extrude, out):
@@ -379,7 +382,15 @@ if nb is not None:
 
     @_jit
     def _accumulate(e0, e1, e2, x, l0, l1, l2, n):
-        """e_a += l_a * x, skipping l_a == 0 (adding 0 * x changes no value: x is finite)."""
+        """e_a += l_a * x; one pass when every l_a is non-zero, else a pass per non-zero l_a
+        (skipping l_a == 0 changes no value: x is finite, and e + 0 * x == e)."""
+        if l0 != 0.0 and l1 != 0.0 and l2 != 0.0:
+            for t in range(n):
+                xt = x[t]
+                e0[t] += l0 * xt
+                e1[t] += l1 * xt
+                e2[t] += l2 * xt
+            return
         if l0 != 0.0:
             for t in range(n):
                 e0[t] += l0 * x[t]
@@ -389,6 +400,27 @@ if nb is not None:
         if l2 != 0.0:
             for t in range(n):
                 e2[t] += l2 * x[t]
+
+    @_jit
+    def _shared_axis(e, thetaT, jl, gl, a, cnt, t0, n):
+        """e[:n] = sum_k gl[a, k] * theta[t0 + t, jl[a, k]], k in order, four terms per pass."""
+        for t in range(n):
+            e[t] = 0.0
+        k = 0
+        while k + 4 <= cnt:
+            ja, jb, jc, jd = jl[a, k], jl[a, k + 1], jl[a, k + 2], jl[a, k + 3]
+            ga, gb, gc, gd = gl[a, k], gl[a, k + 1], gl[a, k + 2], gl[a, k + 3]
+            for t in range(n):
+                u = np.uint64(t0 + t)
+                e[t] = (((e[t] + ga * thetaT[ja, u]) + gb * thetaT[jb, u]) + gc * thetaT[jc, u]) \
+                    + gd * thetaT[jd, u]
+            k += 4
+        while k < cnt:
+            j = jl[a, k]
+            g = gl[a, k]
+            for t in range(n):
+                e[t] += g * thetaT[j, np.uint64(t0 + t)]
+            k += 1
 
     @nb.njit(cache=True, parallel=True)
     def _damage_numba(idx, vkey, Gi, thetaT, Li, fam, colkey, colkey2, trial0, thresh, sdf,
@@ -409,7 +441,9 @@ if nb is not None:
         x1hi = 0.0 if extrude[1, 1] else 1.0
         x2lo = 0.0 if extrude[2, 0] else 1.0
         x2hi = 0.0 if extrude[2, 1] else 1.0
-        ngroups = min(P, 512)
+        nblk = (T + BLOCK - 1) // BLOCK
+        jobs = P * nblk                       # (voxel, block of trials) pairs, in groups per task
+        ngroups = min(jobs, 1024)
         for grp in nb.prange(ngroups):
             e0 = np.empty(BLOCK)
             e1 = np.empty(BLOCK)
@@ -418,96 +452,101 @@ if nb is not None:
             xs = np.empty(BLOCK)
             ys = np.empty(BLOCK)
             zs = np.empty(BLOCK)
-            for p in range(grp * P // ngroups, (grp + 1) * P // ngroups):
+            jl = np.empty((3, max(m, 1)), dtype=np.int64)
+            gl = np.empty((3, max(m, 1)))
+            for job in range(grp * jobs // ngroups, (grp + 1) * jobs // ngroups):
+                p = job // nblk
+                t0 = (job - p * nblk) * BLOCK
                 vk = vkey[p]
                 p0, p1, p2 = idx[p, 0], idx[p, 1], idx[p, 2]
-                for t0 in range(0, T, BLOCK):
-                    n = min(BLOCK, T - t0)
-                    # shared part (unsigned indices: no wraparound test, contiguous vector loads)
-                    if m > 0:
-                        g0, g1, g2 = Gi[p, 0, 0], Gi[p, 1, 0], Gi[p, 2, 0]
-                        for t in range(n):
-                            th = thetaT[0, np.uint64(t0 + t)]
-                            e0[t] = g0 * th
-                            e1[t] = g1 * th
-                            e2[t] = g2 * th
-                        for j in range(1, m):
-                            g0, g1, g2 = Gi[p, 0, j], Gi[p, 1, j], Gi[p, 2, j]
-                            for t in range(n):
-                                th = thetaT[j, np.uint64(t0 + t)]
-                                e0[t] += g0 * th
-                                e1[t] += g1 * th
-                                e2[t] += g2 * th
-                    else:
-                        for t in range(n):
-                            e0[t] = 0.0
-                            e1[t] = 0.0
-                            e2[t] = 0.0
-                    # per-point part, column by column
-                    if d > 0:
-                        tr = np.uint64(trial0 + t0)
-                        for t in range(n):
-                            base[t] = _mix(vk + (tr + np.uint64(t)) * _M1)
-                        c = 0
-                        while c < d:
-                            f = fam[c]
-                            k = colkey[c]
-                            if f == 0:  # NORMAL: radius, then angle (two short loops spill less)
-                                k2 = colkey2[c]
-                                for t in range(n):
-                                    u = (np.float64(_mix(base[t] ^ k) >> _S12) + 0.5) * _INV52
-                                    xs[t] = math.sqrt(-2.0 * _log01(u))
-                                for t in range(n):
-                                    xs[t] = xs[t] * _cos2pi(_mix(base[t] ^ k2))
-                                _accumulate(e0, e1, e2, xs, Li[p, 0, c], Li[p, 1, c], Li[p, 2, c], n)
-                                c += 1
-                            elif f == 1:  # UNIFORM on [-1, 1]
-                                for t in range(n):
-                                    xs[t] = _pm1(_mix(base[t] ^ k))
-                                _accumulate(e0, e1, e2, xs, Li[p, 0, c], Li[p, 1, c], Li[p, 2, c], n)
-                                c += 1
-                            elif f == 2:  # SIGN
-                                for t in range(n):
-                                    xs[t] = 1.0 if (_mix(base[t] ^ k) >> _S63) == _ONE else -1.0
-                                _accumulate(e0, e1, e2, xs, Li[p, 0, c], Li[p, 1, c], Li[p, 2, c], n)
-                                c += 1
-                            else:  # SPHERE: three columns, a uniformly random unit vector
-                                k2 = colkey2[c]
-                                for t in range(n):
-                                    z = _pm1(_mix(base[t] ^ k))
-                                    rho = math.sqrt((1.0 - z) * (1.0 + z))
-                                    C, S, sel, sgn_c, sgn_s = _phase(_mix(base[t] ^ k2))
-                                    xs[t] = rho * (sgn_c * (S if sel == _ONE else C))
-                                    ys[t] = rho * (sgn_s * (C if sel == _ONE else S))
-                                    zs[t] = z
-                                _accumulate(e0, e1, e2, xs, Li[p, 0, c], Li[p, 1, c], Li[p, 2, c], n)
-                                _accumulate(e0, e1, e2, ys, Li[p, 0, c + 1], Li[p, 1, c + 1],
-                                            Li[p, 2, c + 1], n)
-                                _accumulate(e0, e1, e2, zs, Li[p, 0, c + 2], Li[p, 1, c + 2],
-                                            Li[p, 2, c + 2], n)
-                                c += 3
-                    # trilinear SDF and the test
+                n = min(BLOCK, T - t0)
+                # shared part e_a = sum_j Gi[p, a, j] theta[t, j], in the order j = 0, 1, ... as
+                # numpy sums it, skipping Gi == 0 (affine sources are sparse: ~1/3 non-zero)
+                c0 = c1 = c2 = 0
+                for j in range(m):
+                    v = Gi[p, 0, j]
+                    if v != 0.0:
+                        jl[0, c0] = j
+                        gl[0, c0] = v
+                        c0 += 1
+                    v = Gi[p, 1, j]
+                    if v != 0.0:
+                        jl[1, c1] = j
+                        gl[1, c1] = v
+                        c1 += 1
+                    v = Gi[p, 2, j]
+                    if v != 0.0:
+                        jl[2, c2] = j
+                        gl[2, c2] = v
+                        c2 += 1
+                _shared_axis(e0, thetaT, jl, gl, 0, c0, t0, n)
+                _shared_axis(e1, thetaT, jl, gl, 1, c1, t0, n)
+                _shared_axis(e2, thetaT, jl, gl, 2, c2, t0, n)
+                # per-point part, column by column
+                if d > 0:
+                    tr = np.uint64(trial0 + t0)
                     for t in range(n):
-                        c0, o0 = _axis(p0 + e0[t], hi0, h0, x0lo, x0hi)
-                        c1, o1 = _axis(p1 + e1[t], hi1, h1, x1lo, x1hi)
-                        c2, o2 = _axis(p2 + e2[t], hi2, h2, x2lo, x2hi)
-                        i0 = min(int(c0), n0 - 2)
-                        i1 = min(int(c1), n1 - 2)
-                        i2 = min(int(c2), n2 - 2)
-                        f0 = c0 - i0
-                        f1 = c1 - i1
-                        f2 = c2 - i2
-                        w0 = 1.0 - f0
-                        q = i0 * s0 + i1 * s1 + i2
-                        a00 = flat[q] * w0 + flat[q + s0] * f0
-                        a10 = flat[q + s1] * w0 + flat[q + s0 + s1] * f0
-                        a01 = flat[q + 1] * w0 + flat[q + s0 + 1] * f0
-                        a11 = flat[q + s1 + 1] * w0 + flat[q + s0 + s1 + 1] * f0
-                        b0 = a00 + (a10 - a00) * f1
-                        b1 = a01 + (a11 - a01) * f1
-                        val = (b0 + (b1 - b0) * f2) - math.sqrt((o0 + o1) + o2)
-                        u = np.uint64(t0 + t)
-                        out[p, u] = val < thresh[u]
+                        base[t] = _mix(vk + (tr + np.uint64(t)) * _M1)
+                    c = 0
+                    while c < d:
+                        f = fam[c]
+                        k = colkey[c]
+                        if f == 0:  # NORMAL: radius, then angle (two short loops spill less)
+                            k2 = colkey2[c]
+                            for t in range(n):
+                                u = (np.float64(_mix(base[t] ^ k) >> _S12) + 0.5) * _INV52
+                                xs[t] = math.sqrt(-2.0 * _log01(u))
+                            for t in range(n):
+                                xs[t] = xs[t] * _cos2pi(_mix(base[t] ^ k2))
+                            _accumulate(e0, e1, e2, xs, Li[p, 0, c], Li[p, 1, c], Li[p, 2, c], n)
+                            c += 1
+                        elif f == 1:  # UNIFORM on [-1, 1]
+                            for t in range(n):
+                                xs[t] = _pm1(_mix(base[t] ^ k))
+                            _accumulate(e0, e1, e2, xs, Li[p, 0, c], Li[p, 1, c], Li[p, 2, c], n)
+                            c += 1
+                        elif f == 2:  # SIGN
+                            for t in range(n):
+                                xs[t] = 1.0 if (_mix(base[t] ^ k) >> _S63) == _ONE else -1.0
+                            _accumulate(e0, e1, e2, xs, Li[p, 0, c], Li[p, 1, c], Li[p, 2, c], n)
+                            c += 1
+                        else:  # SPHERE: three columns, a uniformly random unit vector
+                            k2 = colkey2[c]
+                            for t in range(n):
+                                z = _pm1(_mix(base[t] ^ k))
+                                rho = math.sqrt((1.0 - z) * (1.0 + z))
+                                C, S, sel, sgn_c, sgn_s = _phase(_mix(base[t] ^ k2))
+                                xs[t] = rho * (sgn_c * (S if sel == _ONE else C))
+                                ys[t] = rho * (sgn_s * (C if sel == _ONE else S))
+                                zs[t] = z
+                            _accumulate(e0, e1, e2, xs, Li[p, 0, c], Li[p, 1, c], Li[p, 2, c], n)
+                            _accumulate(e0, e1, e2, ys, Li[p, 0, c + 1], Li[p, 1, c + 1],
+                                        Li[p, 2, c + 1], n)
+                            _accumulate(e0, e1, e2, zs, Li[p, 0, c + 2], Li[p, 1, c + 2],
+                                        Li[p, 2, c + 2], n)
+                            c += 3
+                # trilinear SDF and the test
+                for t in range(n):
+                    c0, o0 = _axis(p0 + e0[t], hi0, h0, x0lo, x0hi)
+                    c1, o1 = _axis(p1 + e1[t], hi1, h1, x1lo, x1hi)
+                    c2, o2 = _axis(p2 + e2[t], hi2, h2, x2lo, x2hi)
+                    i0 = min(int(c0), n0 - 2)
+                    i1 = min(int(c1), n1 - 2)
+                    i2 = min(int(c2), n2 - 2)
+                    f0 = c0 - i0
+                    f1 = c1 - i1
+                    f2 = c2 - i2
+                    w0 = 1.0 - f0
+                    q = i0 * s0 + i1 * s1 + i2
+                    a00 = flat[q] * w0 + flat[q + s0] * f0
+                    a10 = flat[q + s1] * w0 + flat[q + s0 + s1] * f0
+                    a01 = flat[q + 1] * w0 + flat[q + s0 + 1] * f0
+                    a11 = flat[q + s1 + 1] * w0 + flat[q + s0 + s1 + 1] * f0
+                    b0 = a00 + (a10 - a00) * f1
+                    b1 = a01 + (a11 - a01) * f1
+                    val = (b0 + (b1 - b0) * f2) - math.sqrt((o0 + o1) + o2)
+                    u = np.uint64(t0 + t)
+                    out[p, u] = val < thresh[u]
 
     @nb.njit(cache=True)
     def _point_draws_numba(vkey, trials, fam, colkey, colkey2, out):

@@ -1,0 +1,231 @@
+"""The kernel: the numpy fallback against numba (bit-identical), and the quality of the draws."""
+
+import math
+
+import numba
+import numpy as np
+import pytest
+from scipy import stats
+
+from margins import kernel as K
+from margins import streams
+from margins.engine import Settings, grow
+
+from . import synth
+
+NORMAL, UNIFORM, SIGN, SPHERE = K.NORMAL, K.UNIFORM, K.SIGN, K.SPHERE
+
+
+def keys(n, source=0):
+    return np.array([streams.column_key(source, 0, c) for c in range(n)], dtype=np.uint64)
+
+
+def bits(a):
+    return np.ascontiguousarray(a, dtype=np.float64).view(np.uint64)
+
+
+# --- a small crop with every family and points leaving it ------------------------------------------
+def kernel_case(seed=0, T=1300, extrude=((True, False), (False, False), (False, True))):
+    rng = np.random.default_rng(seed)
+    shape = (11, 9, 13)
+    spacing = np.array([0.4, 0.3, 0.5])
+    g = np.indices(shape).transpose(1, 2, 3, 0) * spacing
+    centre = np.array([0.0, 1.2, 5.9])                 # touches the low x face and the high z face
+    sdf = np.linalg.norm(g - centre, axis=-1) - 1.5
+    idx = np.argwhere(np.ones(shape, dtype=bool))[::7].astype(float)
+    P = len(idx)
+    vids = (np.arange(P, dtype=np.uint64) * np.uint64(13) + np.uint64(5))
+    fam = np.array([NORMAL, NORMAL, NORMAL, UNIFORM, UNIFORM, SIGN, SPHERE, SPHERE, SPHERE, NORMAL])
+    d, m = len(fam), 4
+    Gi = rng.normal(0, 1.2, (P, 3, m))
+    Li = rng.normal(0, 0.8, (P, 3, d))
+    Li[:, 1, 0] = 0.0                                  # zeros take the skip path
+    Li[::2, :, 4] = 0.0
+    theta = rng.normal(size=(T, m))
+    thresh = rng.uniform(-0.2, 0.4, T)
+    return dict(idx=idx, vids=vids, Gi=Gi, theta=theta, Li=Li, fam=fam, colkey=keys(d),
+                skey=np.uint64(streams.stream_key(3, "rank")), trial0=0, thresh=thresh, sdf=sdf,
+                spacing=spacing, extrude=np.array(extrude, dtype=bool))
+
+
+def run(case, kernel, **over):
+    c = {**case, **over}
+    out = np.zeros((len(c["idx"]), len(c["theta"])), dtype=bool)
+    K.damage_kernel(c["idx"], c["vids"], c["Gi"], c["theta"], c["Li"], c["fam"], c["colkey"], c["skey"],
+                    c["trial0"], c["thresh"], c["sdf"], c["spacing"], c["extrude"], out, kernel=kernel)
+    return out
+
+
+def displaced(case):
+    """Continuous crop indices of every (voxel, trial), from the documented linear form."""
+    xi = K.point_draws(case["vids"], np.arange(len(case["theta"])), case["fam"], case["colkey"],
+                       case["skey"])
+    e = np.einsum("pim,tm->pti", case["Gi"], case["theta"]) + np.einsum("pid,tpd->pti", case["Li"], xi)
+    return case["idx"][:, None, :] + e
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_numpy_fallback_gives_bit_identical_damage(seed):
+    case = kernel_case(seed)
+    q = displaced(case)
+    n = np.array(case["sdf"].shape) - 1
+    # points leave the crop through extruded faces and through Lipschitz-bound faces
+    assert (q[..., 0] < 0).mean() > 0.02 and (q[..., 2] > n[2]).mean() > 0.02       # extruded
+    assert (q[..., 0] > n[0]).mean() > 0.02 and (q[..., 1] < 0).mean() > 0.02       # bounded
+    a = run(case, "numba")
+    b = run(case, "numpy")
+    assert 0.05 < a.mean() < 0.95
+    assert np.array_equal(a, b)
+    # every face rule flips some decisions: the cases above really exercise them
+    other = run(case, "numpy", extrude=~case["extrude"])
+    assert not np.array_equal(a, other)
+    assert np.array_equal(run(case, "numba", extrude=~case["extrude"]), other)
+
+
+def test_trial_offset_and_block_boundaries_do_not_change_draws():
+    case = kernel_case(2, T=1300)
+    full = run(case, "numba")
+    s = 517                                            # not a multiple of the block
+    part = run(case, "numba", theta=case["theta"][s:], thresh=case["thresh"][s:], trial0=s)
+    assert np.array_equal(full[:, s:], part)
+    assert np.array_equal(run(case, "numpy", theta=case["theta"][s:], thresh=case["thresh"][s:],
+                              trial0=s), part)
+
+
+def test_environment_variable_selects_the_kernel(monkeypatch):
+    case = kernel_case(3, T=300)
+    monkeypatch.setenv(K.ENV, "numpy")
+    assert K.backend() == "numpy"
+    a = run(case, None)
+    monkeypatch.setenv(K.ENV, "numba")
+    assert K.backend() == "numba"
+    assert np.array_equal(a, run(case, None))
+    monkeypatch.setenv(K.ENV, "fortran")
+    with pytest.raises(ValueError, match="MARGIN_KERNEL"):
+        K.backend()
+
+
+def test_no_shared_part_and_thread_count():
+    case = kernel_case(4, T=700)
+    case["Gi"] = np.zeros((len(case["idx"]), 3, 0))
+    case["theta"] = np.zeros((700, 0))
+    a = run(case, "numba")
+    old = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        b = run(case, "numba")
+    finally:
+        numba.set_num_threads(old)
+    assert np.array_equal(a, b) and np.array_equal(a, run(case, "numpy"))
+
+
+def test_point_draws_are_bit_identical_in_both_kernels():
+    fam = np.array([NORMAL, UNIFORM, SIGN, SPHERE, SPHERE, SPHERE, NORMAL])
+    vids = np.arange(40, dtype=np.uint64) * np.uint64(977)
+    trials = np.arange(5, 2005)
+    a = K.point_draws(vids, trials, fam, keys(7), 99, kernel="numba")
+    b = K.point_draws(vids, trials, fam, keys(7), 99, kernel="numpy")
+    assert np.array_equal(bits(a), bits(b))
+
+
+def test_engine_with_numpy_kernel_equals_numba(monkeypatch):
+    grid = synth.cube_grid((20, 18, 22), (0.3, 0.3, 0.4))
+    mask = synth.sphere(grid, 1.2)
+    sources = [synth.gaussian([0.15, 0.1, 0.2], "shared", grid), synth.gaussian(0.06, "per_point", grid),
+               synth.uniform([0.03, 0.0, 0.05], "per_point", grid)]
+    model = synth.model(sources, seed=5)
+    st = Settings(trials=300, validation_trials=600, seed=5, add_fraction=0.2)
+    a = grow("m", mask, grid, model, 0.9, st)
+    monkeypatch.setenv(K.ENV, "numpy")
+    b = grow("m", mask, grid, model, 0.9, st)
+    assert np.array_equal(a.margin, b.margin)
+    assert a.history == b.history and a.validation == b.validation
+
+
+# --- the elementary functions ----------------------------------------------------------------------
+def ulps(a, ref):
+    return np.max(np.abs(a - ref) / np.spacing(np.abs(ref)))
+
+
+def test_log_sin_cos_are_within_an_ulp_or_two_of_libm():
+    rng = np.random.default_rng(0)
+    u = (rng.integers(0, 2 ** 52, 200_000, dtype=np.uint64).astype(np.float64) + 0.5) * 2.0 ** -52
+    u[:1000] = (np.arange(1000) + 0.5) * 2.0 ** -52                 # the far tail
+    u[1000:2000] = 1.0 - (np.arange(1000) + 0.5) * 2.0 ** -52       # next to 1
+    assert ulps(K._log01_np(u), np.log(u)) <= 2
+    a = rng.uniform(0, math.pi / 4, 200_000)
+    assert ulps(K._sin_kernel(a), np.sin(a)) <= 2
+    assert ulps(K._cos_kernel(a), np.cos(a)) <= 2
+    h = K._mix_np(np.arange(200_000, dtype=np.uint64))
+    c, s = K._cos_sin_np(h)
+    w = ((h >> np.uint64(11)).astype(np.float64) + 0.5) * 2.0 ** -53   # the same angle, in floats
+    assert np.max(np.abs(c - np.cos(2 * np.pi * w))) < 2e-15
+    assert np.max(np.abs(s - np.sin(2 * np.pi * w))) < 2e-15
+
+
+# --- statistical quality of the draws --------------------------------------------------------------
+@pytest.fixture(scope="module")
+def many():
+    """1.2e7 draws of each family: 4 normal columns, 3000 voxels, 1000 trials, and the others."""
+    fam = np.array([NORMAL, NORMAL, NORMAL, NORMAL, UNIFORM, SIGN, SPHERE, SPHERE, SPHERE])
+    vids = np.arange(3000, dtype=np.uint64) * np.uint64(7919) + np.uint64(11)
+    return K.point_draws(vids, np.arange(1000), fam, keys(len(fam), 2), streams.stream_key(1, "stop"))
+
+
+def test_normals_moments_ks_and_tails(many):
+    z = many[..., :4]
+    flat = z.ravel()
+    n = flat.size
+    assert n >= 12_000_000
+    assert abs(flat.mean()) < 5 / math.sqrt(n)
+    assert abs(flat.var() - 1) < 5 * math.sqrt(2 / n)
+    assert abs(stats.skew(flat)) < 5 * math.sqrt(6 / n)
+    assert abs(stats.kurtosis(flat)) < 5 * math.sqrt(24 / n)
+    assert stats.kstest(flat[:1_000_000], "norm").pvalue > 1e-3
+    assert stats.kstest(z[..., 3].ravel()[:1_000_000], "norm").pvalue > 1e-3
+    for c in (3.0, 4.0, 5.0):
+        p = 2 * stats.norm.sf(c)
+        k = int((np.abs(flat) > c).sum())
+        assert abs(k - n * p) < 4.5 * math.sqrt(n * p * (1 - p)) + 1, (c, k, n * p)
+    # one-sided tails are symmetric
+    k_hi, k_lo = int((flat > 3.5).sum()), int((flat < -3.5).sum())
+    assert abs(k_hi - k_lo) < 4.5 * math.sqrt(k_hi + k_lo)
+    assert np.abs(flat).max() < 8.7                    # the Box-Muller bound with 52-bit uniforms
+
+
+def test_uniform_sign_and_sphere(many):
+    u = many[..., 4].ravel()
+    n = u.size
+    assert -1 < u.min() and u.max() < 1
+    assert abs(u.mean()) < 5 * math.sqrt(1 / 3 / n) and abs(u.var() - 1 / 3) < 5 * math.sqrt(4 / 45 / n)
+    assert stats.kstest(u[:1_000_000], stats.uniform(-1, 2).cdf).pvalue > 1e-3
+    s = many[..., 5].ravel()
+    assert set(np.unique(s)) == {-1.0, 1.0}
+    assert abs((s > 0).sum() - n / 2) < 5 * math.sqrt(n / 4)
+    v = many[..., 6:9].reshape(-1, 3)
+    assert np.abs(np.linalg.norm(v, axis=1) - 1).max() < 1e-15
+    assert np.abs(v.mean(0)).max() < 5 / math.sqrt(3 * n)
+    assert np.abs(np.cov(v[:2_000_000].T) - np.eye(3) / 3).max() < 2e-3
+    for a in range(3):   # Archimedes: each coordinate of a uniform unit vector is uniform on [-1, 1]
+        assert stats.kstest(v[:1_000_000, a], stats.uniform(-1, 2).cdf).pvalue > 1e-3
+
+
+def test_draws_are_independent_between_columns_voxels_and_trials(many):
+    z = many[..., 0]                                   # (trials, voxels)
+    lim = 5 / math.sqrt(z.size)
+
+    def corr(a, b):
+        return np.corrcoef(a.ravel(), b.ravel())[0, 1]
+    for c in range(1, 9):                              # columns, also through their squares
+        assert abs(corr(z, many[..., c])) < lim, c
+        other = many[..., c] if c == 5 else many[..., c] ** 2      # column 5: signs, s^2 = 1
+        assert abs(corr(z ** 2, other)) < lim, c
+    assert abs(corr(z[:, 1:], z[:, :-1])) < lim        # neighbouring voxels
+    assert abs(corr(z[1:], z[:-1])) < lim              # consecutive trials
+    assert abs(corr(z[1:] ** 2, z[:-1] ** 2)) < lim
+    # a voxel's draws do not depend on which other voxels or trials are drawn with it
+    fam = np.array([NORMAL, SPHERE, SPHERE, SPHERE])
+    vids = np.arange(50, dtype=np.uint64)
+    a = K.point_draws(vids, np.arange(300), fam, keys(4), 7)
+    b = K.point_draws(vids[::-1], np.arange(100, 300), fam, keys(4), 7)
+    assert np.array_equal(a[100:], b[:, ::-1])
