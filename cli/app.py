@@ -21,7 +21,8 @@ from margins.errors import InputError, Interrupted
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Statistically safe margins around vital anatomy for image-guided robotic surgery.")
-out = Console(highlight=False)
+# Piped output (logs, batch scripts) gets a fixed readable width instead of rich's 80 columns.
+out = Console(highlight=False, width=None if sys.stdout.isatty() else 140)
 err = Console(stderr=True, highlight=False, soft_wrap=True)
 
 

@@ -47,10 +47,16 @@ class ShellUnion:
         self.counts = np.zeros(n_trials, dtype=np.int32)
 
     def add(self, fs: FailSet) -> None:
-        self.counts[fs.indices()] += 1
+        if fs._bits is not None:      # dense: add the unpacked row (no index list needed)
+            self.counts += np.unpackbits(fs._bits, count=fs.n)
+        else:
+            self.counts[fs._idx] += 1
 
     def remove(self, fs: FailSet) -> None:
-        self.counts[fs.indices()] -= 1
+        if fs._bits is not None:
+            self.counts -= np.unpackbits(fs._bits, count=fs.n)
+        else:
+            self.counts[fs._idx] -= 1
 
     @property
     def failures(self) -> int:
