@@ -71,6 +71,12 @@ def segments(plan) -> list[Segment]:
         out.append(Segment(s.name, s.name, structure_colour(s.index), s.mask, "structure", s.name))
         out.append(Segment(margin_name(s.name), margin_name(s.name), margin_colour(s.index), p.margin,
                            "margin", s.name))
+        if p.level_map is not None:      # nested levels: one segment per level, lighter outwards
+            n = len(s.levels)
+            for k in range(1, n + 1):
+                shade = tuple(c + (1.0 - c) * 0.6 * (k - 1) / max(1, n - 1) for c in margin_colour(s.index))
+                name = f"{margin_name(s.name)}_level{k}"
+                out.append(Segment(name, name, shade, p.level_map == k, "margin_level", s.name))
     if plan.target_trimmed is not None:
         out.append(Segment("target_trimmed", "target_trimmed", TARGET_COLOUR, plan.target_trimmed, "target"))
     return out

@@ -119,3 +119,20 @@ def test_nested_levels_must_increase(tmp_path):
     r = runner.invoke(app, ["plan", str(case)])
     assert r.exit_code == 1
     assert "structures[0].preservation: nested levels must be strictly increasing" in r.stderr
+
+
+def test_nested_levels_in_the_slicer_segmentation(tmp_path):
+    from margins.viewers import read_seg_nrrd, seg_segments
+    case = ck.write_case(tmp_path, structures=[{"name": "nerve", "label": 2, "preservation": [0.8, 0.95]}],
+                         simulation={"trials": 600, "validation_trials": 2000})
+    r = runner.invoke(app, ["plan", str(case), "--quiet"])
+    assert r.exit_code == 0, r.output
+    out = next((tmp_path / "out").iterdir())
+    _, kv, data = read_seg_nrrd(out / "plan.seg.nrrd")
+    segs = seg_segments(kv)
+    names = [s["name"] for s in segs]
+    assert "margin_nerve_level1" in names and "margin_nerve_level2" in names
+    levels = np.asanyarray(nib.load(str(out / "margin_nerve_levels.nii.gz")).dataobj)
+    for k in (1, 2):
+        seg = segs[names.index(f"margin_nerve_level{k}")]
+        assert np.array_equal(data[seg["layer"]] == seg["label_value"], levels == k)
