@@ -312,21 +312,21 @@ class Chain:
 
     def geometric_jacobian(self, q: np.ndarray, length_step: float = 1e-3,
                            angle_step: float = 1e-6) -> np.ndarray:
-        """d tip / d [o_1..o_n, c, delta_1..delta_n] (P, 3, 6n+3) by central differences.
+        """d tip / d [o_1..o_n, c, delta_1..delta_n] (P, 3, 6n+3).
 
-        The axis rotation derivative is taken for delta composed on the left of the current axis
-        rotation (Rot(d) Rot(delta_j)), i.e. a small rotation of the current true axis."""
+        The tip is linear in the link offsets and the tool tip (t += R o_j, tip = t + R_final c), so
+        those columns are exact: the frame rotation where each enters. The axis-rotation columns are
+        central differences, for delta composed on the left of the current axis rotation
+        (Rot(d) Rot(delta_j)), i.e. a small rotation of the current true axis."""
         q = np.atleast_2d(np.asarray(q, dtype=float))
         n = self.n
-        m = self.n_geometric()
-        out = np.zeros((len(q), 3, m))
-        g0 = self.geometric_vector()
-        for a in range(3 * n + 3):
-            gp, gm = g0.copy(), g0.copy()
-            gp[a] += length_step
-            gm[a] -= length_step
-            out[:, :, a] = (self.with_geometric_vector(gp).forward(q)
-                            - self.with_geometric_vector(gm).forward(q)) / (2 * length_step)
+        out = np.zeros((len(q), 3, self.n_geometric()))
+        fr = self._frames(q, None)
+        for i in range(n):
+            R_in = (np.broadcast_to(self.base_rotation, (len(q), 3, 3)) if i == 0
+                    else fr["R_after"][:, i - 1])
+            out[:, :, 3 * i:3 * i + 3] = R_in
+        out[:, :, 3 * n:3 * n + 3] = fr["R_final"]
         for i in range(n):
             for c in range(3):
                 d = np.zeros((n, 3))
@@ -334,6 +334,20 @@ class Chain:
                 fp = self.perturbed(d_axes=d).forward(q)
                 fm = self.perturbed(d_axes=-d).forward(q)
                 out[:, :, 3 * n + 3 + 3 * i + c] = (fp - fm) / (2 * angle_step)
+        return out
+
+    def geometric_jacobian_fd(self, q: np.ndarray, length_step: float = 1e-3) -> np.ndarray:
+        """The length columns of `geometric_jacobian` by central differences (a test reference)."""
+        q = np.atleast_2d(np.asarray(q, dtype=float))
+        n = self.n
+        out = np.zeros((len(q), 3, 3 * n + 3))
+        g0 = self.geometric_vector()
+        for a in range(3 * n + 3):
+            gp, gm = g0.copy(), g0.copy()
+            gp[a] += length_step
+            gm[a] -= length_step
+            out[:, :, a] = (self.with_geometric_vector(gp).forward(q)
+                            - self.with_geometric_vector(gm).forward(q)) / (2 * length_step)
         return out
 
     # -- inverse kinematics ------------------------------------------------------------------

@@ -213,3 +213,18 @@ def test_rotation_helpers():
     assert np.allclose(R @ R.T, np.eye(3)) and np.isclose(np.linalg.det(R), 1.0)
     assert np.allclose(R @ v, v)  # the axis is fixed
     assert np.allclose(axis_angle_matrix(np.array([0.0, 0.0, 1.0]), np.array(np.pi / 2)) @ [1, 0, 0], [0, 1, 0])
+
+
+def test_geometric_length_columns_are_exact():
+    """The link-offset and tool-tip columns (the frame rotations) equal central differences."""
+    from errormodels.robot import Robot, RobotConfig
+    from errormodels.base import SourceContext
+    from tests.synth import preset_source
+    robot = Robot(RobotConfig(**preset_source("robot")), SourceContext(grid=None))
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-15, 15, (40, 3))
+    q = robot.joint_values(pts)
+    chain = robot.chain.perturbed(d_axes=rng.normal(0, 1e-3, (robot.chain.n, 3)))  # tilted axes too
+    n = chain.n
+    exact = chain.geometric_jacobian(q)[:, :, :3 * n + 3]
+    assert np.allclose(exact, chain.geometric_jacobian_fd(q), atol=1e-7)
