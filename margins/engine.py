@@ -282,7 +282,8 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, p_target, setting
             if len(new):
                 in_shell[tuple(new.T)] = True
             scorer.enter(new, np.ravel_multi_index(new.T, S.shape) if len(new) else np.zeros(0, int))
-            shell_idx = np.argwhere(in_shell)
+            # the shell's row order does not matter (ranking ties end on the flat index)
+            shell_idx = np.concatenate([np.delete(shell_idx, order[:k], axis=0), new.reshape(-1, 3)])
             iteration += 1
         if validated_at != iteration:
             # Growth ended without certifying this final shell (iteration cap, region exhausted,

@@ -118,7 +118,7 @@ class TrialModel:
         """Boolean (P, T): voxel p targeted in trial t damages the structure."""
         crop_idx = np.asarray(crop_idx, dtype=np.int64).reshape(-1, 3)
         P, T = len(crop_idx), stream.n_trials
-        out = np.zeros((P, T), dtype=np.bool_)
+        out = np.empty((P, T), dtype=np.bool_)      # the kernel writes every element
         if P == 0:
             return out
         Gi, Li = form if form is not None else self.index_form(crop_idx)
