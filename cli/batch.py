@@ -85,19 +85,24 @@ def _jobs(jobs: Optional[int], scheduler: Optional[str], quiet: bool) -> int:
         err.print("note: --jobs is ignored with --scheduler (the cluster's workers run the cases)")
     return 2 if jobs is None else jobs
 
+# Options shared by `batch` and `sweep`.
+JOBS = typer.Option(None, "--jobs", "-j", min=1, help="Worker processes (default 2; 1: in this process).")
+SCHEDULER = typer.Option(None, "--scheduler", help="Dask scheduler address (tcp://host:8786) or local:N.")
+TRIALS = typer.Option(None, "--trials", min=100, help="Trials per decision stream.")
+SEED = typer.Option(None, "--seed", min=0, help="Random seed.")
+QUIET = typer.Option(False, "--quiet", "-q", help="No progress or table.")
+
 
 @app.command()
 def batch(cases: List[Path] = typer.Argument(..., help="Case files (YAML)."),
-          jobs: Optional[int] = typer.Option(None, "--jobs", "-j", min=1,
-                                             help="Worker processes (default 2; 1: in this process)."),
-          scheduler: Optional[str] = typer.Option(None, "--scheduler",
-                                                  help="Dask scheduler address (tcp://host:8786) or local:N."),
+          jobs: Optional[int] = JOBS,
+          scheduler: Optional[str] = SCHEDULER,
           output_root: Optional[Path] = typer.Option(None, "--output-root",
                                                      help="Root of the outputs (default ./margin-batch)."),
           redo: bool = typer.Option(False, "--redo", help="Plan again even cases whose outputs are complete."),
-          trials: Optional[int] = typer.Option(None, "--trials", min=100, help="Trials per decision stream."),
-          seed: Optional[int] = typer.Option(None, "--seed", min=0, help="Random seed."),
-          quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or table.")):
+          trials: Optional[int] = TRIALS,
+          seed: Optional[int] = SEED,
+          quiet: bool = QUIET):
     """Plan many cases in parallel (processes or a Dask cluster); each into <output-root>/<case name>/."""
     from margins.batch import run_batch, table_rows
     root = output_root if output_root is not None else Path.cwd() / "margin-batch"
@@ -127,16 +132,14 @@ def batch(cases: List[Path] = typer.Argument(..., help="Case files (YAML)."),
 def sweep(case: Path = typer.Argument(..., help="The case file (YAML)."),
           sets: List[str] = typer.Option(..., "--set",
                                          help="<source name or type>.<key>=v1,v2,... or simulation.<key>=..."),
-          jobs: Optional[int] = typer.Option(None, "--jobs", "-j", min=1,
-                                             help="Worker processes (default 2; 1: in this process)."),
-          scheduler: Optional[str] = typer.Option(None, "--scheduler",
-                                                  help="Dask scheduler address (tcp://host:8786) or local:N."),
+          jobs: Optional[int] = JOBS,
+          scheduler: Optional[str] = SCHEDULER,
           output_root: Optional[Path] = typer.Option(None, "--output-root",
                                                      help="Root of the outputs (default ./margin-sweep)."),
           redo: bool = typer.Option(False, "--redo", help="Plan again even variants already done."),
-          trials: Optional[int] = typer.Option(None, "--trials", min=100, help="Trials per decision stream."),
-          seed: Optional[int] = typer.Option(None, "--seed", min=0, help="Random seed."),
-          quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or table.")):
+          trials: Optional[int] = TRIALS,
+          seed: Optional[int] = SEED,
+          quiet: bool = QUIET):
     """Plan the grid of variants of a case's error budget or simulation settings; tabulate and plot."""
     from margins.batch import table_rows
     from margins.sweep import run_sweep, _value_text
