@@ -85,6 +85,20 @@ def _jobs(jobs: Optional[int], scheduler: Optional[str], quiet: bool) -> int:
         err.print("note: --jobs is ignored with --scheduler (the cluster's workers run the cases)")
     return 2 if jobs is None else jobs
 
+def _resumable(run):
+    """Run a batch or sweep: bad input exits 1; an interruption exits 130/143 and says how to resume
+    (finished cases keep their complete outputs)."""
+    with guarded():
+        try:
+            return run()
+        except KeyboardInterrupt:
+            err.print(f"interrupted: {RESUME}")
+            raise typer.Exit(130)
+        except Interrupted as exc:
+            err.print(f"terminated: {RESUME}")
+            raise typer.Exit(exc.code)
+
+
 # Options shared by `batch` and `sweep`.
 JOBS = typer.Option(None, "--jobs", "-j", min=1, help="Worker processes (default 2; 1: in this process).")
 SCHEDULER = typer.Option(None, "--scheduler", help="Dask scheduler address (tcp://host:8786) or local:N.")
@@ -107,16 +121,8 @@ def batch(cases: List[Path] = typer.Argument(..., help="Case files (YAML)."),
     from margins.batch import run_batch, table_rows
     root = output_root if output_root is not None else Path.cwd() / "margin-batch"
     n = _jobs(jobs, scheduler, quiet)
-    with guarded():
-        try:
-            doc = run_batch(list(cases), root, jobs=n, scheduler=scheduler, redo=redo, trials=trials, seed=seed,
-                            on_result=_progress(quiet, lambda: len(cases)))
-        except KeyboardInterrupt:
-            err.print(f"interrupted: {RESUME}")
-            raise typer.Exit(130)
-        except Interrupted as exc:
-            err.print(f"terminated: {RESUME}")
-            raise typer.Exit(exc.code)
+    doc = _resumable(lambda: run_batch(list(cases), root, jobs=n, scheduler=scheduler, redo=redo, trials=trials,
+                                       seed=seed, on_result=_progress(quiet, lambda: len(cases))))
     if not quiet:
         for note in doc["notes"]:
             err.print(f"note: {escape(note)}")
@@ -152,16 +158,9 @@ def sweep(case: Path = typer.Argument(..., help="The case file (YAML)."),
         if not quiet:
             err.print(f"{len(vs)} variants written to {escape(str(Path(vs[0].path).parent))}", soft_wrap=True)
 
-    with guarded():
-        try:
-            doc = run_sweep(case, list(sets), root, jobs=n, scheduler=scheduler, redo=redo, trials=trials,
-                            seed=seed, on_result=_progress(quiet, lambda: total["n"]), on_variants=on_variants)
-        except KeyboardInterrupt:
-            err.print(f"interrupted: {RESUME}")
-            raise typer.Exit(130)
-        except Interrupted as exc:
-            err.print(f"terminated: {RESUME}")
-            raise typer.Exit(exc.code)
+    doc = _resumable(lambda: run_sweep(case, list(sets), root, jobs=n, scheduler=scheduler, redo=redo,
+                                       trials=trials, seed=seed, on_result=_progress(quiet, lambda: total["n"]),
+                                       on_variants=on_variants))
     if not quiet:
         values = {v["name"]: (i + 1, v["values"]) for i, v in enumerate(doc["variants"])}
         rows = table_rows(doc["variants"], extra=lambda r: {
