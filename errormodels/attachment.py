@@ -282,13 +282,6 @@ class Attachment:
     def n_factors(self) -> int:
         return {"per_screw": 2 * len(self.screws), "per_kind": 2, "single": 1}[self.factor_mode]
 
-    def factor_labels(self) -> list[str]:
-        if self.factor_mode == "per_screw":
-            return [f"screw{k + 1}_{w}" for k in range(len(self.screws)) for w in ("axial", "torsion")]
-        if self.factor_mode == "per_kind":
-            return ["screws_axial", "screws_torsion"]
-        return ["screws"]
-
     def expand(self, factors: np.ndarray) -> np.ndarray:
         """Per-screw (axial, torsion) factors (n_screws, 2) from the drawn factor vector."""
         f = np.asarray(factors, dtype=float).ravel()

@@ -6,7 +6,6 @@ For budgets measured elsewhere and for the closed-form tests. Axes are the CT's 
 
 from __future__ import annotations
 
-import math
 from typing import Literal, Union
 
 import numpy as np
@@ -65,11 +64,6 @@ class _Translation(ErrorSource):
         if not self.has_point_terms:
             return []
         return [PointTerm(self.family, np.broadcast_to(np.diag(self.scale), (len(points), 3, 3)).copy())]
-
-    def rms_mm(self) -> float:
-        """Root mean square length of the displacement."""
-        per_axis = self.scale ** 2 if self.family == "normal" else self.scale ** 2 / 3.0
-        return float(math.sqrt(per_axis.sum()))
 
 
 class GaussianConfig(SourceConfig):

@@ -217,10 +217,6 @@ class Registration(ErrorSource):
             return []
         return [PointTerm("normal", psd_factor(self.covariance(points)))]
 
-    def rms_mm(self, points) -> np.ndarray:
-        """Predicted RMS TRE (P,) at the points (first order)."""
-        return np.sqrt(np.trace(self.covariance(points), axis1=1, axis2=2))
-
     def describe(self):
         return (f"registration: {len(self.fiducials)} fiducials, FLE {self.fle_rms_mm:.3g} mm RMS, "
                 f"{self.config.method}")

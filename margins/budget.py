@@ -11,10 +11,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import errormodels
-from errormodels.base import ErrorSource, SourceContext
+from errormodels.base import ErrorSource, SourceContext, suggest
 
 from .errors import InputError
-from .schema import load_yaml, suggestion, validate
+from .schema import load_yaml, validate
 
 
 @dataclass
@@ -47,7 +47,7 @@ def load_budget(spec, case_file: Path, context: SourceContext) -> Budget:
         raise InputError(source, "an error budget is a mapping with a 'sources' list", prefix or None)
     extra = [k for k in data if k not in ("sources", "name", "description")]
     if extra:
-        raise InputError(source, f"unknown key{suggestion(extra[0], ['sources', 'name', 'description'])}",
+        raise InputError(source, f"unknown key{suggest(extra[0], ['sources', 'name', 'description'])}",
                          pre + str(extra[0]))
     items = data.get("sources")
     if not isinstance(items, list) or not items:
@@ -63,7 +63,7 @@ def load_budget(spec, case_file: Path, context: SourceContext) -> Budget:
         if kind is None:
             raise InputError(source, f"missing 'type' (one of: {', '.join(sorted(types))})", where + ".type")
         if kind not in types:
-            raise InputError(source, f"unknown source type '{kind}'{suggestion(kind, types)}; "
+            raise InputError(source, f"unknown source type '{kind}'{suggest(kind, types)}; "
                                      f"known: {', '.join(sorted(types))}", where + ".type")
         cls = types[kind]
         config = validate(cls.Config, item, source, where)

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Annotated, Literal, Union
 
 import numpy as np
+from scipy import ndimage
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from errormodels.base import SourceContext
@@ -286,7 +287,6 @@ def work_estimate(case: Case) -> dict:
     """Rough work figures for `margin check`: shell sizes and voxel-trial evaluations per layer."""
     out = {}
     for s in case.structures:
-        from scipy import ndimage
         shell = ndimage.binary_dilation(s.mask, structure=ndimage.generate_binary_structure(3, 3)) & ~s.mask
         n_valid = case.settings.validation_count(s.preservation)
         out[s.name] = {"first_shell_voxels": int(shell.sum()),

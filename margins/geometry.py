@@ -5,8 +5,8 @@
     p = origin + direction @ (spacing * index)
 
 Arrays that live on a grid are indexed ``array[i, j, k]`` with i along the first image axis
-(SimpleITK's x index), i.e. the transpose of ``sitk.GetArrayFromImage``. The conversion to
-nibabel's RAS affine happens only at the I/O edge (`Grid.affine_ras`).
+(SimpleITK's x index), i.e. the transpose of ``sitk.GetArrayFromImage``. Every image is read and written through SimpleITK;
+nibabel only checks NIfTI files on reading (margins.imageio), so its RAS frame never enters.
 """
 
 from __future__ import annotations
@@ -14,9 +14,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0])
-
 
 @dataclass(frozen=True)
 class Grid:
@@ -41,18 +38,6 @@ class Grid:
     @property
     def n_voxels(self) -> int:
         return int(np.prod(self.size))
-
-    def affine_lps(self) -> np.ndarray:
-        a = np.eye(4)
-        a[:3, :3] = self.index_to_physical_matrix
-        a[:3, 3] = self.origin
-        return a
-
-    def affine_ras(self) -> np.ndarray:
-        """The nibabel affine (index -> RAS mm) of this grid."""
-        a = self.affine_lps()
-        a[:3, :] = LPS_TO_RAS @ a[:3, :]
-        return a
 
     def index_to_physical(self, index: np.ndarray) -> np.ndarray:
         index = np.asarray(index, dtype=float)

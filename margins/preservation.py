@@ -35,10 +35,6 @@ class FailSet:
             return self._idx
         return np.flatnonzero(np.unpackbits(self._bits, count=self.n)).astype(np.int32)
 
-    @property
-    def nbytes(self) -> int:
-        return (self._idx if self._idx is not None else self._bits).nbytes
-
 
 class ShellUnion:
     """Per-trial number of failing shell voxels; a trial fails when its count is positive."""

@@ -7,13 +7,14 @@ Every message has the form ``<file>: <field path>: <what is wrong>``, e.g.
 
 from __future__ import annotations
 
-import difflib
 import re
 import typing
 from pathlib import Path
 
 import yaml
 from pydantic import BaseModel, ValidationError
+
+from errormodels.base import suggest
 
 from .errors import InputError
 
@@ -104,18 +105,13 @@ def _first_model(annotation):
     return None
 
 
-def suggestion(word: str, choices) -> str:
-    close = difflib.get_close_matches(str(word), [str(c) for c in choices], n=1, cutoff=0.5)
-    return f" (did you mean '{close[0]}'?)" if close else ""
-
-
 def _friendly(err: dict, model: type[BaseModel]) -> str:
     kind, msg = err["type"], err["msg"]
     loc = err["loc"]
     if kind == "extra_forbidden":
         owner = _model_at(model, loc[:-1])
         allowed = list(owner.model_fields) if owner else []
-        return f"unknown key{suggestion(loc[-1], allowed)}; allowed: {', '.join(allowed)}"
+        return f"unknown key{suggest(loc[-1], allowed)}; allowed: {', '.join(allowed)}"
     if kind == "missing":
         return "required key is missing"
     if kind == "value_error" and "ctx" in err and isinstance(err["ctx"].get("error"), FieldError):

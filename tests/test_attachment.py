@@ -1,13 +1,11 @@
 """Space-frame FE of the skull attachment: beam element closed forms, screws, weight, linearisation."""
 
-from pathlib import Path
 
 from tests.synth import preset_source
 import numpy as np
 import pytest
-import yaml
 
-from errormodels.attachment import (Attachment, Beam, Screw, Section, SpaceFrame, element_axes,
+from errormodels.attachment import (Attachment, Screw, Section, SpaceFrame, element_axes,
                                     local_stiffness, to_global)
 from errormodels.base import SourceContext
 from errormodels.robot import AttachmentConfig, Robot, RobotConfig

@@ -2,11 +2,9 @@
 
 from tests.synth import preset_source
 import copy
-from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 from pydantic import ValidationError
 
 from errormodels import source_types
