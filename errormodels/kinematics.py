@@ -24,8 +24,8 @@ Conventions (lengths mm, angles rad, forces N):
   [q1 a1 b1 g1, q2 a2 b2 g2, q3 a3 b3 g3, q4 phi4]: 14 entries, 14 x 14 stiffness chi (D 11).
 * Jacobians: w.r.t. the joints (real and virtual) analytic, columns (D 7, 8)
   prismatic [u | x x r | y x r | z x r], revolute [u x r | u_phi x r], r = tip - joint pivot;
-  w.r.t. the geometric parameters by central finite differences of `forward` (steps 1e-3 mm for
-  lengths, exact for the affine dependence; 1e-6 rad for axis rotations, truncation ~1e-12).
+  w.r.t. the geometric parameters analytic too (`geometric_jacobian`; checked against central
+  differences of `forward` in `geometric_jacobian_fd`).
 * Inverse kinematics (`inverse`): the revolute joints are set by a `RedundancyRule` (the
   "redundant joint" rule), then the tip is affine in the prismatic joint values (prismatic joints
   do not rotate frames), so the prismatic values solve one 3 x 3 linear system per point: exact,
@@ -239,9 +239,11 @@ class Chain:
         u_world = np.zeros((p_count, self.n, 3))
         pivot = np.zeros((p_count, self.n, 3))
         R_after = np.zeros((p_count, self.n, 3, 3))  # frame j after its motion, before virtual
+        R_before = np.zeros((p_count, self.n, 3, 3))  # frame j-1 (where joint j's axis lives)
         k = 0
         for i, j in enumerate(self.joints):
             t = t + R @ j.origin
+            R_before[:, i] = R
             u_w = R @ axes[i]
             u_world[:, i] = u_w
             if j.kind == PRISMATIC:
@@ -259,7 +261,8 @@ class Chain:
                     R = R @ axis_angle_matrix(uphi_local[:, i], virtual[:, k + 1])
                 k += 2
         tip = t + R @ self.tip
-        return {"tip": tip, "R_final": R, "u_world": u_world, "pivot": pivot, "R_after": R_after}
+        return {"tip": tip, "R_final": R, "u_world": u_world, "pivot": pivot, "R_after": R_after,
+                "R_before": R_before}
 
     def forward(self, q: np.ndarray, virtual: np.ndarray | None = None) -> np.ndarray:
         """Tip positions in image space (P, 3) for joint values q (P, n) (mm / rad).
@@ -310,37 +313,41 @@ class Chain:
         J = self.full_jacobian(q)
         return np.einsum("pik,k,pjk->pij", J, inv, J)
 
-    def geometric_jacobian(self, q: np.ndarray, length_step: float = 1e-3,
-                           angle_step: float = 1e-6) -> np.ndarray:
-        """d tip / d [o_1..o_n, c, delta_1..delta_n] (P, 3, 6n+3).
+    def geometric_jacobian(self, q: np.ndarray) -> np.ndarray:
+        """d tip / d [o_1..o_n, c, delta_1..delta_n] (P, 3, 6n+3), analytic.
 
-        The tip is linear in the link offsets and the tool tip (t += R o_j, tip = t + R_final c), so
-        those columns are exact: the frame rotation where each enters. The axis-rotation columns are
-        central differences, for delta composed on the left of the current axis rotation
-        (Rot(d) Rot(delta_j)), i.e. a small rotation of the current true axis."""
+        Lengths: the tip is linear in the link offsets and the tool tip (t += R o_j,
+        tip = t + R_final c), so their columns are the frame rotations where each enters.
+        Axis rotations (d composed on the left, Rot(d) Rot(delta_j): a small rotation of the current
+        true axis u*, so du* = d x u*, in frame j-1 whose rotation is R_in):
+          prismatic  t += q_j R_in u*            ->  d tip = -q_j [R_in u*]x R_in d
+          revolute   R_in Rot(u*, q_j) w         ->  d tip = [r]x (R_after - R_in) d
+        with r = tip - pivot (Rot(Rot(d) u, q) = Rot(d) Rot(u, q) Rot(d)^T to first order); at
+        q_j = 0 a revolute tilt changes nothing. `geometric_jacobian_fd` is the check."""
         q = np.atleast_2d(np.asarray(q, dtype=float))
         n = self.n
         out = np.zeros((len(q), 3, self.n_geometric()))
         fr = self._frames(q, None)
-        for i in range(n):
-            R_in = (np.broadcast_to(self.base_rotation, (len(q), 3, 3)) if i == 0
-                    else fr["R_after"][:, i - 1])
-            out[:, :, 3 * i:3 * i + 3] = R_in
+        R_in = fr["R_before"]
+        for i, j in enumerate(self.joints):
+            # the offset o_j enters before joint j moves: in frame j-1
+            out[:, :, 3 * i:3 * i + 3] = R_in[:, i]
+            cols = slice(3 * n + 3 + 3 * i, 3 * n + 6 + 3 * i)
+            if j.kind == PRISMATIC:
+                out[:, :, cols] = -q[:, i, None, None] * (skew(fr["u_world"][:, i]) @ R_in[:, i])
+            else:
+                r = fr["tip"] - fr["pivot"][:, i]
+                out[:, :, cols] = skew(r) @ (fr["R_after"][:, i] - R_in[:, i])
         out[:, :, 3 * n:3 * n + 3] = fr["R_final"]
-        for i in range(n):
-            for c in range(3):
-                d = np.zeros((n, 3))
-                d[i, c] = angle_step
-                fp = self.perturbed(d_axes=d).forward(q)
-                fm = self.perturbed(d_axes=-d).forward(q)
-                out[:, :, 3 * n + 3 + 3 * i + c] = (fp - fm) / (2 * angle_step)
         return out
 
-    def geometric_jacobian_fd(self, q: np.ndarray, length_step: float = 1e-3) -> np.ndarray:
-        """The length columns of `geometric_jacobian` by central differences (a test reference)."""
+    def geometric_jacobian_fd(self, q: np.ndarray, length_step: float = 1e-3,
+                              angle_step: float = 1e-6) -> np.ndarray:
+        """`geometric_jacobian` by central differences of `forward` (the test reference): lengths
+        through the geometric vector, axis rotations composed exactly by `perturbed`."""
         q = np.atleast_2d(np.asarray(q, dtype=float))
         n = self.n
-        out = np.zeros((len(q), 3, 3 * n + 3))
+        out = np.zeros((len(q), 3, self.n_geometric()))
         g0 = self.geometric_vector()
         for a in range(3 * n + 3):
             gp, gm = g0.copy(), g0.copy()
@@ -348,6 +355,12 @@ class Chain:
             gm[a] -= length_step
             out[:, :, a] = (self.with_geometric_vector(gp).forward(q)
                             - self.with_geometric_vector(gm).forward(q)) / (2 * length_step)
+        for i in range(n):
+            for c in range(3):
+                d = np.zeros((n, 3))
+                d[i, c] = angle_step
+                out[:, :, 3 * n + 3 + 3 * i + c] = (self.perturbed(d_axes=d).forward(q)
+                                                    - self.perturbed(d_axes=-d).forward(q)) / (2 * angle_step)
         return out
 
     # -- inverse kinematics ------------------------------------------------------------------

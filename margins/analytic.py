@@ -83,15 +83,19 @@ class AnalyticScorer:
         self.grad = np.stack(grads, axis=-1)                # d sdf / d(index * spacing)
         self.surface = surface_points(S, self.grid)
         self.tree = cKDTree(self.surface)
-        self.stats: dict[int, tuple[float, float]] = {}     # flat -> (chi2 factor, p_per_point)
+        # per crop voxel (flat index): chi-square factor, per-point failure probability, in shell
+        self.chi = np.ones(S.size)
+        self.pp = np.zeros(S.size)
+        self.member = np.zeros(S.size, dtype=bool)
         self.evaluations = 0
 
     def _voxel_stats(self, rows: np.ndarray):
         pts = self.grid.index_to_physical(rows)
         G, L = self.tm.model.linear_form(pts)
-        mu = np.einsum("pim,m->pi", G, self.theta_mean) if G.shape[2] else np.zeros((len(rows), 3))
-        cov_s = np.einsum("pim,mn,pjn->pij", G, self.theta_cov, G) if G.shape[2] else np.zeros((len(rows), 3, 3))
-        cov_p = np.einsum("pic,c,pjc->pij", L, self.var, L) if L.shape[2] else np.zeros((len(rows), 3, 3))
+        mu = G @ self.theta_mean if G.shape[2] else np.zeros((len(rows), 3))
+        Gt = np.swapaxes(G, 1, 2)
+        cov_s = (G @ self.theta_cov) @ Gt if G.shape[2] else np.zeros((len(rows), 3, 3))
+        cov_p = (L * self.var) @ np.swapaxes(L, 1, 2) if L.shape[2] else np.zeros((len(rows), 3, 3))
         d = self.grid.direction_matrix
         n = self.grad[tuple(rows.T)] @ d.T                  # physical gradient
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
@@ -107,45 +111,52 @@ class AnalyticScorer:
             f_chi = np.ones(len(rows))
         return f_chi, p_pp
 
-    def _whitened_distance(self, centres: np.ndarray, cov: np.ndarray, k: int = 48) -> np.ndarray:
-        """min over surface points s of sqrt((s - c)^T cov^-1 (s - c)), exactly: only surface points
-        within |x0| sqrt(lmax / lmin) of the Euclidean-nearest x0 can be the minimum. The k nearest
-        surface points are searched for all voxels at once; a ball query serves the few voxels
-        whose bound reaches past them."""
+    def _whitened_distance(self, centres: np.ndarray, cov: np.ndarray, ks=(8, 64, 512)) -> np.ndarray:
+        """min over surface points s of sqrt((s - c)^T cov^-1 (s - c)), exactly. A surface point
+        that beats the best whitened distance d found so far lies within d sqrt(lambda_max) of c,
+        so a search over the k Euclidean-nearest surface points is final when that radius does not
+        reach past the k-th; the voxels where it does are searched again with more points (`ks`),
+        and the few left after that by a ball query."""
         w, v = np.linalg.eigh(cov)
         w = np.maximum(w, 1e-18)
-        k = min(k, len(self.surface))
-        dist, idx = self.tree.query(centres, k=k)
-        dist, idx = dist.reshape(len(centres), k), idx.reshape(len(centres), k)
-        x = np.einsum("pkj,pji->pki", self.surface[idx] - centres[:, None, :], v) / np.sqrt(w)[:, None, :]
-        out = np.sqrt((x ** 2).sum(-1).min(axis=1))
-        radius = dist[:, 0] * np.sqrt(w.max(1) / w.min(1)) + 1e-9
-        for i in np.flatnonzero(radius > dist[:, -1]):
-            cand = self.surface[self.tree.query_ball_point(centres[i], radius[i])]
-            xi = (cand - centres[i]) @ v[i] / np.sqrt(w[i])
+        scale = np.sqrt(w)
+        out = np.full(len(centres), np.inf)
+        todo = np.arange(len(centres))
+        for kk in ks:
+            kk = min(kk, len(self.surface))
+            dist, idx = self.tree.query(centres[todo], k=kk, workers=-1)
+            dist, idx = dist.reshape(len(todo), kk), idx.reshape(len(todo), kk)
+            x = ((self.surface[idx] - centres[todo, None, :]) @ v[todo]) / scale[todo, None, :]
+            out[todo] = np.sqrt((x ** 2).sum(-1).min(axis=1))
+            radius = out[todo] * scale[todo].max(1) + 1e-9
+            todo = todo[(radius > dist[:, -1]) & (kk < len(self.surface))]
+            if len(todo) == 0:
+                return out
+        for i in todo:
+            cand = self.surface[self.tree.query_ball_point(centres[i], out[i] * scale[i].max() + 1e-9)]
+            xi = (cand - centres[i]) @ v[i] / scale[i]
             out[i] = min(out[i], np.sqrt((xi ** 2).sum(1).min()))
         return out
 
     def enter(self, rows: np.ndarray, flat: np.ndarray) -> None:
         if len(rows) == 0:
             return
-        f_chi, p_pp = self._voxel_stats(rows)
-        for f, a, b in zip(flat, f_chi, p_pp):
-            self.stats[int(f)] = (float(a), float(b))
+        self.chi[flat], self.pp[flat] = self._voxel_stats(rows)
+        self.member[flat] = True
 
     def leave(self, flat: np.ndarray) -> None:
-        for f in flat:
-            del self.stats[int(f)]
+        self.member[np.asarray(flat, dtype=np.int64)] = False
 
     def risk(self, flat: np.ndarray) -> np.ndarray:
-        return np.array([1.0 - a * (1.0 - b) for a, b in (self.stats[int(f)] for f in flat)])
+        flat = np.asarray(flat, dtype=np.int64)
+        return 1.0 - self.chi[flat] * (1.0 - self.pp[flat])
 
     @property
     def preservation(self) -> float:
-        if not self.stats:
+        shell = np.flatnonzero(self.member)
+        if len(shell) == 0:
             return 1.0
-        vals = np.array(list(self.stats.values()))
-        return float(vals[:, 0].min() * np.exp(np.log1p(-np.minimum(vals[:, 1], 1.0 - 1e-300)).sum()))
+        return float(self.chi[shell].min() * np.exp(np.log1p(-np.minimum(self.pp[shell], 1.0 - 1e-300)).sum()))
 
     @property
     def in_sample_rank(self) -> float:
@@ -153,3 +164,11 @@ class AnalyticScorer:
 
     def ready(self, p_target: float, n_valid: int) -> bool:
         return self.preservation >= p_target
+
+    @property
+    def stop_estimate(self) -> tuple[float, None]:
+        """The stopping estimate and its trial count (none: it is computed, not sampled)."""
+        return self.preservation, None
+
+    def finish(self) -> None:
+        """Nothing is deferred."""

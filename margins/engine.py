@@ -48,10 +48,14 @@ class Settings:
 
     def validation_count(self, p_target: float) -> int:
         """Independent trials for certification. Default: enough that a margin whose true failure
-        rate is ~80 % of the allowed one certifies (50 / (1 - P*)), and never fewer than `trials`."""
+        rate is ~80 % of the allowed one certifies (50 / (1 - P*)), and for the Monte Carlo engine
+        never fewer than the `trials` its decisions used. The analytic engine decides on no
+        trials (`trials` only sets the sample of its error moments), so the target alone sizes its
+        certification."""
         if self.validation_trials:
             return int(self.validation_trials)
-        return int(max(self.trials, math.ceil(50.0 / (1.0 - p_target))))
+        need = int(math.ceil(50.0 / (1.0 - p_target)))
+        return need if self.method == "analytic" else int(max(self.trials, need))
 
 
 @dataclass
@@ -124,53 +128,93 @@ class MonteCarloScorer:
     """Risk and preservation from Monte Carlo trials: rank on stream A, decide on stream B.
 
     Each voxel's failing trials are computed once, when it enters the shell; the union over the
-    shell is a per-trial count updated as voxels enter and leave."""
+    shell is a per-trial count updated as voxels enter and leave.
+
+    Stream B is evaluated on a prefix of its trials while that already proves B below the target:
+    the failing trials among the first n are failing trials of all N, so 1 - failures(n) / N
+    bounds B's preservation from above. Only when that bound (or the consult rule at it) could
+    pass is the prefix doubled, for every shell voxel, up to all N trials; every decision is
+    therefore the one the full stream gives, at a fraction of B's evaluations early in growth."""
 
     method = "monte_carlo"
+    FIRST_PREFIX = 1024
 
     def __init__(self, tm: TrialModel, settings: Settings):
         self.tm, self.settings = tm, settings
         self.sA = tm.model.stream("rank", settings.trials)
         self.sB = tm.model.stream("stop", settings.trials)
         self.uA, self.uB = ShellUnion(settings.trials), ShellUnion(settings.trials)
+        self.nB = min(settings.trials, self.FIRST_PREFIX)
         self.cache: dict[int, tuple] = {}
         self.evaluations = 0
 
     def enter(self, rows: np.ndarray, flat: np.ndarray) -> None:
         if len(rows) == 0:
             return
-        fa, fb = self.tm.fail_sets(rows, self.sA, self.sB)
-        self.evaluations += 2 * len(rows) * self.settings.trials
+        fa, fb = self.tm.fail_sets(rows, self.sA, self.sB.window(0, self.nB))
+        self.evaluations += len(rows) * (self.settings.trials + self.nB)
         for f, a, b in zip(flat, fa, fb):
-            self.cache[int(f)] = (a, b)
+            self.cache[int(f)] = (a, [b])
             self.uA.add(a)
             self.uB.add(b)
 
     def leave(self, flat: np.ndarray) -> None:
         for f in flat:
-            a, b = self.cache.pop(int(f))
+            a, bs = self.cache.pop(int(f))
             self.uA.remove(a)
-            self.uB.remove(b)
+            for b in bs:
+                self.uB.remove(b)
+
+    def extend(self, n: int) -> None:
+        """Evaluate stream B on trials [nB, n) for every voxel in the shell."""
+        n = min(int(n), self.settings.trials)
+        if n <= self.nB:
+            return
+        keys = list(self.cache)
+        if keys:
+            rows = np.stack(np.unravel_index(np.asarray(keys), self.tm.sdf.shape), axis=1)
+            for f, b in zip(keys, self.tm.fail_sets(rows, self.sB.window(self.nB, n))):
+                self.cache[f][1].append(b)
+                self.uB.add(b)
+            self.evaluations += len(keys) * (n - self.nB)
+        self.nB = n
 
     def risk(self, flat: np.ndarray) -> np.ndarray:
         return np.fromiter((self.cache[int(f)][0].count for f in flat), dtype=np.float64, count=len(flat))
 
     @property
     def preservation(self) -> float:
+        """B's preservation: exact once B runs on all trials, else an upper bound."""
         return self.uB.estimate
+
+    @property
+    def stop_estimate(self) -> tuple[float, int]:
+        """B's preservation estimated on the trials evaluated so far, and their number."""
+        return 1.0 - self.uB.failures_before(self.nB) / self.nB, self.nB
 
     @property
     def in_sample_rank(self) -> float:
         return self.uA.estimate
 
-    def ready(self, p_target: float, n_valid: int) -> bool:
-        """Consult C when B reaches P* and a sample of C's size at B's rate would certify."""
+    def _passes(self, p_target: float, n_valid: int) -> bool:
         if self.preservation < p_target:
             return False
         return (not self.settings.certify
                 or lower_bound(round(self.preservation * n_valid), n_valid, self.settings.confidence)
                 >= p_target)
 
+    def ready(self, p_target: float, n_valid: int) -> bool:
+        """Consult C when B reaches P* and a sample of C's size at B's rate would certify.
+        Both tests increase with B, so failing them at B's upper bound decides for all of B."""
+        while self._passes(p_target, n_valid):
+            if self.nB >= self.settings.trials:
+                return True
+            self.extend(2 * self.nB)
+        return False
+
+    def finish(self) -> None:
+        """B on all trials (for the report when growth ends without consulting C)."""
+        self.extend(self.settings.trials)
 
 @dataclass
 class Level:
@@ -244,15 +288,16 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, p_target, setting
         stop_reason = "max_iterations"
         while True:
             hist = {"iteration": iteration, "level": len(levels), "margin_voxels": int(occupied.sum() - S.sum()),
-                    "shell_voxels": int(len(shell_idx)), "preservation_rank": scorer.in_sample_rank,
-                    "preservation_stop": scorer.preservation}
+                    "shell_voxels": int(len(shell_idx)), "preservation_rank": scorer.in_sample_rank}
             history.append(hist)
+            ready = len(shell_idx) > 0 and scorer.ready(p_now, n_valid)
+            hist["preservation_stop"], hist["stop_trials"] = scorer.stop_estimate
             if progress:
-                progress(name, iteration, scorer.preservation, p_now)
+                progress(name, iteration, hist["preservation_stop"], p_now)
             if len(shell_idx) == 0:
                 stop_reason = "region_exhausted"
                 break
-            if scorer.ready(p_now, n_valid):
+            if ready:
                 if not settings.certify:
                     converged, stop_reason = True, "stop_estimate_reached_target"
                     break
@@ -285,6 +330,7 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, p_target, setting
             # the shell's row order does not matter (ranking ties end on the flat index)
             shell_idx = np.concatenate([np.delete(shell_idx, order[:k], axis=0), new.reshape(-1, 3)])
             iteration += 1
+        scorer.finish()
         if validated_at != iteration:
             # Growth ended without certifying this final shell (iteration cap, region exhausted,
             # or certification off): report its independent estimate anyway; nothing decides on it.

@@ -96,8 +96,9 @@ _INV52 = 2.0 ** -52
 _INV53 = 2.0 ** -53
 _HALFPI = 1.5707963267948966
 
-# Trials per block of the numba kernel (its scratch, 7 x BLOCK numbers, stays in L1).
-BLOCK = 512
+# Trials per block of the numba kernel: its scratch (7 x BLOCK numbers) stays in L1-L2 and the
+# block of theta (m x BLOCK) in L2 while the block is evaluated for many voxels.
+BLOCK = 1024
 ENV = "MARGIN_KERNEL"
 
 # --- elementary functions in plain arithmetic ----------------------------------------------------
@@ -455,8 +456,11 @@ if nb is not None:
             jl = np.empty((3, max(m, 1)), dtype=np.int64)
             gl = np.empty((3, max(m, 1)))
             for job in range(grp * jobs // ngroups, (grp + 1) * jobs // ngroups):
-                p = job // nblk
-                t0 = (job - p * nblk) * BLOCK
+                # block-major: consecutive jobs share a block of trials, so its theta (m x BLOCK)
+                # stays in cache across voxels instead of streaming all of theta per voxel
+                b = job // P
+                p = job - b * P
+                t0 = b * BLOCK
                 vk = vkey[p]
                 p0, p1, p2 = idx[p, 0], idx[p, 1], idx[p, 2]
                 n = min(BLOCK, T - t0)

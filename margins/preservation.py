@@ -12,12 +12,14 @@ from scipy.stats import beta
 
 
 class FailSet:
-    """The failing trials of one voxel: sorted int32 indices, or a packed bitset when denser."""
+    """The failing trials of one voxel among trials [offset, offset + n): sorted int32 indices
+    relative to `offset`, or a packed bitset when denser."""
 
-    __slots__ = ("n", "_idx", "_bits", "count")
+    __slots__ = ("n", "offset", "_idx", "_bits", "count")
 
-    def __init__(self, indices: np.ndarray, n: int):
+    def __init__(self, indices: np.ndarray, n: int, offset: int = 0):
         self.n = int(n)
+        self.offset = int(offset)
         self.count = int(len(indices))
         if self.count * 32 > self.n:  # denser than 1 in 32: a bitset is smaller
             row = np.zeros(self.n, dtype=np.bool_)
@@ -27,13 +29,14 @@ class FailSet:
             self._bits, self._idx = None, np.asarray(indices, dtype=np.int32)
 
     @classmethod
-    def from_row(cls, row: np.ndarray) -> "FailSet":
-        return cls(np.flatnonzero(row), len(row))
+    def from_row(cls, row: np.ndarray, offset: int = 0) -> "FailSet":
+        return cls(np.flatnonzero(row), len(row), offset)
 
     def indices(self) -> np.ndarray:
-        if self._idx is not None:
-            return self._idx
-        return np.flatnonzero(np.unpackbits(self._bits, count=self.n)).astype(np.int32)
+        """Failing trial indices in the whole stream."""
+        idx = self._idx if self._idx is not None else \
+            np.flatnonzero(np.unpackbits(self._bits, count=self.n)).astype(np.int32)
+        return idx + np.int32(self.offset) if self.offset else idx
 
 
 class ShellUnion:
@@ -43,16 +46,22 @@ class ShellUnion:
         self.counts = np.zeros(n_trials, dtype=np.int32)
 
     def add(self, fs: FailSet) -> None:
+        part = self.counts[fs.offset:fs.offset + fs.n]
         if fs._bits is not None:      # dense: add the unpacked row (no index list needed)
-            self.counts += np.unpackbits(fs._bits, count=fs.n)
+            part += np.unpackbits(fs._bits, count=fs.n)
         else:
-            self.counts[fs._idx] += 1
+            part[fs._idx] += 1
 
     def remove(self, fs: FailSet) -> None:
+        part = self.counts[fs.offset:fs.offset + fs.n]
         if fs._bits is not None:
-            self.counts -= np.unpackbits(fs._bits, count=fs.n)
+            part -= np.unpackbits(fs._bits, count=fs.n)
         else:
-            self.counts[fs._idx] -= 1
+            part[fs._idx] -= 1
+
+    def failures_before(self, n: int) -> int:
+        """Failing trials among the first n."""
+        return int(np.count_nonzero(self.counts[:n]))
 
     @property
     def failures(self) -> int:

@@ -30,6 +30,12 @@ class Stream:
     theta: np.ndarray       # (T, m) shared parameters of every source, concatenated
     thresh: np.ndarray      # (T,) burr radius + boundary shift
     key: int                # per-point stream key
+    trial0: int = 0         # index of the first trial (a window of a longer stream)
+
+    def window(self, a: int, b: int) -> "Stream":
+        """Trials [a, b) of this stream, with the very draws they have in the whole stream."""
+        return Stream(self.name, self.round, b - a, self.theta[a:b], self.thresh[a:b], self.key,
+                      self.trial0 + a)
 
 
 class ErrorModel:
@@ -123,7 +129,8 @@ class TrialModel:
             return out
         Gi, Li = form if form is not None else self.index_form(crop_idx)
         damage_kernel(np.ascontiguousarray(crop_idx, dtype=np.float64), self.voxel_ids(crop_idx), Gi,
-                      stream.theta, Li, self.model.fam, self.model.colkey, np.uint64(stream.key), 0,
+                      stream.theta, Li, self.model.fam, self.model.colkey, np.uint64(stream.key),
+                      stream.trial0,
                       np.ascontiguousarray(stream.thresh), self.sdf, self.spacing,
                       np.ascontiguousarray(self.crop.extrude), out)
         return out
@@ -138,5 +145,6 @@ class TrialModel:
             rows = crop_idx[a:a + per]
             form = self.index_form(rows)
             for out, stream in zip(result, streams):
-                out.extend(FailSet.from_row(row) for row in self.damage_matrix(rows, stream, form))
+                out.extend(FailSet.from_row(row, stream.trial0)
+                           for row in self.damage_matrix(rows, stream, form))
         return result[0] if len(streams) == 1 else result

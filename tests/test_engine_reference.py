@@ -7,7 +7,7 @@ from scipy import ndimage
 from scipy.stats import beta
 
 from margins import streams
-from margins.engine import Settings, certify, grow
+from margins.engine import MonteCarloScorer, Settings, certify, grow
 from margins.kernel import point_draws
 from margins.preservation import FailSet, ShellUnion, lower_bound, trials_to_certify, upper_bound
 from margins.trial import TrialModel
@@ -73,15 +73,29 @@ def mixed_case():
     return grid, mask, synth.model(sources, seed=11)
 
 
-def test_engine_equals_full_resimulation(mixed_case):
+@pytest.mark.parametrize("prefix", [None, 40])
+def test_engine_equals_full_resimulation(mixed_case, monkeypatch, prefix):
+    """Identical to the reference; also when stream B starts on a 40-trial prefix (the upper
+    bound from a prefix only ever rules out stopping, so no decision changes) - and then B
+    costs fewer evaluations."""
     grid, mask, model = mixed_case
     st = Settings(trials=600, seed=11, add_fraction=0.1, certify=False, max_iterations=60)
+    if prefix:
+        monkeypatch.setattr(MonteCarloScorer, "FIRST_PREFIX", prefix)
     res = grow("m", mask, grid, model, 0.95, st)
     ref_margin, ref_it, ref_stop, ref_rank = reference_margin(mask, grid, model, 0.95, st, res.crop)
     assert res.iterations == ref_it > 3
     assert np.array_equal(res.margin, ref_margin)
     assert res.in_sample_stop == ref_stop
     assert res.in_sample_rank == ref_rank
+    trials_b = [h["stop_trials"] for h in res.history]
+    assert trials_b == sorted(trials_b) and trials_b[-1] == 600
+    entered = res.history[-1]["margin_voxels"] + res.history[-1]["shell_voxels"]
+    full = 2 * 600 * entered + len(res.shell) * st.validation_count(0.95)   # A, B, final check
+    if prefix:
+        assert trials_b[0] == prefix and res.evaluations < full - 0.1 * 600 * entered
+    else:
+        assert res.evaluations == full
 
 
 def test_same_seed_same_voxels_any_thread_count(mixed_case):

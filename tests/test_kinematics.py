@@ -215,16 +215,28 @@ def test_rotation_helpers():
     assert np.allclose(axis_angle_matrix(np.array([0.0, 0.0, 1.0]), np.array(np.pi / 2)) @ [1, 0, 0], [0, 1, 0])
 
 
-def test_geometric_length_columns_are_exact():
-    """The link-offset and tool-tip columns (the frame rotations) equal central differences."""
-    from errormodels.robot import Robot, RobotConfig
-    from errormodels.base import SourceContext
-    from tests.synth import preset_source
-    robot = Robot(RobotConfig(**preset_source("robot")), SourceContext(grid=None))
+@pytest.mark.parametrize("turn", [None, 0.4])
+def test_geometric_jacobian_equals_central_differences(turn):
+    """Every column (link offsets, tool tip, axis rotations of the prismatic and the revolute
+    joints) equals central differences of the forward kinematics, with tilted axes: the preset
+    robot as configured, and a chain whose revolute joint is turned (so its tilt matters)."""
     rng = np.random.default_rng(3)
-    pts = rng.uniform(-15, 15, (40, 3))
-    q = robot.joint_values(pts)
-    chain = robot.chain.perturbed(d_axes=rng.normal(0, 1e-3, (robot.chain.n, 3)))  # tilted axes too
+    if turn is None:
+        from errormodels.robot import Robot, RobotConfig
+        from errormodels.base import SourceContext
+        from tests.synth import preset_source
+        robot = Robot(RobotConfig(**preset_source("robot")), SourceContext(grid=None))
+        chain, q = robot.chain, robot.joint_values(rng.uniform(-15, 15, (40, 3)))
+    else:
+        chain = mastoid_chain()
+        q = chain.inverse(cube_points(40), RedundancyRule("fixed", (turn,)))
+    chain = chain.perturbed(d_axes=rng.normal(0, 1e-3, (chain.n, 3)))
     n = chain.n
-    exact = chain.geometric_jacobian(q)[:, :, :3 * n + 3]
-    assert np.allclose(exact, chain.geometric_jacobian_fd(q), atol=1e-7)
+    exact = chain.geometric_jacobian(q)
+    fd = chain.geometric_jacobian_fd(q)
+    assert np.allclose(exact[:, :, :3 * n + 3], fd[:, :, :3 * n + 3], atol=1e-7)
+    for i in range(n):
+        cols = slice(3 * n + 3 + 3 * i, 3 * n + 6 + 3 * i)
+        assert np.abs(exact[:, :, cols] - fd[:, :, cols]).max() < 1e-6
+        if chain.joints[i].kind == PRISMATIC or turn:
+            assert np.abs(exact[:, :, cols]).max() > 0.1    # mm/rad: a tilt moves the tip
