@@ -25,9 +25,10 @@ Sections
   per second and the peak of traced (numpy) memory.
 
 Cases: ``sphere`` (a 3 mm sphere, shared Gaussian + per-point Gaussian + per-point uniform),
-``temporal_bone_gaussian`` (sample_cases/temporal_bone with configs/gaussian_setup.yaml) and
+``temporal_bone_gaussian`` (sample_cases/temporal_bone with configs/gaussian_setup.yaml),
 ``temporal_bone_preset`` (the same with configs/bone_attached_mastoidectomy.yaml; skipped with a
-note when that file does not exist).
+note when that file does not exist) and ``temporal_bone_preset_analytic`` (that case with
+``simulation.method: analytic``: covariance propagation, then the Monte Carlo certification).
 """
 
 from __future__ import annotations
@@ -54,7 +55,7 @@ if str(ROOT) not in sys.path:          # `python benchmarks/run.py` from any fol
 SAMPLE = ROOT / "sample_cases" / "temporal_bone" / "case.yaml"
 GAUSSIAN = ROOT / "configs" / "gaussian_setup.yaml"
 PRESET = ROOT / "configs" / "bone_attached_mastoidectomy.yaml"
-CASES = ("sphere", "temporal_bone_gaussian", "temporal_bone_preset")
+CASES = ("sphere", "temporal_bone_gaussian", "temporal_bone_preset", "temporal_bone_preset_analytic")
 PHASES = ("load", "sdf", "sampling", "hits", "fail_sets", "growth", "certification", "maps",
           "writing")
 
@@ -204,7 +205,7 @@ def build_case(name: str, folder: Path) -> tuple[Path | None, str]:
                 "structures": [{"name": "sphere", "label": 1, "preservation": 0.99}],
                 "errors": SPHERE_BUDGET, "simulation": {"trials": 20000, "seed": 0}}
         return _write_yaml(folder / "case.yaml", data), "3 mm sphere, 0.25 mm voxels, shared + per-point"
-    if name in ("temporal_bone_gaussian", "temporal_bone_preset"):
+    if name in ("temporal_bone_gaussian", "temporal_bone_preset", "temporal_bone_preset_analytic"):
         errors = GAUSSIAN if name == "temporal_bone_gaussian" else PRESET
         if not errors.exists():
             return None, f"{errors.relative_to(ROOT)} does not exist yet: case skipped"
@@ -212,6 +213,9 @@ def build_case(name: str, folder: Path) -> tuple[Path | None, str]:
         for key in ("image", "labels"):
             data[key] = str((SAMPLE.parent / data[key]).resolve())
         data["errors"] = str(errors)
+        if name.endswith("_analytic"):
+            data.setdefault("simulation", {})["method"] = "analytic"
+            return _write_yaml(folder / "case.yaml", data), f"sample temporal bone, {errors.name}, analytic"
         return _write_yaml(folder / "case.yaml", data), f"sample temporal bone, {errors.name}"
     raise ValueError(f"unknown case {name!r} (cases: {', '.join(CASES)})")
 

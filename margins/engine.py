@@ -117,11 +117,9 @@ def certify(trial_model: TrialModel, shell_idx: np.ndarray, n: int, round_: int,
             confidence: float) -> Certification:
     """Preservation of the shell on the fresh stream C_round, with its one-sided lower bound."""
     stream = trial_model.model.stream("certify", n, round_)
-    union = ShellUnion(n)
-    for fs in trial_model.fail_sets(shell_idx, stream):
-        union.add(fs)
-    lb = lower_bound(union.preserved, n, confidence)
-    return Certification(n, union.preserved, union.estimate, lb, confidence, lb >= p_target, round_)
+    preserved = int(n - np.count_nonzero(trial_model.union_failures(shell_idx, stream)))
+    lb = lower_bound(preserved, n, confidence)
+    return Certification(n, preserved, preserved / n, lb, confidence, lb >= p_target, round_)
 
 
 class MonteCarloScorer:

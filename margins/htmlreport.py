@@ -204,7 +204,7 @@ def thickness_figure(sp) -> bytes:
     ax.set_ylabel("shell voxels", fontsize=9)
     ax.set_title(f"{sp.structure.name}: thickness ({len(t)} shell voxels)", fontsize=10)
     ax.tick_params(labelsize=8)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.14, right=0.97, bottom=0.15, top=0.9)   # fixed: no second draw
     return png_bytes(fig)
 
 
@@ -219,10 +219,12 @@ def convergence_figure(sp, trials: int) -> bytes:
     fig = _figure(5.8, 3.4)
     ax = fig.add_subplot(1, 1, 1)
     it = [h["iteration"] for h in hist]
+    analytic = getattr(r, "method", "monte_carlo") == "analytic"
     ax.plot(it, [clip(h["preservation_stop"]) for h in hist], "-o", ms=2.5, color="black",
-            label="stop stream (decides)")
-    ax.plot(it, [clip(h["preservation_rank"]) for h in hist], "--", color="grey", lw=1,
-            label="rank stream")
+            label="analytic preservation (decides)" if analytic else "stop stream (decides)")
+    if not analytic:     # the analytic engine ranks on the same figures
+        ax.plot(it, [clip(h["preservation_rank"]) for h in hist], "--", color="grey", lw=1,
+                label="rank stream")
     targets = list(getattr(r, "targets", None) or [r.p_target])
     for n, p in enumerate(targets):
         ax.axhline(p, color="tab:green", lw=1.2, ls="-" if p == max(targets) else ":",
@@ -264,7 +266,7 @@ def convergence_figure(sp, trials: int) -> bytes:
     ax.set_title(f"{sp.structure.name}: convergence ({r.stop_reason})", fontsize=10)
     ax.tick_params(labelsize=7)
     ax.legend(fontsize=7, loc="lower right")
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.17, right=0.97, bottom=0.15, top=0.9)   # fixed: no second draw
     return png_bytes(fig)
 
 

@@ -36,7 +36,7 @@ its ~1.5 % slow draws need a scalar pass, and it was no faster here).
 
 Two implementations
 -------------------
-The numba kernel (default) works on blocks of `BLOCK` trials of one voxel, in loops LLVM turns
+The numba kernel (default) works on blocks of trials of one voxel, in loops LLVM turns
 into AVX-512/AVX2 code (shared part, hashes and draws, trilinear SDF and the test). With
 ``MARGIN_KERNEL=numpy`` a pure numpy implementation of the same arithmetic runs instead (no numba
 on that path, some 20 times slower). Both evaluate every floating-point operation in the same
@@ -96,9 +96,15 @@ _INV52 = 2.0 ** -52
 _INV53 = 2.0 ** -53
 _HALFPI = 1.5707963267948966
 
-# Trials per block of the numba kernel: its scratch (7 x BLOCK numbers) stays in L1-L2 and the
-# block of theta (m x BLOCK) in L2 while the block is evaluated for many voxels.
-BLOCK = 1024
+# Trials per block of the numba kernel (its scratch is 7 x block numbers). While a stream's theta
+# fits in cache, a voxel's blocks run in turn (voxel-major, 512 trials: scratch in L1, the SDF
+# around the voxel hot). A larger theta (the robot preset: 62 parameters x 20 000 trials, 10 MB)
+# would stream from L3 for every voxel; then a block of it (m x 1024 numbers, 0.5 MB) stays in L2
+# and is evaluated for many voxels in turn (block-major). Measured on the reference machine
+# (benchmarks/README.md); the order changes no result.
+BLOCK = 512
+BLOCK_WIDE = 1024
+WIDE_THETA_BYTES = 4 << 20
 ENV = "MARGIN_KERNEL"
 
 # --- elementary functions in plain arithmetic ----------------------------------------------------
@@ -425,7 +431,7 @@ if nb is not None:
 
     @nb.njit(cache=True, parallel=True)
     def _damage_numba(idx, vkey, Gi, thetaT, Li, fam, colkey, colkey2, trial0, thresh, sdf,
-                      spacing, extrude, out):
+                      spacing, extrude, out, block, block_major):
         P = idx.shape[0]
         m = thetaT.shape[0]
         T = thetaT.shape[1]
@@ -442,28 +448,30 @@ if nb is not None:
         x1hi = 0.0 if extrude[1, 1] else 1.0
         x2lo = 0.0 if extrude[2, 0] else 1.0
         x2hi = 0.0 if extrude[2, 1] else 1.0
-        nblk = (T + BLOCK - 1) // BLOCK
+        nblk = (T + block - 1) // block
         jobs = P * nblk                       # (voxel, block of trials) pairs, in groups per task
         ngroups = min(jobs, 1024)
         for grp in nb.prange(ngroups):
-            e0 = np.empty(BLOCK)
-            e1 = np.empty(BLOCK)
-            e2 = np.empty(BLOCK)
-            base = np.empty(BLOCK, dtype=np.uint64)
-            xs = np.empty(BLOCK)
-            ys = np.empty(BLOCK)
-            zs = np.empty(BLOCK)
+            e0 = np.empty(block)
+            e1 = np.empty(block)
+            e2 = np.empty(block)
+            base = np.empty(block, dtype=np.uint64)
+            xs = np.empty(block)
+            ys = np.empty(block)
+            zs = np.empty(block)
             jl = np.empty((3, max(m, 1)), dtype=np.int64)
             gl = np.empty((3, max(m, 1)))
             for job in range(grp * jobs // ngroups, (grp + 1) * jobs // ngroups):
-                # block-major: consecutive jobs share a block of trials, so its theta (m x BLOCK)
-                # stays in cache across voxels instead of streaming all of theta per voxel
-                b = job // P
-                p = job - b * P
-                t0 = b * BLOCK
+                if block_major != 0:  # consecutive jobs share a block of trials (and its theta)
+                    b = job // P
+                    p = job - b * P
+                else:                 # consecutive jobs are one voxel's blocks
+                    p = job // nblk
+                    b = job - p * nblk
+                t0 = b * block
                 vk = vkey[p]
                 p0, p1, p2 = idx[p, 0], idx[p, 1], idx[p, 2]
-                n = min(BLOCK, T - t0)
+                n = min(block, T - t0)
                 # shared part e_a = sum_j Gi[p, a, j] theta[t, j], in the order j = 0, 1, ... as
                 # numpy sums it, skipping Gi == 0 (affine sources are sparse: ~1/3 non-zero)
                 c0 = c1 = c2 = 0
@@ -621,8 +629,10 @@ def damage_kernel(idx, vids, Gi, theta, Li, fam, colkey, skey, trial0, thresh, s
         _damage_numpy(idx, vkey, Gi, theta, Li, fam, colkey, int(trial0), thresh, sdf, spacing,
                       extrude, out)
         return
+    wide = theta.nbytes > WIDE_THETA_BYTES
     _damage_numba(idx, vkey, Gi, np.ascontiguousarray(theta.T), Li, fam, colkey, _second_keys(colkey),
-                  np.int64(trial0), thresh, sdf, spacing, extrude, out)
+                  np.int64(trial0), thresh, sdf, spacing, extrude, out,
+                  np.int64(BLOCK_WIDE if wide else BLOCK), np.int64(wide))
 
 
 def point_draws(vids, trials, fam, colkey, skey, kernel: str | None = None) -> np.ndarray:

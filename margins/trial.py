@@ -117,8 +117,7 @@ class TrialModel:
     def index_form(self, crop_idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The voxels' linear form (Gi, Li) in crop index units."""
         G, L = self.model.linear_form(self.crop.grid.index_to_physical(crop_idx))
-        return (np.ascontiguousarray(np.einsum("ij,pjm->pim", self.minv, G)),
-                np.ascontiguousarray(np.einsum("ij,pjd->pid", self.minv, L)))
+        return np.ascontiguousarray(self.minv @ G), np.ascontiguousarray(self.minv @ L)
 
     def damage_matrix(self, crop_idx: np.ndarray, stream: Stream, form=None) -> np.ndarray:
         """Boolean (P, T): voxel p targeted in trial t damages the structure."""
@@ -148,3 +147,13 @@ class TrialModel:
                 out.extend(FailSet.from_row(row, stream.trial0)
                            for row in self.damage_matrix(rows, stream, form))
         return result[0] if len(streams) == 1 else result
+
+    def union_failures(self, crop_idx: np.ndarray, stream: Stream) -> np.ndarray:
+        """Boolean (T,): the trials of `stream` in which some voxel of `crop_idx` fails (the shell's
+        union, without keeping any voxel's set)."""
+        crop_idx = np.asarray(crop_idx).reshape(-1, 3)
+        failed = np.zeros(stream.n_trials, dtype=bool)
+        per = max(1, CHUNK_PAIRS // max(1, stream.n_trials))
+        for a in range(0, len(crop_idx), per):
+            failed |= self.damage_matrix(crop_idx[a:a + per], stream).any(axis=0)
+        return failed

@@ -164,7 +164,8 @@ def test_clopper_pearson_bounds_match_scipy_beta():
 
 def test_fail_sets_and_union_are_exact():
     rng = np.random.default_rng(0)
-    rows = rng.random((30, 1000)) < rng.random((30, 1))   # sparse and dense rows
+    rows = rng.random((30, 1000)) < rng.random((30, 1)) * np.where(np.arange(30) % 2, 1.0, 0.03)[:, None]
+    assert {bool(c * 32 > 1000) for c in rows.sum(1)} == {True, False}    # sparse and dense rows
     sets = [FailSet.from_row(r) for r in rows]
     for fs, r in zip(sets, rows):
         assert np.array_equal(fs.indices(), np.flatnonzero(r)) and fs.count == r.sum()
@@ -174,3 +175,11 @@ def test_fail_sets_and_union_are_exact():
     for fs in sets[:10]:
         u.remove(fs)
     assert u.failures == rows[10:].any(axis=0).sum()
+    # a window of trials [500, 1000): indices and union land on the whole stream's trials
+    late = [FailSet.from_row(r, offset=500) for r in rows[:, 500:]]
+    w = ShellUnion(1000)
+    for k, fs in enumerate(late):
+        w.add(fs)
+        assert np.array_equal(fs.indices(), 500 + np.flatnonzero(rows[k, 500:]))
+    assert np.array_equal(w.counts[:500], np.zeros(500)) and np.array_equal(w.counts[500:], rows[:, 500:].sum(0))
+    assert w.failures_before(500) == 0 and w.failures_before(1000) == rows[:, 500:].any(0).sum()

@@ -64,8 +64,10 @@ def displaced(case):
     return case["idx"][:, None, :] + e
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_numpy_fallback_gives_bit_identical_damage(seed):
+@pytest.mark.parametrize("seed,order", [(0, "voxel-major"), (1, "voxel-major"), (0, "block-major")])
+def test_numpy_fallback_gives_bit_identical_damage(seed, order, monkeypatch):
+    if order == "block-major":         # the order (and block size) used for large theta
+        monkeypatch.setattr(K, "WIDE_THETA_BYTES", 0)
     case = kernel_case(seed)
     q = displaced(case)
     n = np.array(case["sdf"].shape) - 1
@@ -82,9 +84,12 @@ def test_numpy_fallback_gives_bit_identical_damage(seed):
     assert np.array_equal(run(case, "numba", extrude=~case["extrude"]), other)
 
 
-def test_trial_offset_and_block_boundaries_do_not_change_draws():
+def test_trial_offset_and_block_boundaries_do_not_change_draws(monkeypatch):
     case = kernel_case(2, T=1300)
     full = run(case, "numba")
+    monkeypatch.setattr(K, "WIDE_THETA_BYTES", 0)
+    assert np.array_equal(run(case, "numba"), full)    # the other order and block size
+    monkeypatch.undo()
     s = 517                                            # not a multiple of the block
     part = run(case, "numba", theta=case["theta"][s:], thresh=case["thresh"][s:], trial0=s)
     assert np.array_equal(full[:, s:], part)
