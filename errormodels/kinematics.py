@@ -301,17 +301,18 @@ class Chain:
         """d tip / d q for the real joints, (P, 3, n)."""
         return self.full_jacobian(q)[:, :, self.real_columns()]
 
-    def compliance(self, q: np.ndarray, stiffness: np.ndarray) -> np.ndarray:
+    def compliance(self, q: np.ndarray, stiffness: np.ndarray, J: np.ndarray | None = None) -> np.ndarray:
         """C = J chi^-1 J^T (P, 3, 3) in mm/N for the full diagonal stiffness `stiffness` (n_full,)
-        (N/mm for prismatic motion, N mm/rad for rotations; inf or 0 compliance = rigid). D 4, 11."""
+        (N/mm for prismatic motion, N mm/rad for rotations; inf or 0 compliance = rigid). D 4, 11.
+        `J`: `full_jacobian(q)` when the caller has it already."""
         k = np.asarray(stiffness, dtype=float)
         if k.shape != (self.n_full,):
             raise ValueError(f"need {self.n_full} stiffness values (real + virtual joints), got {k.shape}")
         if np.any(k <= 0):
             raise ValueError("stiffness values must be > 0 (use inf for a rigid direction)")
         inv = np.where(np.isinf(k), 0.0, 1.0 / k)
-        J = self.full_jacobian(q)
-        return np.einsum("pik,k,pjk->pij", J, inv, J)
+        J = self.full_jacobian(q) if J is None else J
+        return (J * inv) @ np.swapaxes(J, 1, 2)
 
     def geometric_jacobian(self, q: np.ndarray) -> np.ndarray:
         """d tip / d [o_1..o_n, c, delta_1..delta_n] (P, 3, 6n+3), analytic.

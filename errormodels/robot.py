@@ -452,10 +452,10 @@ class Robot(ErrorSource):
         frac = np.clip((hu - h0) / (h1 - h0), 0.0, 1.0)
         return self.force * (f0 + (f1 - f0) * frac)
 
-    def _robot_compliance(self, chain: Chain, q: np.ndarray) -> np.ndarray:
+    def _robot_compliance(self, chain: Chain, q: np.ndarray, J: np.ndarray | None = None) -> np.ndarray:
         if not self.has_compliance:
             return np.zeros((len(q), 3, 3))
-        return chain.compliance(q, self.stiffness)
+        return chain.compliance(q, self.stiffness, J)
 
     def _linear(self, points: np.ndarray) -> dict:
         points = np.atleast_2d(np.asarray(points, dtype=float))
@@ -464,7 +464,8 @@ class Robot(ErrorSource):
             return self._cache_val
         q = self.joint_values(points)
         P = len(points)
-        Jq = self.chain.joint_jacobian(q)
+        Jfull = self.chain.full_jacobian(q)
+        Jq = Jfull[:, :, self.chain.real_columns()]
         G = np.zeros((P, 3, self.shared_dim))
         G[:, :, self._slices["home"]] = Jq[:, :, self.home_index]
         if len(self.geo_index):
@@ -489,7 +490,7 @@ class Robot(ErrorSource):
                 L[:, idx, np.arange(len(idx))] = self.async_bound[idx]
                 terms.append(PointTerm("uniform", L))
             elif t == "force":
-                C = self._robot_compliance(self.chain, q)
+                C = self._robot_compliance(self.chain, q, Jfull)
                 if self.attachment is not None:
                     C = C + self.attachment.tip_compliance(points)
                 terms.append(PointTerm("sphere", C * self.force_magnitude(points)[:, None, None]))
