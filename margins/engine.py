@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -235,12 +235,16 @@ class Level:
 
 
 def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, p_target, settings: Settings,
-         target: np.ndarray | None = None, progress=None, method: str = "monte_carlo") -> StructureResult:
+         target: np.ndarray | None = None, progress=None, method: str | None = None) -> StructureResult:
     """Plan the margin of one structure (`mask` on the image grid).
 
     `p_target` is one preservation or a list of nested levels (inner = less strict); each level
-    is grown from the previous one and certified on its own. `method`: 'monte_carlo' or
-    'analytic' (margins.analytic: covariance propagation; certification stays Monte Carlo)."""
+    is grown from the previous one and certified on its own. `method` (default: settings.method):
+    'monte_carlo' or 'analytic' (margins.analytic: covariance propagation; certification stays
+    Monte Carlo, sized as `Settings.validation_count` says for that engine)."""
+    method = method or settings.method
+    if method != settings.method:       # one switch: the engine also sizes its certification
+        settings = replace(settings, method=method)
     targets = sorted(float(p) for p in np.atleast_1d(p_target))
     t0 = time.perf_counter()
     timings = {}
@@ -329,6 +333,7 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, p_target, setting
             shell_idx = np.concatenate([np.delete(shell_idx, order[:k], axis=0), new.reshape(-1, 3)])
             iteration += 1
         scorer.finish()
+        history[-1]["preservation_stop"], history[-1]["stop_trials"] = scorer.stop_estimate
         if validated_at != iteration:
             # Growth ended without certifying this final shell (iteration cap, region exhausted,
             # or certification off): report its independent estimate anyway; nothing decides on it.

@@ -221,7 +221,8 @@ def convergence_figure(sp, trials: int) -> bytes:
     it = [h["iteration"] for h in hist]
     analytic = getattr(r, "method", "monte_carlo") == "analytic"
     ax.plot(it, [clip(h["preservation_stop"]) for h in hist], "-o", ms=2.5, color="black",
-            label="analytic preservation (decides)" if analytic else "stop stream (decides)")
+            label="analytic preservation (decides)" if analytic
+            else "stop stream (decides; far from the target, on its first trials)")
     if not analytic:     # the analytic engine ranks on the same figures
         ax.plot(it, [clip(h["preservation_rank"]) for h in hist], "--", color="grey", lw=1,
                 label="rank stream")

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import base64
 import html
-import inspect
 import io
 import json
 import math
@@ -131,11 +130,6 @@ def variants(names: list[str], scaled: bool) -> list[Variant]:
     return out
 
 
-def _grow_kwargs(settings) -> dict:
-    return {"method": getattr(settings, "method", "monte_carlo")} \
-        if "method" in inspect.signature(grow).parameters else {}
-
-
 def plan_structures(case, model: ErrorModel, settings) -> list[dict]:
     """Grow every structure's margin under `model`; figures per structure."""
     vv = case.grid.voxel_volume_mm3
@@ -144,7 +138,7 @@ def plan_structures(case, model: ErrorModel, settings) -> list[dict]:
         levels = list(getattr(s, "levels", None) or [s.preservation])
         p = levels if len(levels) > 1 else levels[0]
         t0 = time.perf_counter()
-        res = grow(s.name, s.mask, case.grid, model, p, settings, case.target, None, **_grow_kwargs(settings))
+        res = grow(s.name, s.mask, case.grid, model, p, settings, case.target)
         values, _ = thickness(res)
         v = res.validation
         n = int(res.margin.sum())

@@ -34,6 +34,8 @@ class Stream:
 
     def window(self, a: int, b: int) -> "Stream":
         """Trials [a, b) of this stream, with the very draws they have in the whole stream."""
+        if not 0 <= a <= b <= self.n_trials:
+            raise ValueError(f"window [{a}, {b}) outside the stream's {self.n_trials} trials")
         return Stream(self.name, self.round, b - a, self.theta[a:b], self.thresh[a:b], self.key,
                       self.trial0 + a)
 
@@ -87,7 +89,8 @@ class ErrorModel:
         G, L = self.linear_form(points)
         e = np.einsum("pim,tm->tpi", G, stream.theta)
         if L.shape[2]:
-            xi = point_draws(vids, np.arange(stream.n_trials), self.fam, self.colkey, stream.key)
+            xi = point_draws(vids, stream.trial0 + np.arange(stream.n_trials), self.fam, self.colkey,
+                             stream.key)
             e = e + np.einsum("pid,tpd->tpi", L, xi)
         return e
 

@@ -45,6 +45,9 @@ def test_analytic_and_monte_carlo_margins_agree(case):
     assert abs(va - vm) <= 0.15 * vm, (vm, va)
     # the analytic margin is certified by Monte Carlo on an independent stream
     assert an.validation is not None and an.certified and an.validation.lower_bound >= 0.99
+    # certification sized by the engine that ran: 50 / (1 - P*) for the analytic one, never
+    # fewer than the decision trials for Monte Carlo
+    assert an.validation.trials == 5000 and mc.validation.trials == 6000
 
 
 def test_analytic_sphere_hits_the_chi2_radius():
