@@ -188,7 +188,7 @@ class MonteCarloScorer:
     @property
     def stop_estimate(self) -> tuple[float, int]:
         """B's preservation estimated on the trials evaluated so far, and their number."""
-        return 1.0 - self.uB.failures_before(self.nB) / self.nB, self.nB
+        return (self.nB - self.uB.failures_before(self.nB)) / self.nB, self.nB   # as ShellUnion.estimate
 
     @property
     def in_sample_rank(self) -> float:

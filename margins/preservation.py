@@ -32,12 +32,6 @@ class FailSet:
     def from_row(cls, row: np.ndarray, offset: int = 0) -> "FailSet":
         return cls(np.flatnonzero(row), len(row), offset)
 
-    def indices(self) -> np.ndarray:
-        """Failing trial indices in the whole stream."""
-        idx = self._idx if self._idx is not None else \
-            np.flatnonzero(np.unpackbits(self._bits, count=self.n)).astype(np.int32)
-        return idx + np.int32(self.offset) if self.offset else idx
-
 
 class ShellUnion:
     """Per-trial number of failing shell voxels; a trial fails when its count is positive."""

@@ -224,54 +224,6 @@ def seg_nrrd_bytes(segs: list[Segment], grid, compresslevel: int = 1) -> bytes:
     return ("\n".join(head) + "\n\n").encode("ascii") + gzip.compress(raw, compresslevel=compresslevel, mtime=0)
 
 
-def read_seg_nrrd(path: Path) -> tuple[dict, dict, np.ndarray]:
-    """Parse a .seg.nrrd written as above (raw or gzip, uint8): (fields, key-values, data) with
-    data shaped (layers, i, j, k) in the Grid convention."""
-    blob = Path(path).read_bytes()
-    end = blob.index(b"\n\n")
-    lines = blob[:end].decode("ascii").splitlines()
-    if not lines[0].startswith("NRRD"):
-        raise ValueError("not a NRRD file")
-    fields, kv = {}, {}
-    for ln in lines[1:]:
-        if ln.startswith("#") or not ln.strip():
-            continue
-        if ":=" in ln:
-            k, v = ln.split(":=", 1)
-            kv[k] = v
-        else:
-            k, v = ln.split(":", 1)
-            fields[k.strip()] = v.strip()
-    payload = blob[end + 2:]
-    if fields.get("encoding") in ("gzip", "gz"):
-        payload = gzip.decompress(payload)
-    elif fields.get("encoding") != "raw":
-        raise ValueError(f"unsupported encoding {fields.get('encoding')}")
-    if fields["type"] not in ("unsigned char", "uchar", "uint8"):
-        raise ValueError(f"unsupported type {fields['type']}")
-    sizes = [int(v) for v in fields["sizes"].split()]
-    arr = np.frombuffer(payload, dtype=np.uint8).reshape(sizes[::-1])
-    if len(sizes) == 3:
-        arr = np.transpose(arr, (2, 1, 0))[None]
-    else:
-        arr = np.transpose(arr, (3, 2, 1, 0))
-    return fields, kv, np.ascontiguousarray(arr)
-
-
-def seg_segments(kv: dict) -> list[dict]:
-    """The SegmentN_ entries of a .seg.nrrd, in index order."""
-    out = []
-    n = 0
-    while f"Segment{n}_ID" in kv:
-        p = f"Segment{n}_"
-        out.append({"id": kv[p + "ID"], "name": kv[p + "Name"],
-                    "colour": tuple(float(v) for v in kv[p + "Color"].split()),
-                    "label_value": int(kv[p + "LabelValue"]), "layer": int(kv[p + "Layer"]),
-                    "extent": [int(v) for v in kv[p + "Extent"].split()], "tags": kv.get(p + "Tags", "")})
-        n += 1
-    return out
-
-
 def write_viewer_files(plan, folder: Path) -> list[str]:
     """Write every viewer file of `plan` into `folder` (the plan's temporary output folder)."""
     folder = Path(folder)

@@ -125,17 +125,23 @@ def test_nested_levels_must_increase(tmp_path):
 
 
 def test_nested_levels_in_the_slicer_segmentation(tmp_path):
-    from margins.viewers import read_seg_nrrd, seg_segments
+    import SimpleITK as sitk
     case = ck.write_case(tmp_path, structures=[{"name": "nerve", "label": 2, "preservation": [0.8, 0.95]}],
                          simulation={"trials": 600, "validation_trials": 2000})
     r = runner.invoke(app, ["plan", str(case), "--quiet"])
     assert r.exit_code == 0, r.output
     out = next((tmp_path / "out").iterdir())
-    _, kv, data = read_seg_nrrd(out / "plan.seg.nrrd")
-    segs = seg_segments(kv)
-    names = [s["name"] for s in segs]
+    img = sitk.ReadImage(str(out / "plan.seg.nrrd"))          # ITK's NRRD reader, as Slicer's
+    arr = sitk.GetArrayFromImage(img)                           # (k, j, i[, layer])
+    data = np.transpose(arr, (2, 1, 0))[None] if arr.ndim == 3 else np.transpose(arr, (3, 2, 1, 0))
+    names, n = {}, 0
+    while img.HasMetaDataKey(f"Segment{n}_Name"):
+        names[img.GetMetaData(f"Segment{n}_Name")] = n
+        n += 1
     assert "margin_nerve_level1" in names and "margin_nerve_level2" in names
     levels = np.asanyarray(nib.load(str(out / "margin_nerve_levels.nii.gz")).dataobj)
     for k in (1, 2):
-        seg = segs[names.index(f"margin_nerve_level{k}")]
-        assert np.array_equal(data[seg["layer"]] == seg["label_value"], levels == k)
+        p = f"Segment{names[f'margin_nerve_level{k}']}_"
+        layer, value = int(img.GetMetaData(p + "Layer")), int(img.GetMetaData(p + "LabelValue"))
+        assert (levels == k).any()
+        assert np.array_equal(data[layer] == value, levels == k)

@@ -1,5 +1,7 @@
 """The engine against a plain, obviously right, slow reference; determinism; certification."""
 
+from dataclasses import replace
+
 import numba
 import numpy as np
 import pytest
@@ -96,6 +98,13 @@ def test_engine_equals_full_resimulation(mixed_case, monkeypatch, prefix):
         assert trials_b[0] == prefix and res.evaluations < full - 0.1 * 600 * entered
     else:
         assert res.evaluations == full
+    # stopped by the iteration cap far from the target: B is completed for the report, and the
+    # last history entry shows the exact figure
+    capped = grow("m", mask, grid, model, 0.95, replace(st, max_iterations=2))
+    assert capped.stop_reason == "max_iterations" and capped.history[-1]["stop_trials"] == 600
+    assert capped.history[-1]["preservation_stop"] == capped.in_sample_stop < 0.95
+    if prefix:
+        assert capped.history[0]["stop_trials"] == prefix
 
 
 def test_same_seed_same_voxels_any_thread_count(mixed_case):
@@ -167,19 +176,21 @@ def test_fail_sets_and_union_are_exact():
     rows = rng.random((30, 1000)) < rng.random((30, 1)) * np.where(np.arange(30) % 2, 1.0, 0.03)[:, None]
     assert {bool(c * 32 > 1000) for c in rows.sum(1)} == {True, False}    # sparse and dense rows
     sets = [FailSet.from_row(r) for r in rows]
-    for fs, r in zip(sets, rows):
-        assert np.array_equal(fs.indices(), np.flatnonzero(r)) and fs.count == r.sum()
+    for fs, r in zip(sets, rows):           # each set, alone in a union, is its row exactly
+        one = ShellUnion(1000)
+        one.add(fs)
+        assert np.array_equal(one.counts, r) and fs.count == r.sum()
     u = ShellUnion(1000)
     for fs in sets:
         u.add(fs)
+    assert np.array_equal(u.counts, rows.sum(0))
     for fs in sets[:10]:
         u.remove(fs)
-    assert u.failures == rows[10:].any(axis=0).sum()
-    # a window of trials [500, 1000): indices and union land on the whole stream's trials
+    assert np.array_equal(u.counts, rows[10:].sum(0)) and u.failures == rows[10:].any(axis=0).sum()
+    # a window of trials [500, 1000): the union lands on the whole stream's trials
     late = [FailSet.from_row(r, offset=500) for r in rows[:, 500:]]
     w = ShellUnion(1000)
-    for k, fs in enumerate(late):
+    for fs in late:
         w.add(fs)
-        assert np.array_equal(fs.indices(), 500 + np.flatnonzero(rows[k, 500:]))
     assert np.array_equal(w.counts[:500], np.zeros(500)) and np.array_equal(w.counts[500:], rows[:, 500:].sum(0))
     assert w.failures_before(500) == 0 and w.failures_before(1000) == rows[:, 500:].any(0).sum()
