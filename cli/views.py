@@ -13,7 +13,7 @@ from rich.table import Table
 
 @contextmanager
 def progress(console: Console, quiet: bool):
-    """Yield tick(name, iteration, preservation, target); shows one line per structure."""
+    """Yield tick(name, iteration, preservation, level); shows one line per structure."""
     if quiet:
         yield None
         return
@@ -21,12 +21,12 @@ def progress(console: Console, quiet: bool):
                   TimeElapsedColumn(), console=console, transient=False) as prog:
         tasks = {}
 
-        def tick(name, iteration, preservation, target):
+        def tick(name, iteration, preservation, level):
             if name not in tasks:
                 tasks[name] = prog.add_task(name, total=1.0, status="")
-            frac = min(1.0, max(0.0, (preservation - 0.0) / target)) if target else 1.0
+            frac = min(1.0, max(0.0, preservation / level))
             prog.update(tasks[name], completed=frac,
-                        status=f"iteration {iteration}: preservation {preservation:.5f} / {target}")
+                        status=f"iteration {iteration}: preservation {preservation:.5f} / {level}")
         yield tick
 
 
@@ -72,7 +72,7 @@ def check_summary(console: Console, case, work: dict, mem: dict) -> None:
     for s in case.structures:
         w = work[s.name]
         t.add_row(s.name, str(s.label), str(s.voxels), f"{s.voxels * g.voxel_volume_mm3:.2f}",
-                  str(s.preservation), str(w["first_shell_voxels"]), str(w["validation_trials"]))
+                  str(s.strictest), str(w["first_shell_voxels"]), str(w["validation_trials"]))
     console.print(t)
     if case.target is not None:
         console.print(f"[bold]target[/] {int(case.target.sum())} voxels "
@@ -93,7 +93,7 @@ def check_summary(console: Console, case, work: dict, mem: dict) -> None:
         w = work[s.name]
         if w["validation_trials"] < w["validation_trials_floor"]:
             console.print(f"[yellow]warning[/]: {s.name}: {w['validation_trials']} validation trials cannot "
-                          f"certify {s.preservation} (at least {w['validation_trials_floor']} needed)")
+                          f"certify {s.strictest} (at least {w['validation_trials_floor']} needed)")
     console.print("[green]case is valid[/]; nothing was simulated")
 
 

@@ -22,7 +22,6 @@ with `register` and slot in without changes elsewhere.
 
 from __future__ import annotations
 
-import difflib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
@@ -135,8 +134,3 @@ def register(cls: type[ErrorSource]) -> type[ErrorSource]:
 
 def source_types() -> dict[str, type[ErrorSource]]:
     return dict(_REGISTRY)
-
-
-def suggest(word: str, choices) -> str:
-    close = difflib.get_close_matches(str(word), list(choices), n=1, cutoff=0.5)
-    return f" (did you mean '{close[0]}'?)" if close else ""

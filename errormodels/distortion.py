@@ -1,4 +1,4 @@
-"""Image distortion of the CT scanner (D 3.1, D 1-3, method.md section 3.1): a shared affine stretch.
+"""Image distortion of the CT scanner (D 3.1, D 1-3, docs/method.md): a shared affine stretch.
 
 Points are taken relative to the centroid c of the registration fiducials, p~ = p - c.
 
@@ -32,7 +32,7 @@ from typing import Literal, Optional, Union
 import numpy as np
 from pydantic import field_validator, model_validator
 
-from margins.errors import InputError
+from margins.core.exceptions import InputError
 
 from .base import ErrorSource, SourceConfig, register
 from .registration import Mat3, Vec3, affine_sensitivity, affine_theta, check_matrix, resolve_points

@@ -33,9 +33,9 @@ from typing import Literal, Optional, Union
 import numpy as np
 from pydantic import field_validator, model_validator
 
-from margins.errors import InputError
-from margins.pointreg import (check_fiducials, psd_factor, read_points_csv, registration_errors,
-                              tre_covariance)
+from margins.core.exceptions import InputError
+from margins.core.points import read_points_csv
+from margins.core.pointreg import check_fiducials, psd_factor, registration_errors, tre_covariance
 
 from .base import ErrorSource, PointTerm, SourceConfig, register
 

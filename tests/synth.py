@@ -7,8 +7,8 @@ from scipy import ndimage
 
 from errormodels.base import SourceContext
 from errormodels.generic import Gaussian, GaussianConfig, Uniform, UniformConfig
-from margins.geometry import Grid
-from margins.trial import ErrorModel
+from margins.core.geometry import Grid
+from margins.engine.errormodel import ErrorModel
 
 IDENTITY = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
 

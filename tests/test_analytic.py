@@ -9,8 +9,9 @@ from scipy.stats import chi2
 from typer.testing import CliRunner
 
 from cli.app import app
-from margins.analytic import surface_points
-from margins.engine import Settings, grow, thickness
+from margins.engine.analytic import surface_points
+from margins.case.settings import Settings
+from margins.engine.growth import grow, thickness
 
 from . import casekit as ck
 from . import synth
@@ -22,7 +23,7 @@ runner = CliRunner()
 def both(mask, grid, sources, p, **kw):
     m = synth.model(sources)
     st = Settings(trials=6000, seed=4, **kw)
-    return grow("mc", mask, grid, m, p, st), grow("an", mask, grid, m, p, st, method="analytic")
+    return grow("mc", mask, grid, m, [p], st), grow("an", mask, grid, m, [p], st.model_copy(update={"method": "analytic"}))
 
 
 @pytest.mark.parametrize("case", ["sphere", "anisotropic", "slab", "mixed"])
@@ -53,8 +54,8 @@ def test_analytic_and_monte_carlo_margins_agree(case):
 def test_analytic_sphere_hits_the_chi2_radius():
     grid = synth.cube_grid(48, H)
     mask = synth.sphere(grid, 2.0)
-    res = grow("s", mask, grid, synth.model([synth.gaussian(0.3, "shared", grid)]), 0.99,
-               Settings(trials=4000, seed=1, certify=False), method="analytic")
+    res = grow("s", mask, grid, synth.model([synth.gaussian(0.3, "shared", grid)]), [0.99],
+               Settings(trials=4000, seed=1, certify=False, method="analytic"))
     assert abs(np.median(thickness(res)[0]) - 0.3 * np.sqrt(chi2.ppf(0.99, 3))) <= H
 
 
@@ -63,7 +64,7 @@ def test_surface_points_sit_on_the_zero_level():
     mask = synth.sphere(grid, 3.0)
     pts = surface_points(mask, grid)
     from scipy import ndimage
-    from margins.region import signed_distance
+    from margins.engine.region import signed_distance
     sdf = signed_distance(mask, grid.spacing)
     val = ndimage.map_coordinates(sdf, grid.physical_to_index(pts).T, order=1)
     assert np.abs(val).max() < 1e-9
@@ -74,13 +75,13 @@ def test_nested_levels_are_layered_and_each_certified():
     mask = synth.sphere(grid, 1.5)
     m = synth.model([synth.gaussian(0.2, "shared", grid)])
     res = grow("n", mask, grid, m, [0.9, 0.99], Settings(trials=4000, seed=3))
-    inner, outer = res.levels
-    assert inner.p_target == 0.9 and outer.p_target == 0.99
+    inner, outer = res.level_results
+    assert inner.level == 0.9 and outer.level == 0.99 and res.levels == [0.9, 0.99]
     assert inner.certified and outer.certified and res.certified
     assert np.all(outer.margin[inner.margin]) and outer.margin.sum() > inner.margin.sum()
     assert np.median(thickness(res, inner)[0]) < np.median(thickness(res, outer)[0])
     # the inner level is what a single 0.9 plan gives
-    single = grow("s", mask, grid, m, 0.9, Settings(trials=4000, seed=3))
+    single = grow("s", mask, grid, m, [0.9], Settings(trials=4000, seed=3))
     assert np.array_equal(single.margin, inner.margin)
 
 
@@ -114,7 +115,8 @@ def test_cli_method_analytic(tmp_path):
     rep = json.loads((out / "report.json").read_text())
     assert rep["structures"][0]["method"] == "analytic"
     bad = runner.invoke(app, ["plan", str(case), "--method", "guess"])
-    assert bad.exit_code == 2
+    assert bad.exit_code == 1      # validated like simulation.method in the file
+    assert "simulation.method (--method): Input should be 'monte_carlo' or 'analytic' (got 'guess')" in bad.stderr
 
 
 def test_nested_levels_must_increase(tmp_path):

@@ -8,7 +8,8 @@ import pytest
 from errormodels.attachment import (Attachment, Screw, Section, SpaceFrame, element_axes,
                                     local_stiffness, to_global)
 from errormodels.base import SourceContext
-from errormodels.robot import AttachmentConfig, Robot, RobotConfig
+from errormodels.robot import Robot, RobotConfig
+from errormodels.robot_config import AttachmentConfig
 
 SEC = Section(E=69000.0, G=26000.0, A=48.0, Iy=256.0, Iz=576.0, J=600.0)
 

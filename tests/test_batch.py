@@ -21,7 +21,8 @@ try:
 except ImportError:  # tests/ run as plain folder
     import casekit as ck
 from cli.app import app
-from margins import batch as mb
+from margins.core.exceptions import InputError
+from margins.studies import batch as mb, executors, resume, tasks
 
 distributed = pytest.importorskip("distributed")
 
@@ -84,7 +85,7 @@ def test_pool_and_local_cluster_give_identical_plans(tmp_path):
         assert images == sorted(p.name for p in b.glob("*.nii.gz")) and "margins.nii.gz" in images
         for name in images:
             assert np.array_equal(ck.read_array(a / name), ck.read_array(b / name)), name
-        assert mb.read_key(a) == mb.read_key(b) is not None
+        assert resume.read_key(a) == resume.read_key(b) is not None
     # the figures of the table are those of the reports
     table = rows(tmp_path / "dask" / "batch.csv")
     assert [t["case"] for t in table] == [f"c{i}" for i in range(6)]
@@ -100,7 +101,7 @@ def test_pool_and_local_cluster_give_identical_plans(tmp_path):
 
 def test_killed_worker_mid_batch_still_completes(tmp_path, monkeypatch):
     cases = make_cases(tmp_path / "cases", 3)
-    monkeypatch.setenv(mb.DELAY_ENV, "1.5")      # each task sleeps first: time to kill a worker in one
+    monkeypatch.setenv(tasks.DELAY_ENV, "1.5")      # each task sleeps first: time to kill a worker in one
     with local_cluster() as cluster, distributed.Client(cluster) as client:
         box = {}
 
@@ -131,13 +132,13 @@ def test_killed_worker_mid_batch_still_completes(tmp_path, monkeypatch):
     assert doc["exit_code"] == 0
     for i in range(3):
         folder = tmp_path / "out" / f"c{i}"
-        assert mb.read_key(folder) is not None and (folder / "margins.nii.gz").is_file()
+        assert resume.read_key(folder) is not None and (folder / "margins.nii.gz").is_file()
 
 
 def test_killed_pool_worker_is_replaced(tmp_path, monkeypatch):
     psutil = pytest.importorskip("psutil")
     cases = make_cases(tmp_path / "cases", 3)
-    monkeypatch.setenv(mb.DELAY_ENV, "1.5")
+    monkeypatch.setenv(tasks.DELAY_ENV, "1.5")
     box = {}
     th = threading.Thread(target=lambda: box.update(doc=mb.run_batch(cases, tmp_path / "out", jobs=2)))
     th.start()
@@ -222,15 +223,15 @@ def test_resume_skips_complete_and_replans_partial(tmp_path):
     assert {t["status"] for t in table} == {"skipped"} and all(t["margin_volume_mm3"] for t in table)
 
     # an interrupted / partial folder is not mistaken for complete
-    (root / "c0" / mb.KEY_FILE).unlink()                    # outputs renamed in, key never written
-    (root / "c1" / mb.KEY_FILE).write_text("{not json")     # corrupt key
+    (root / "c0" / resume.KEY_FILE).unlink()                    # outputs renamed in, key never written
+    (root / "c1" / resume.KEY_FILE).write_text("{not json")     # corrupt key
     assert {n: c["status"] for n, c in run().items()} == {"c0": "ok", "c1": "ok", "c2": "skipped"}
-    key = mb.read_key(root / "c2")
+    key = resume.read_key(root / "c2")
     (root / "c2" / "margins.nii.gz").rename(root / "c2" / "kept.nii.gz")   # incomplete under a good key
-    assert mb.completed_report(root / "c2", key) is None
+    assert resume.completed_report(root / "c2", key) is None
     (root / "c2" / "kept.nii.gz").rename(root / "c2" / "margins.nii.gz")
-    assert mb.completed_report(root / "c2", key)["case"] == "c2"
-    assert mb.completed_report(root / "c2", "0" * 64) is None
+    assert resume.completed_report(root / "c2", key)["case"] == "c2"
+    assert resume.completed_report(root / "c2", "0" * 64) is None
 
     # --redo forces; changed settings or inputs are replanned, the rest skipped
     assert run("--redo", which=cases[:1])["c0"]["status"] == "ok"
@@ -238,7 +239,7 @@ def test_resume_skips_complete_and_replans_partial(tmp_path):
     data = ck.case_data(extra={"name": "c1"}, simulation={**ck.DEFAULT_SIMULATION, "seed": 1, "add_fraction": 0.3})
     ck.write_yaml(cases[1], data)
     assert {n: c["status"] for n, c in run().items()} == {"c0": "ok", "c1": "ok", "c2": "skipped"}
-    key = json.loads((root / "c1" / mb.KEY_FILE).read_text())
+    key = json.loads((root / "c1" / resume.KEY_FILE).read_text())
     assert key["settings"]["seed"] == 1 and key["settings"]["add_fraction"] == 0.3
     assert set(key["inputs"]) >= {"case", "image", "labels"} and key["version"]
 
@@ -258,8 +259,8 @@ def test_tasks_names_and_unit_of_work(tmp_path):
     assert all(isinstance(v, (str, int, bool)) for v in t.args())    # only paths and small settings
     assert mb.exit_code([{"status": "ok", "reached": True}, {"status": "skipped", "reached": False}]) == 3
     assert mb.exit_code([{"status": "error", "reached": False}, {"status": "not_reached", "reached": False}]) == 1
-    with pytest.raises(mb.InputError):
-        mb.parse_scheduler("local:zero")
+    with pytest.raises(InputError):
+        executors.parse_scheduler("local:zero")
     r = cli("batch", a, "--scheduler", "local:0", "--output-root", tmp_path / "r")
     assert r.exit_code == 1 and "local:N" in r.stderr
     assert not (tmp_path / "r").exists()
@@ -269,13 +270,26 @@ def test_tasks_names_and_unit_of_work(tmp_path):
 
 
 def test_key_covers_files_the_budget_names(tmp_path):
-    from margins.case import load_case
+    from margins.case.model import load_case
     case = ck.write_case(tmp_path / "case", inline_budget=False, budget={"sources": [
         {"type": "registration", "name": "fid", "fiducials": "fid.csv", "fle_rms_mm": 0.2}]})
     fid = tmp_path / "case" / "fid.csv"
     fid.write_text("x,y,z\n0,-25,5\n-12,-14,5\n-4,-20,16\n-6,-12,10\n")
-    k1 = mb.case_key(load_case(case))
-    assert k1 == mb.case_key(load_case(case))
-    assert mb.case_key(load_case(case, seed=9))["key"] != k1["key"]
+    k1 = resume.case_key(load_case(case))
+    assert k1 == resume.case_key(load_case(case))
+    assert resume.case_key(load_case(case, overrides={"seed": 9}))["key"] != k1["key"]
     fid.write_text("x,y,z\n0,-25,5\n-12,-14,5\n-4,-20,16\n-6,-12,11\n")
-    assert mb.case_key(load_case(case))["key"] != k1["key"]
+    assert resume.case_key(load_case(case))["key"] != k1["key"]
+
+
+@pytest.mark.parametrize("command", ["batch", "sweep"])
+def test_bad_overrides_refused_before_any_case(tmp_path, command):
+    """--trials / --seed meet the bounds of `simulation:` (exit 1, one message, nothing planned)."""
+    case = make_cases(tmp_path, 1)[0]
+    before = ck.listing(tmp_path)
+    extra = ["--set", "setup.sigma_mm=0.2,0.3"] if command == "sweep" else []
+    r = cli(command, case, *extra, "--trials", 5, "--output-root", tmp_path / "out")
+    assert r.exit_code == 1
+    assert ck.flat(r.stderr) == ("error: command line: simulation.trials (--trials): "
+                                 "Input should be greater than or equal to 100 (got 5)")
+    assert ck.listing(tmp_path) == before

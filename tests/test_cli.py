@@ -244,8 +244,7 @@ def test_quiet_prints_nothing_on_stdout(tmp_path):
     ([], "Missing argument"),
     (["{case}", "--bogus"], "No such option"),
     (["{case}", "--trials", "abc"], "Invalid value for '--trials'"),
-    (["{case}", "--trials", "5"], "Invalid value for '--trials'"),
-    (["{case}", "--seed", "-1"], "Invalid value for '--seed'"),
+    (["{case}", "--seed", "x"], "Invalid value for '--seed'"),
 ])
 def test_usage_errors_exit2(tmp_path, args, words):
     case = ck.write_case(tmp_path)
@@ -254,6 +253,27 @@ def test_usage_errors_exit2(tmp_path, args, words):
     assert r.exit_code == 2, (r.stdout, r.stderr)
     assert words in ck.flat(r.stderr)
     assert ck.listing(tmp_path) == before
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--trials", "5"], "simulation.trials (--trials): Input should be greater than or equal to 100 (got 5)"),
+    (["--trials", "20000000"],
+     "simulation.trials (--trials): Input should be less than or equal to 10000000 (got 20000000)"),
+    (["--seed", "-1"], "simulation.seed (--seed): Input should be greater than or equal to 0 (got -1)"),
+    (["--method", "mc"], "simulation.method (--method): Input should be 'monte_carlo' or 'analytic' (got 'mc')"),
+])
+def test_overrides_are_validated_like_the_case_file(tmp_path, args, message):
+    """--trials / --seed / --method meet the bounds of `simulation:` with its messages (exit 1)."""
+    case = ck.write_case(tmp_path)
+    before = ck.listing(tmp_path)
+    r = cli("plan", case, *args)
+    assert r.exit_code == 1, (r.stdout, r.stderr)
+    assert ck.flat(r.stderr) == f"error: {case}: {message}"
+    assert ck.listing(tmp_path) == before
+    key = args[0].lstrip("-")               # the same value in the file: the same message, no option
+    ck.write_case(tmp_path, simulation={key: args[1] if key == "method" else int(args[1])})
+    r = cli("plan", case)
+    assert r.exit_code == 1 and ck.flat(r.stderr) == f"error: {case}: {message.replace(f' ({args[0]})', '')}"
 
 
 def test_usage_errors_exit2_subprocess(tmp_path):

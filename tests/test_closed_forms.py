@@ -1,4 +1,4 @@
-"""The closed forms of method.md section 4, each re-checked by an independent Monte Carlo.
+"""The closed forms of docs/method.md, each re-checked by an independent Monte Carlo.
 
 The independent check is written here: its own signed distance (scipy EDT), its own trilinear
 interpolation (scipy map_coordinates), its own random numbers (numpy, a fresh seed).
@@ -9,7 +9,8 @@ import pytest
 from scipy import ndimage
 from scipy.stats import chi2, norm
 
-from margins.engine import Settings, grow, thickness
+from margins.case.settings import Settings
+from margins.engine.growth import grow, thickness
 
 from . import synth
 
@@ -48,7 +49,7 @@ def sphere_iso():
     grid = synth.cube_grid(48, H)
     mask = synth.sphere(grid, 2.0)
     m = synth.model([synth.gaussian(0.3, "shared", grid)])
-    return grow("s", mask, grid, m, 0.99, Settings(trials=8000, seed=1))
+    return grow("s", mask, grid, m, [0.99], Settings(trials=8000, seed=1))
 
 
 def test_sphere_shared_isotropic_margin_is_the_chi2_radius(sphere_iso):
@@ -72,7 +73,7 @@ def test_anisotropic_shared_margin_follows_the_ellipsoid():
     grid = synth.cube_grid((40, 40, 56), H)
     mask = synth.sphere(grid, 2.0)
     m = synth.model([synth.gaussian(sigma.tolist(), "shared", grid)])
-    res = grow("a", mask, grid, m, 0.99, Settings(trials=8000, seed=2))
+    res = grow("a", mask, grid, m, [0.99], Settings(trials=8000, seed=2))
     k = np.sqrt(chi2.ppf(0.99, 3))
     tx, ty, tz = (axis_thickness(res, a) for a in range(3))
     assert abs(tz - sigma[2] * k) <= H
@@ -89,7 +90,7 @@ def test_slab_per_point_margin_pays_for_the_union():
     mask = np.zeros(grid.size, bool)
     mask[:, :, :12] = True            # a slab filling the field of view laterally
     m = synth.model([synth.gaussian(sigma, "per_point", grid)])
-    res = grow("slab", mask, grid, m, p_target, Settings(trials=6000, seed=3, connectivity=6))
+    res = grow("slab", mask, grid, m, [p_target], Settings(trials=6000, seed=3, connectivity=6))
     n = 16 * 16
     expected = sigma * norm.ppf(p_target ** (1.0 / n))
     single = sigma * norm.ppf(p_target)

@@ -3,8 +3,9 @@
 import numpy as np
 from scipy.stats import chi2
 
-from margins.engine import Settings, grow, thickness
-from margins.shell import offsets
+from margins.case.settings import Settings
+from margins.engine.growth import grow, thickness
+from margins.engine.shell import offsets
 
 from . import synth
 
@@ -17,8 +18,8 @@ def test_burr_radius_adds_to_the_margin():
     m0 = synth.model([synth.gaussian(0.2, "shared", grid)])
     m1 = synth.model([synth.gaussian(0.2, "shared", grid)], burr=0.5)
     st = Settings(trials=4000, seed=5)
-    a = grow("a", mask, grid, m0, 0.99, st)
-    b = grow("b", mask, grid, m1, 0.99, Settings(trials=4000, seed=5, burr_radius_mm=0.5))
+    a = grow("a", mask, grid, m0, [0.99], st)
+    b = grow("b", mask, grid, m1, [0.99], Settings(trials=4000, seed=5, burr_radius_mm=0.5))
     ta, tb = np.median(thickness(a)[0]), np.median(thickness(b)[0])
     expected = 0.2 * np.sqrt(chi2.ppf(0.99, 3))
     assert abs(ta - expected) <= H
@@ -35,8 +36,8 @@ def test_connectivity_changes_the_shell_not_the_answer():
     grid = synth.cube_grid(40, H)
     mask = synth.sphere(grid, 1.5)
     m = synth.model([synth.gaussian(0.25, "shared", grid)])
-    r6 = grow("c6", mask, grid, m, 0.99, Settings(trials=3000, seed=1, connectivity=6))
-    r26 = grow("c26", mask, grid, m, 0.99, Settings(trials=3000, seed=1, connectivity=26))
+    r6 = grow("c6", mask, grid, m, [0.99], Settings(trials=3000, seed=1, connectivity=6))
+    r26 = grow("c26", mask, grid, m, [0.99], Settings(trials=3000, seed=1, connectivity=26))
     assert len(r6.shell) < len(r26.shell)
     assert abs(np.median(thickness(r6)[0]) - np.median(thickness(r26)[0])) <= H
     assert r6.certified and r26.certified
@@ -46,7 +47,7 @@ def test_a_small_structure_in_a_large_volume_plans_on_a_crop():
     grid = synth.cube_grid((256, 256, 128), 0.5)
     mask = synth.sphere(grid, 1.5, centre=(10.0, -5.0, 3.0))
     m = synth.model([synth.gaussian(0.3, "shared", grid), synth.gaussian(0.05, "per_point", grid)])
-    res = grow("small", mask, grid, m, 0.99, Settings(trials=2000, seed=2))
+    res = grow("small", mask, grid, m, [0.99], Settings(trials=2000, seed=2))
     assert res.certified
     assert np.prod(res.crop.shape) < 0.002 * np.prod(grid.size)   # the work is local
     assert res.margin.shape == res.crop.shape
@@ -61,8 +62,8 @@ def test_region_target_limits_the_shell_to_where_the_drill_goes():
     slab = pts[..., 2] < -1.0                                     # a large structure (dura-like)
     target = (pts[..., 0] > 3.0) & (pts[..., 0] < 5.0) & (pts[..., 2] > -0.5) & (pts[..., 2] < 2.0)
     m = synth.model([synth.gaussian(0.2, "shared", grid)])
-    full = grow("dura", slab, grid, m, 0.99, Settings(trials=2000, seed=3))
-    local = grow("dura", slab, grid, m, 0.99, Settings(trials=2000, seed=3, region="target"), target=target)
+    full = grow("dura", slab, grid, m, [0.99], Settings(trials=2000, seed=3))
+    local = grow("dura", slab, grid, m, [0.99], Settings(trials=2000, seed=3, region="target"), target=target)
     assert local.region == "target" and full.region == "structure"
     assert 0 < local.margin.sum() < 0.5 * full.margin.sum()
     # every voxel of the limited margin lies within reach of the target

@@ -1,6 +1,5 @@
 """The engine against a plain, obviously right, slow reference; determinism; certification."""
 
-from dataclasses import replace
 
 import numba
 import numpy as np
@@ -8,11 +7,14 @@ import pytest
 from scipy import ndimage
 from scipy.stats import beta
 
-from margins import streams
-from margins.engine import MonteCarloScorer, Settings, certify, grow
-from margins.kernel import point_draws
-from margins.preservation import FailSet, ShellUnion, lower_bound, trials_to_certify, upper_bound
-from margins.trial import TrialModel
+from margins.engine import streams
+from margins.case.settings import Settings
+from margins.engine.growth import grow
+from margins.engine.montecarlo import MonteCarloScorer, certify
+from margins.engine.kernel import point_draws
+from margins.core.binomial import lower_bound, trials_to_certify
+from margins.engine.preservation import FailSet, ShellUnion
+from margins.engine.trial import TrialModel
 
 from . import synth
 
@@ -84,7 +86,7 @@ def test_engine_equals_full_resimulation(mixed_case, monkeypatch, prefix):
     st = Settings(trials=600, seed=11, add_fraction=0.1, certify=False, max_iterations=60)
     if prefix:
         monkeypatch.setattr(MonteCarloScorer, "FIRST_PREFIX", prefix)
-    res = grow("m", mask, grid, model, 0.95, st)
+    res = grow("m", mask, grid, model, [0.95], st)
     ref_margin, ref_it, ref_stop, ref_rank = reference_margin(mask, grid, model, 0.95, st, res.crop)
     assert res.iterations == ref_it > 3
     assert np.array_equal(res.margin, ref_margin)
@@ -100,7 +102,7 @@ def test_engine_equals_full_resimulation(mixed_case, monkeypatch, prefix):
         assert res.evaluations == full
     # stopped by the iteration cap far from the target: B is completed for the report, and the
     # last history entry shows the exact figure
-    capped = grow("m", mask, grid, model, 0.95, replace(st, max_iterations=2))
+    capped = grow("m", mask, grid, model, [0.95], st.model_copy(update={"max_iterations": 2}))
     assert capped.stop_reason == "max_iterations" and capped.history[-1]["stop_trials"] == 600
     assert capped.history[-1]["preservation_stop"] == capped.in_sample_stop < 0.95
     if prefix:
@@ -110,17 +112,17 @@ def test_engine_equals_full_resimulation(mixed_case, monkeypatch, prefix):
 def test_same_seed_same_voxels_any_thread_count(mixed_case):
     grid, mask, model = mixed_case
     st = Settings(trials=800, seed=11, add_fraction=0.1)
-    a = grow("m", mask, grid, model, 0.95, st)
+    a = grow("m", mask, grid, model, [0.95], st)
     old = numba.get_num_threads()
     numba.set_num_threads(1)
     try:
-        b = grow("m", mask, grid, model, 0.95, st)
+        b = grow("m", mask, grid, model, [0.95], st)
     finally:
         numba.set_num_threads(old)
     assert np.array_equal(a.margin, b.margin)
     assert a.validation == b.validation and a.history == b.history
     other = synth.model(model.sources, seed=12)
-    c = grow("m", mask, grid, other, 0.95, Settings(trials=800, seed=12, add_fraction=0.1))
+    c = grow("m", mask, grid, other, [0.95], Settings(trials=800, seed=12, add_fraction=0.1))
     assert not np.array_equal(a.margin, c.margin)   # the seed matters
 
 
@@ -146,10 +148,10 @@ def test_streams_are_independent_and_reproducible():
 
 def test_an_undergrown_margin_is_not_certified(mixed_case):
     grid, mask, model = mixed_case
-    res = grow("m", mask, grid, model, 0.99, Settings(trials=800, seed=11, max_iterations=2))
+    res = grow("m", mask, grid, model, [0.99], Settings(trials=800, seed=11, max_iterations=2))
     assert not res.converged and res.stop_reason == "max_iterations"
     assert res.validation is not None and not res.validation.certified and not res.certified
-    full = grow("m", mask, grid, model, 0.99, Settings(trials=800, seed=11))
+    full = grow("m", mask, grid, model, [0.99], Settings(trials=800, seed=11))
     assert full.certified and full.validation.lower_bound >= 0.99
     # the certification stream is not the stopping stream: re-certify the final shell on round 1
     tm = TrialModel(model, full.crop, full.sdf, grid)
@@ -164,8 +166,6 @@ def test_clopper_pearson_bounds_match_scipy_beta():
         lb = lower_bound(x, n, 0.95)
         ref = 0.0 if x == 0 else beta.ppf(0.05, x, n - x + 1)
         assert lb == pytest.approx(ref, rel=1e-12, abs=1e-15)
-        ub = upper_bound(x, n, 0.95)
-        assert ub == pytest.approx(1.0 if x == n else beta.ppf(0.95, x + 1, n - x), rel=1e-12)
     assert lower_bound(100, 100) == pytest.approx(0.05 ** (1 / 100))
     n = trials_to_certify(0.999)
     assert lower_bound(n, n) >= 0.999 > lower_bound(n - 1, n - 1)

@@ -13,11 +13,11 @@ try:
     from tests import casekit as ck
 except ImportError:  # tests/ run as plain folder
     import casekit as ck
-from margins import htmlreport
-from margins.case import load_case
-from margins.geometry import Grid
-from margins.outputs import write_outputs
-from margins.plan import run_plan
+from margins.outputs import htmlreport
+from margins.case.model import load_case
+from margins.core.geometry import Grid
+from margins.outputs.write import write_outputs
+from margins.engine.plan import run_plan
 
 KINDS = {"slices", "thickness", "convergence", "error"}
 IMG = re.compile(r'<img data-structure="([^"]+)" data-kind="(\w+)"[^>]*src="data:image/png;base64,([^"]+)"')

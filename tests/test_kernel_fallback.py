@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from margins import kernel as K
-from margins import streams
-from margins.engine import Settings, grow
+from margins.engine import kernel as K
+from margins.engine import streams
+from margins.case.settings import Settings
+from margins.engine.growth import grow
 
 from . import synth
 
@@ -140,9 +141,9 @@ def test_engine_with_numpy_kernel_equals_numba(monkeypatch):
                synth.uniform([0.03, 0.0, 0.05], "per_point", grid)]
     model = synth.model(sources, seed=5)
     st = Settings(trials=300, validation_trials=600, seed=5, add_fraction=0.2)
-    a = grow("m", mask, grid, model, 0.9, st)
+    a = grow("m", mask, grid, model, [0.9], st)
     monkeypatch.setenv(K.ENV, "numpy")
-    b = grow("m", mask, grid, model, 0.9, st)
+    b = grow("m", mask, grid, model, [0.9], st)
     assert np.array_equal(a.margin, b.margin)
     assert a.history == b.history and a.validation == b.validation
 

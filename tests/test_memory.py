@@ -6,9 +6,9 @@ import sys
 from typer.testing import CliRunner
 
 from cli.app import app
-from margins import memory
-from margins.case import load_case
-from margins.plan import error_model
+from margins.engine import memory
+from margins.case.model import load_case
+from margins.engine.plan import error_model
 
 from . import casekit as ck
 
@@ -17,8 +17,8 @@ runner = CliRunner()
 
 def test_estimate_grows_with_trials_and_covers_the_real_peak(tmp_path):
     case = ck.write_case(tmp_path)
-    small = load_case(case, trials=1000)
-    large = load_case(case, trials=100000)
+    small = load_case(case, overrides={"trials": 1000})
+    large = load_case(case, overrides={"trials": 100000})
     a = memory.estimate(small, error_model(small))
     b = memory.estimate(large, error_model(large))
     assert b["bytes"] > a["bytes"]
@@ -27,16 +27,16 @@ def test_estimate_grows_with_trials_and_covers_the_real_peak(tmp_path):
     code = """
 import sys
 from pathlib import Path
-from margins.case import load_case
-from margins.plan import run_plan
+from margins.case.model import load_case
+from margins.engine.plan import run_plan
 def status(key):
     for line in open('/proc/self/status'):
         if line.startswith(key):
             return int(line.split()[1]) * 1024
-run_plan(load_case(Path(sys.argv[1]), trials=1000))
+run_plan(load_case(Path(sys.argv[1]), overrides={"trials": 1000}))
 before = status('VmRSS:')
 open('/proc/self/clear_refs', 'w').write('5')   # reset the peak (VmHWM)
-run_plan(load_case(Path(sys.argv[1]), trials=1000))
+run_plan(load_case(Path(sys.argv[1]), overrides={"trials": 1000}))
 print(status('VmHWM:') - before)
 """
     r = subprocess.run([sys.executable, "-c", code, str(case)], capture_output=True, text=True)

@@ -11,7 +11,7 @@ import yaml
 from typer.testing import CliRunner
 
 from cli.app import app
-from margins.geometry import Grid, reorient_to
+from margins.core.geometry import Grid, reorient_to
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "totalsegmentator_example"
 runner = CliRunner()

@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from margins.errors import InputError
-from margins.pointreg import (check_fiducials, expected_fre_rms, fle_from_fre_rms, predict_tre_rms,
-                              read_points_csv, rigid_register, simulate_tre_rms, tre_covariance,
-                              write_points_csv)
+from margins.core.exceptions import InputError
+from margins.core.pointreg import (check_fiducials, expected_fre_rms, fle_from_fre_rms, predict_tre_rms,
+                                   rigid_register, simulate_tre_rms, tre_covariance)
+from margins.core.points import read_points_csv, write_points_csv
 
 TRIALS = 30000
 

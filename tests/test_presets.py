@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from errormodels.base import SourceContext
-from margins.budget import load_budget
-from margins.errorstats import source_stats
-from margins.pointreg import predict_tre_rms
-from margins.trial import ErrorModel
+from margins.case.budget import load_budget
+from margins.engine.errorstats import source_stats
+from margins.core.pointreg import predict_tre_rms
+from margins.engine.errormodel import ErrorModel
 
 from . import synth
 

@@ -9,8 +9,9 @@ import pytest
 
 from errormodels import source_types
 from errormodels.base import SourceContext
-from margins.errors import InputError
-from margins.pointreg import predict_tre_rms, tre_covariance, write_points_csv
+from margins.core.exceptions import InputError
+from margins.core.pointreg import predict_tre_rms, tre_covariance
+from margins.core.points import write_points_csv
 
 FID = np.array([[-40.0, -30, -20], [45, -25, -15], [35, 40, -10], [-30, 35, 25], [5, 0, 45]]) + [60, -20, 100]
 POINTS = np.array([FID.mean(0), FID.mean(0) + [20, 10, -5], FID[2] + 5, [0.0, 0, 0], FID.mean(0) + [150, -60, 40]])

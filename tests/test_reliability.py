@@ -33,10 +33,11 @@ try:
 except ImportError:  # tests/ run as plain folder
     import casekit as ck
 import margins
-import margins.outputs as outputs
+import margins.outputs.folder as folder
+import margins.outputs.write as outputs
 from cli.app import app
-from margins.case import load_case
-from margins.plan import run_plan
+from margins.case.model import load_case
+from margins.engine.plan import run_plan
 
 runner = CliRunner()
 MAIN = "from cli.app import main; main()"
@@ -237,7 +238,7 @@ def test_sigint_during_writing_a_new_output_leaves_no_folder(tmp_path, monkeypat
 def test_write_outputs_failure_never_destroys_a_good_output(good_output, monkeypatch):
     case, out = good_output
     before = ck.tree(out)
-    result = run_plan(load_case(case, output=out, seed=9))
+    result = run_plan(load_case(case, output=out, overrides={"seed": 9}))
     failing_writer(monkeypatch, OSError(28, "No space left on device"))
     with pytest.raises(OSError):
         outputs.write_outputs(result, out)
@@ -265,7 +266,7 @@ def test_write_outputs_interrupted_after_the_old_output_is_moved_aside(good_outp
         if len(renames) == 1:                 # SIGINT delivered right after the first rename
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(outputs.os, "rename", rename)
+    monkeypatch.setattr(folder.os, "rename", rename)
     with pytest.raises(KeyboardInterrupt):
         outputs.write_outputs(result, out)
     monkeypatch.undo()
@@ -409,7 +410,7 @@ def test_report_hashes_a_separate_budget_and_mask_files(tmp_path):
 
 
 def build_report_of(case: Path) -> dict:
-    from margins.report import build_report
+    from margins.outputs.report import build_report
     return build_report(run_plan(load_case(case)))
 
 

@@ -10,7 +10,7 @@ from pydantic import ValidationError
 from errormodels import source_types
 from errormodels.base import SourceContext
 from errormodels.robot import Robot, RobotConfig
-from margins.geometry import Grid
+from margins.core.geometry import Grid
 
 RAW = preset_source("robot")
 CTX = SourceContext(grid=None)

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from margins.errors import InputError
-from margins.scanner import fit_scan, phantom_points, random_rotation, scanner_report, simulate_scan
+from margins.core.exceptions import InputError
+from margins.characterise.scanner import fit_scan, phantom_points, random_rotation, scanner_report, simulate_scan
 
 # A symmetric positive definite stretch with off-diagonal shear, p_d ~ 0.37 %.
 A_TRUE = np.array([[1.0030, 0.0008, -0.0005],

@@ -17,9 +17,9 @@ except ImportError:  # tests/ run as plain folder
 from cli.app import app
 from errormodels.base import SourceContext
 from errormodels.segmentation import Segmentation, SegmentationConfig
-from margins.errors import InputError
-from margins.sensitivity import ScaledSource, effects, parse_scales
-from margins.trial import ErrorModel
+from margins.core.exceptions import InputError
+from margins.studies.sensitivity import ScaledSource, effects, parse_scales
+from margins.engine.errormodel import ErrorModel
 
 runner = CliRunner()
 BUDGET = {"sources": [{"type": "gaussian", "name": "setup", "sigma_mm": 0.3, "coupling": "shared"},

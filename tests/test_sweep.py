@@ -15,9 +15,9 @@ try:
 except ImportError:  # tests/ run as plain folder
     import casekit as ck
 from cli.app import app
-from margins.case import load_case
-from margins.errors import InputError
-from margins import sweep as sw
+from margins.case.model import load_case
+from margins.core.exceptions import InputError
+from margins.studies import sweep as sw
 
 runner = CliRunner()
 

@@ -12,8 +12,9 @@ from typer.testing import CliRunner
 from cli.app import app
 from errormodels import source_types
 from errormodels.base import SourceContext
-from margins.pointreg import expected_fre_rms, predict_tre_rms, read_points_csv, write_points_csv
-from margins.scanner import phantom_points, simulate_scan
+from margins.core.pointreg import expected_fre_rms, predict_tre_rms
+from margins.core.points import read_points_csv, write_points_csv
+from margins.characterise.scanner import phantom_points, simulate_scan
 
 runner = CliRunner()
 FID = [[0.0, 0, 0], [80, 0, 0], [0, 60, 10], [10, 20, 70], [50, 50, 50]]
@@ -161,7 +162,7 @@ def test_tre_map_is_the_formula_on_the_ct_grid(tmp_path):
     arr = np.asanyarray(nib.load(str(out)).dataobj)
     idx = np.array([[0, 0, 0], [5, 17, 3], [23, 23, 23]])
     pts = np.array([ct.TransformIndexToPhysicalPoint([int(v) for v in i]) for i in idx])
-    from margins.pointreg import predict_tre_rms
+    from margins.core.pointreg import predict_tre_rms
     expected = predict_tre_rms(np.loadtxt(fid, delimiter=",", skiprows=1), 0.3, pts)
     assert np.allclose(arr[tuple(idx.T)], expected, rtol=1e-5)
     assert not list(tmp_path.glob(".tre_map*"))

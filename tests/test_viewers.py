@@ -15,10 +15,10 @@ try:
     from tests import casekit as ck
 except ImportError:  # tests/ run as plain folder
     import casekit as ck
-from margins import viewers
-from margins.case import load_case
-from margins.outputs import write_outputs
-from margins.plan import run_plan
+from margins.outputs import viewers
+from margins.case.model import load_case
+from margins.outputs.write import write_outputs
+from margins.engine.plan import run_plan
 
 TWO = [{"name": "nerve", "label": ck.SPHERE_LABEL, "preservation": 0.9},
        {"name": "block", "label": ck.TARGET_LABEL, "preservation": 0.8}]

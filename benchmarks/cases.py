@@ -1,0 +1,137 @@
+"""The benchmark cases, built in a temporary folder, and one timed plan of a case."""
+
+from __future__ import annotations
+
+import resource
+import tempfile
+import time
+from pathlib import Path
+
+from benchmarks.measure import PHASES, Phases, rss_mb
+
+ROOT = Path(__file__).resolve().parent.parent
+
+SAMPLE = ROOT / "sample_cases" / "temporal_bone" / "case.yaml"
+GAUSSIAN = ROOT / "configs" / "gaussian_setup.yaml"
+PRESET = ROOT / "configs" / "bone_attached_mastoidectomy.yaml"
+CASES = ("sphere", "temporal_bone_gaussian", "temporal_bone_preset", "temporal_bone_preset_analytic")
+
+SPHERE_BUDGET = {"sources": [
+    {"type": "gaussian", "name": "setup (shared)", "sigma_mm": [0.15, 0.15, 0.22], "coupling": "shared"},
+    {"type": "gaussian", "name": "deflection (per point)", "sigma_mm": 0.08, "coupling": "per_point"},
+    {"type": "uniform", "name": "encoder (per point)", "half_width_mm": [0.02, 0.02, 0.02],
+     "coupling": "per_point"},
+]}
+
+
+
+# --- cases ---------------------------------------------------------------------------------------
+def _write_yaml(path: Path, data) -> Path:
+    import yaml
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def _write_image(path: Path, array, spacing, origin) -> None:
+    import numpy as np
+    import SimpleITK as sitk
+    img = sitk.GetImageFromArray(np.ascontiguousarray(np.transpose(array, (2, 1, 0))))
+    img.SetSpacing(tuple(float(v) for v in spacing))
+    img.SetOrigin(tuple(float(v) for v in origin))
+    sitk.WriteImage(img, str(path), useCompression=True)
+
+
+def build_case(name: str, folder: Path) -> tuple[Path | None, str]:
+    """Write the case into `folder`; (case file, note) or (None, why it is skipped)."""
+    import numpy as np
+    import yaml
+    if name == "sphere":
+        n, h, radius = 72, 0.25, 3.0
+        i = np.indices((n, n, n)) - (n - 1) / 2.0
+        inside = np.sqrt((i ** 2).sum(0)) * h <= radius
+        labels = inside.astype(np.uint8)
+        ct = np.where(inside, 40, -800).astype(np.int16)
+        origin = (-(n - 1) / 2 * h,) * 3
+        _write_image(folder / "ct.nii.gz", ct, (h, h, h), origin)
+        _write_image(folder / "labels.nii.gz", labels, (h, h, h), origin)
+        data = {"name": "benchmark-sphere", "image": "ct.nii.gz", "labels": "labels.nii.gz",
+                "structures": [{"name": "sphere", "label": 1, "preservation": 0.99}],
+                "errors": SPHERE_BUDGET, "simulation": {"trials": 20000, "seed": 0}}
+        return _write_yaml(folder / "case.yaml", data), "3 mm sphere, 0.25 mm voxels, shared + per-point"
+    if name in ("temporal_bone_gaussian", "temporal_bone_preset", "temporal_bone_preset_analytic"):
+        errors = GAUSSIAN if name == "temporal_bone_gaussian" else PRESET
+        if not errors.exists():
+            return None, f"{errors.relative_to(ROOT)} does not exist yet: case skipped"
+        data = yaml.safe_load(SAMPLE.read_text())
+        for key in ("image", "labels"):
+            data[key] = str((SAMPLE.parent / data[key]).resolve())
+        data["errors"] = str(errors)
+        if name.endswith("_analytic"):
+            data.setdefault("simulation", {})["method"] = "analytic"
+            return _write_yaml(folder / "case.yaml", data), f"sample temporal bone, {errors.name}, analytic"
+        return _write_yaml(folder / "case.yaml", data), f"sample temporal bone, {errors.name}"
+    raise ValueError(f"unknown case {name!r} (cases: {', '.join(CASES)})")
+
+
+def warm_up() -> None:
+    """Load (or compile) the numba kernels so no case pays for it."""
+    import numpy as np
+
+    from margins.engine import kernel
+    fam = np.array([0, 1, 2, 3, 3, 3])
+    out = np.zeros((1, 1), dtype=bool)
+    kernel.damage_kernel(np.ones((1, 3)), np.zeros(1, np.uint64), np.zeros((1, 3, 1)), np.zeros((1, 1)),
+                         np.zeros((1, 3, 6)), fam, np.arange(6, dtype=np.uint64), 1, 0, np.zeros(1),
+                         np.zeros((3, 3, 3)), np.ones(3), np.zeros((3, 2), bool), out)
+    kernel.point_draws(np.zeros(1, np.uint64), np.arange(1), fam, np.arange(6, dtype=np.uint64), 1)
+
+
+def run_case(name: str, trials: int | None) -> dict:
+    import numpy as np
+
+    from margins.case import model as case_mod
+    from margins.engine import plan as plan_mod
+    from margins.outputs import write as outputs
+    warm_up()
+    base = rss_mb()
+    with tempfile.TemporaryDirectory(prefix="margin-bench-") as tmp:
+        path, note = build_case(name, Path(tmp))
+        if path is None:
+            return {"case": name, "skipped": note}
+        ph = Phases()
+        ph.install()
+        cpu0 = resource.getrusage(resource.RUSAGE_SELF)
+        t0 = time.perf_counter()
+        try:
+            with ph.phase("load"):
+                case = case_mod.load_case(path, overrides={"trials": trials})
+            plan = plan_mod.run_plan(case)              # wrapped: its own work counts as "maps"
+            with ph.phase("writing"):
+                outputs.write_outputs(plan, Path(tmp) / "out")
+        finally:
+            ph.uninstall()
+        total = time.perf_counter() - t0
+        cpu1 = resource.getrusage(resource.RUSAGE_SELF)
+    cpu = (cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)
+    structures = []
+    voxel_mm3 = float(abs(np.linalg.det(case.grid.index_to_physical_matrix)))
+    for p in plan.structures:
+        r = p.result
+        v = getattr(r, "validation", None)
+        structures.append({
+            "name": r.name, "preservation": p.structure.strictest,
+            "margin_voxels": int(r.margin.sum()), "margin_mm3": round(float(r.margin.sum()) * voxel_mm3, 3),
+            "iterations": int(r.iterations), "certified": bool(r.certified),
+            "lower_bound": None if v is None else round(float(v.lower_bound), 6),
+            "evaluations": int(r.evaluations),
+            "timings": {k: round(float(s), 3) for k, s in r.timings.items()}})
+    seconds = {k: round(ph.seconds.get(k, 0.0), 3) for k in PHASES}
+    mc = ph.seconds["hits"] + ph.seconds["fail_sets"]
+    return {"case": name, "note": note, "trials": case.settings.trials, "total_s": round(total, 3),
+            "phases_s": seconds, "evaluations": ph.evaluations, "kernel_calls": ph.kernel_calls,
+            "kernel_evals_per_s": ph.evaluations / ph.seconds["hits"] if ph.seconds["hits"] else None,
+            "hits_and_sets_evals_per_s": ph.evaluations / mc if mc else None,
+            "pipeline_evals_per_s": ph.evaluations / total,
+            "cpu_s": round(cpu, 2), "cores_used": round(cpu / total, 2),
+            "peak_rss_mb": round(rss_mb(), 1), "baseline_rss_mb": round(base, 1),
+            "structures": structures}

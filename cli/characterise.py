@@ -1,0 +1,106 @@
+"""`margin tre`, `margin scanner` and `margin phantom`: parse, call margins.characterise, print
+(rich tables, or JSON with --json)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import List, Optional
+
+import numpy as np
+import typer
+from rich.table import Table
+
+from margins.core.exceptions import InputError
+
+from .console import fail, guarded, out
+
+
+def _num(v: float, digits: int = 4) -> str:
+    return f"{v:.{digits}f}"
+
+
+def tre(
+    fiducials: Path = typer.Argument(..., help="CSV of fiducial positions (x,y,z mm[, name])."),
+    fle_rms: float = typer.Option(..., "--fle-rms", min=0.0, help="RMS fiducial localisation error, mm (isotropic)."),
+    targets: Path = typer.Option(..., "--targets", help="CSV of target points (x,y,z mm[, name])."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+    simulate: int = typer.Option(0, "--simulate", min=0, help="Also simulate N rigid registrations (Monte Carlo)."),
+    seed: int = typer.Option(0, "--seed", help="Random seed of --simulate."),
+    map_case: Optional[Path] = typer.Option(None, "--map", help="Also write the predicted RMS TRE (mm) on this "
+                                                                "case's CT grid, for a viewer."),
+    map_output: Path = typer.Option(Path("tre_map.nii.gz"), "--map-output", help="File of --map."),
+):
+    """Predicted RMS target registration error (Fitzpatrick, West and Maurer 1998) at target points."""
+    from margins.characterise.tre import tre_report, write_tre_map
+    if not np.isfinite(fle_rms):
+        raise typer.BadParameter("must be a finite number of mm", param_hint="--fle-rms")
+    with guarded():
+        rep = tre_report(fiducials, fle_rms, targets, simulate, seed)
+        if map_case is not None:
+            write_tre_map(map_case, fiducials, fle_rms, map_output)
+    if as_json:
+        typer.echo(json.dumps(rep, indent=2))
+        return
+    table = Table(title=f"RMS TRE: {rep['fiducials']} fiducials, FLE {_num(fle_rms)} mm, "
+                        f"expected FRE {_num(rep['fre_rms_expected_mm'])} mm")
+    for col in ("target", "x mm", "y mm", "z mm", "TRE rms mm"):
+        table.add_column(col, justify="left" if col == "target" else "right")
+    if simulate:
+        table.add_column(f"simulated ({simulate})", justify="right")
+    for t in rep["targets"]:
+        row = [t["name"], *(f"{v:.2f}" for v in t["point_mm"]), _num(t["tre_rms_mm"])]
+        if simulate:
+            row.append(_num(t["tre_rms_simulated_mm"]))
+        table.add_row(*row)
+    out.print(table)
+
+
+def scanner(
+    phantom: Path = typer.Argument(..., help="CSV of the phantom's known sphere centres."),
+    scans: List[Path] = typer.Argument(..., help="CSVs of the localised centres, one per scan, same row order."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of tables."),
+    budget_out: Optional[Path] = typer.Option(None, "--budget-out", help="Write an image_distortion budget snippet (YAML)."),
+):
+    """Scanner geometric fidelity from phantom scans (Dillon et al. 2016, appendix A)."""
+    from margins.characterise.scanner import scanner_report, write_budget_snippet
+    from margins.core.points import read_points_csv
+    with guarded():
+        _, x = read_points_csv(phantom)
+        ys = [read_points_csv(p)[1] for p in scans]
+        rep = scanner_report(x, ys, [str(p) for p in scans], str(phantom))
+        if budget_out is not None:
+            write_budget_snippet(rep, phantom, scans, budget_out)
+    if as_json:
+        typer.echo(json.dumps(rep, indent=2))
+        return
+    t = Table(title=f"Scanner fidelity: {len(scans)} scan(s), {len(x)} spheres")
+    for col in ("scan", "p_d %", "FRE rms mm (rectified)"):
+        t.add_column(col, justify="left" if col == "scan" else "right")
+    for p, s in zip(scans, rep["scans"]):
+        t.add_row(str(p), f"{100 * s['p_d']:.4f}", _num(s["fre_rms_mm"]))
+    out.print(t)
+    m = Table(title="characteristic A_c (mean) +- entrywise std")
+    for j in range(3):
+        m.add_column(f"col {j + 1}", justify="right")
+    for a_row, s_row in zip(rep["characteristic_A"], rep["A_std"]):
+        m.add_row(*(f"{a:.6f} +- {s:.6f}" for a, s in zip(a_row, s_row)))
+    out.print(m)
+    out.print(f"p_d mean {100 * rep['p_d_mean']:.4f} %, std {100 * rep['p_d_std']:.4f} %; "
+              f"FLE {rep['fle_rms_mm']:.4f} mm RMS")
+    if budget_out is not None:
+        out.print(f"budget snippet written to {budget_out}")
+
+
+def phantom(
+    csv_out: Path = typer.Argument(..., metavar="OUT", help="CSV to write (name,x,y,z)."),
+):
+    """Write the sphere layout of Dillon et al.'s phantom (4 x 4 x 4 spheres, centred)."""
+    from margins.characterise.scanner import phantom_points
+    from margins.core.points import write_points_csv
+    names, pts = phantom_points()
+    try:
+        write_points_csv(csv_out, pts, names)
+    except OSError as exc:
+        fail(InputError(csv_out, f"cannot write: {exc.strerror or exc}"))
+    typer.echo(f"{len(pts)} phantom points written to {csv_out}")

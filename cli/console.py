@@ -1,0 +1,51 @@
+"""What every command shares: the two consoles and the one error path.
+
+`guarded()` turns an InputError into exit 1 with one message `error: <file>: <field>: <what>`,
+SIGINT into 130 and SIGTERM into 143 (nothing partial is left: outputs are written atomically).
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+from contextlib import contextmanager
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+
+from margins.core.exceptions import InputError, Interrupted
+
+# Piped output (logs, batch scripts) gets a fixed readable width instead of rich's 80 columns.
+out = Console(highlight=False, width=None if sys.stdout.isatty() else 140)
+err = Console(stderr=True, highlight=False, soft_wrap=True)
+
+
+def fail(exc: InputError):
+    """Print the one message of an InputError and exit 1."""
+    err.print(f"[bold red]error:[/] {escape(exc.text)}", soft_wrap=True)
+    raise typer.Exit(1)
+
+
+@contextmanager
+def guarded(interrupted: str = "nothing was written"):
+    """Turn InputError into exit 1 with one message, and SIGINT/SIGTERM into 130/143 with
+    `interrupted` said on stderr."""
+    def on_term(signum, frame):
+        raise Interrupted(143)
+    previous = signal.signal(signal.SIGTERM, on_term)
+    try:
+        yield
+    except InputError as exc:
+        fail(exc)
+    except OSError as exc:   # e.g. a full disk while writing: nothing was put in place
+        err.print(f"[bold red]error:[/] cannot write outputs: {escape(str(exc))}")
+        raise typer.Exit(1)
+    except KeyboardInterrupt:
+        err.print(f"interrupted: {interrupted}")
+        raise typer.Exit(130)
+    except Interrupted as exc:
+        err.print(f"terminated: {interrupted}")
+        raise typer.Exit(exc.code)
+    finally:
+        signal.signal(signal.SIGTERM, previous)

@@ -1,0 +1,62 @@
+"""`margin plan`, `margin check` and `margin errors`: parse, call the plan service, print."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.markup import escape
+
+from . import views
+from .console import err, guarded, out
+
+CASE = typer.Argument(..., help="The case file (YAML).")
+# Options that override the case's `simulation:` settings are validated like the file's keys
+# (margins.case.settings.Settings.merged): same bounds, same messages, exit 1.
+TRIALS = typer.Option(None, "--trials", help="Trials per decision stream (simulation.trials).")
+SEED = typer.Option(None, "--seed", help="Random seed (simulation.seed).")
+
+
+def plan(case: Path = CASE,
+         output: Optional[Path] = typer.Option(None, "--output", "-o", help="Output folder."),
+         trials: Optional[int] = TRIALS,
+         seed: Optional[int] = SEED,
+         force: bool = typer.Option(False, "--force", help="Replace a non-empty output folder."),
+         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or summary."),
+         method: Optional[str] = typer.Option(None, "--method", help="monte_carlo (default) or analytic "
+                                                                     "(simulation.method).")):
+    """Plan the margins of a case, write outputs and print a summary."""
+    from margins.service import plan_case, prepare
+    with guarded():
+        c = prepare(case, output, {"trials": trials, "seed": seed, "method": method}, force)
+        for note in c.notes:
+            if not quiet:
+                err.print(f"note: {escape(note)}")
+        with views.progress(out, quiet) as tick:
+            report = plan_case(c, progress=tick).report
+        if not quiet:
+            views.summary(out, report, c.output)
+    raise typer.Exit(0 if report["all_reached"] else 3)
+
+
+def check(case: Path = CASE):
+    """Validate a case and its inputs; print geometry, structures, budget and estimated work."""
+    from margins.service import check_case
+    with guarded():
+        views.check_summary(out, *check_case(case))
+
+
+def errors(case: Path = CASE,
+           trials: int = typer.Option(4000, "--trials", min=100, help="Pilot trials."),
+           as_json: bool = typer.Option(False, "--json", help="Print JSON.")):
+    """Print, per structure, each error source's and the total error: RMS, mean, principal axes."""
+    from margins.case.model import load_case
+    from margins.characterise.error_table import case_error_table
+    with guarded():
+        table = case_error_table(load_case(case), trials)
+    if as_json:
+        out.print_json(json.dumps(table))
+    else:
+        views.error_table(out, table)

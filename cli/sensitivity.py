@@ -1,0 +1,88 @@
+"""`margin sensitivity`: re-plan with each error source removed and alone, rank the sources by
+effect, name the dominant one, write sensitivity.html and sensitivity.json."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+from rich.markup import escape
+from rich.table import Table
+
+from .console import err, guarded, out
+
+
+def _tables(result: dict) -> None:
+    from margins.studies.sensitivity import ranked_rows
+    structures = [r["structure"] for r in result["variants"][0]["structures"]]
+    for s in structures:
+        t = Table(title=f"{escape(s)}: margin per error budget (dominant here: "
+                        f"{escape(result['dominant_per_structure'][s])})",
+                  caption="max thick: largest margin thickness, mm; 95 % LB: certification lower bound")
+        t.add_column("budget", no_wrap=True)
+        for col in ("margin mm³", "Δ mm³", "max thick", "ok", "95 % LB"):
+            t.add_column(col, justify="right", no_wrap=True)
+        for r in ranked_rows(result, s):
+            t.add_row(escape(r["variant"]), f"{r['margin_volume_mm3']:.2f}", f"{r['change_mm3']:+.2f}",
+                      f"{r['thickness_max_mm']:.2f}",
+                      "yes" if r["certified"] else "[bold red]NO[/]",
+                      "-" if r["lower_bound"] is None else f"{r['lower_bound']:.4f}")
+        out.print(t)
+    t = Table(title="error sources ranked by effect (total over structures)")
+    for col in ("#", "source", "type", "scale", "drop if removed mm³", "share", "alone mm³"):
+        t.add_column(col, justify="left" if col in ("source", "type") else "right",
+                     no_wrap=col not in ("drop if removed mm³", "alone mm³"))
+    for r in result["effects"]:
+        share = "-" if r["drop_when_removed_share"] is None else f"{100 * r['drop_when_removed_share']:.0f} %"
+        t.add_row(str(r["rank"]), escape(r["source"]), escape(r["type"]), f"{r['scale']:g}",
+                  f"{r['drop_when_removed_mm3']:.2f}", share, f"{r['alone_margin_mm3']:.2f}")
+    out.print(t)
+
+
+def sensitivity(case: Path = typer.Argument(..., help="The case file (YAML)."),
+                as_json: bool = typer.Option(False, "--json", help="Print JSON instead of tables."),
+                output: Optional[Path] = typer.Option(None, "--output", "-o",
+                                                      help="Folder of sensitivity.html "
+                                                           "(default <case output>/sensitivity)."),
+                trials: Optional[int] = typer.Option(None, "--trials",
+                                                     help="Decision trials per variant (default: the case's, "
+                                                          "at most 5000)."),
+                scale: Optional[List[str]] = typer.Option(None, "--scale",
+                                                          help="What-if SOURCE=FACTOR: multiply a source's "
+                                                               "displacement (by name or type); repeatable."),
+                seed: Optional[int] = typer.Option(None, "--seed", help="Random seed (simulation.seed)."),
+                force: bool = typer.Option(False, "--force", help="Replace a non-empty output folder."),
+                quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress.")):
+    """Re-plan with each error source removed and alone; rank the sources by their effect on the margins."""
+    from margins.case.model import load_case
+    from margins.studies.sensitivity import check_sensitivity_folder, parse_scales, run_sensitivity, write_sensitivity
+    with guarded():
+        c = load_case(case, overrides={"seed": seed})
+        scales = parse_scales(scale, c.budget.sources, str(case))
+        folder = output if output is not None else c.output.with_name(c.output.name + "-sensitivity")
+        check_sensitivity_folder(folder, c.inputs, force, str(case))
+
+        def tick(k, n, label, dt):
+            if quiet:
+                return
+            if dt is None:
+                err.print(f"variant {k + 1}/{n}: {escape(label)} ...")
+            else:
+                err.print(f"variant {k + 1}/{n}: {escape(label)} done in {dt:.1f} s")
+
+        result = run_sensitivity(c, scales, trials, tick)
+        write_sensitivity(result, folder)
+    if as_json:
+        out.print_json(json.dumps(result))
+        return
+    _tables(result)
+    top = next(r for r in result["effects"] if r["source"] == result["dominant_source"])
+    share = "" if top["drop_when_removed_share"] is None else f", {100 * top['drop_when_removed_share']:.0f} %"
+    out.print(f"[bold]dominant error source: {escape(str(result['dominant_source']))}[/] (removing it shrinks "
+              f"the margins by {top['drop_when_removed_mm3']:.2f} mm³{share}; "
+              f"{result['trials']} trials per variant)")
+    if result["dominant_alone"] != result["dominant_source"]:
+        out.print(f"note: alone, {escape(str(result['dominant_alone']))} needs the largest margin")
+    out.print(escape(f"written: {folder / 'sensitivity.html'}"), soft_wrap=True)

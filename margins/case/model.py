@@ -1,0 +1,169 @@
+"""The case: the structures, target, CT and error budget a case file names, loaded and checked.
+
+Everything is validated before any work: keys and values (with the file and field path in every
+message), then the images and their geometry. Relative paths resolve against the case file's
+folder. The label map must lie on the CT's physical grid; the same grid stored with permuted or
+flipped axes is reordered exactly (no interpolation) and a note says so.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from errormodels.base import SourceContext
+from margins.core.binomial import trials_to_certify
+from margins.core.exceptions import InputError
+from margins.core.geometry import Grid, reorient_to
+from margins.io.images import read_image
+
+from .budget import Budget, load_budget
+from .schema import load_yaml, validate
+from .settings import Settings
+from .spec import CaseSpec
+
+
+@dataclass
+class Structure:
+    name: str
+    index: int                 # position in the case file
+    label: int                 # value used in combined outputs
+    levels: list[float]        # wanted preservation per nested level, ascending (a list of one)
+    mask: np.ndarray           # bool on the CT grid
+    weights: list[float] = field(default_factory=list)   # penalty weight per level (Haidegger 2019)
+
+    @property
+    def strictest(self) -> float:
+        """The strictest level (the outer margin's)."""
+        return self.levels[-1]
+
+    @property
+    def voxels(self) -> int:
+        return int(self.mask.sum())
+
+
+@dataclass
+class Case:
+    path: Path
+    spec: CaseSpec
+    name: str
+    grid: Grid
+    image: np.ndarray
+    structures: list[Structure]
+    target: np.ndarray | None
+    budget: Budget
+    settings: Settings
+    output: Path
+    notes: list[str] = field(default_factory=list)
+    inputs: dict = field(default_factory=dict)    # role -> resolved path
+
+
+def _resolve(base: Path, value: str) -> Path:
+    p = Path(value).expanduser()
+    return p if p.is_absolute() else (base / p)
+
+
+def _on_ct_grid(array: np.ndarray, grid: Grid, ct: Grid, what: str, source: str, fieldname: str,
+                notes: list[str]) -> np.ndarray:
+    if grid.matches(ct):
+        return array
+    moved = reorient_to(array, grid, ct)
+    if moved is not None:
+        notes.append(f"{what}: stored with permuted/flipped axes against the CT; reordered exactly "
+                     "(no interpolation)")
+        return moved
+    raise InputError(source, f"{what} is not on the CT's physical grid.\n  CT:    {ct.describe()}\n"
+                             f"  {what}: {grid.describe()}", fieldname)
+
+
+def load_case(path: Path, output: Path | None = None, overrides: dict | None = None) -> Case:
+    """Validate the case file and everything it names; load images. Writes nothing.
+
+    `overrides`: simulation settings given on the command line ({'trials': 5000, 'seed': None,
+    ...}; None means not given), validated like the file's (`Settings.merged`)."""
+    path = Path(path)
+    src = str(path)
+    data = load_yaml(path, "case file")
+    spec: CaseSpec = validate(CaseSpec, data, src)
+    base = path.parent
+    notes: list[str] = []
+    inputs = {"case": path}
+
+    image_path = _resolve(base, spec.image)
+    ct, ct_grid = read_image(image_path, "CT image", f"{src}: image")
+    inputs["image"] = image_path
+    if np.issubdtype(ct.dtype, np.floating):
+        bad = ~np.isfinite(ct)
+        if bad.any():
+            first = np.argwhere(bad)[0]
+            raise InputError(src, f"CT {image_path} has {int(bad.sum())} NaN or infinite voxels "
+                                  f"(first at index {tuple(int(v) for v in first)})", "image")
+
+    labels = None
+    if spec.labels is not None:
+        labels_path = _resolve(base, spec.labels)
+        arr, grid = read_image(labels_path, "label map", f"{src}: labels")
+        inputs["labels"] = labels_path
+        if np.issubdtype(arr.dtype, np.floating):
+            if not np.all(np.isfinite(arr)) or np.any(arr != np.round(arr)):
+                raise InputError(src, f"label map {labels_path} holds non-integer values", "labels")
+        labels = _on_ct_grid(arr, grid, ct_grid, "label map", src, "labels", notes)
+
+    def mask_of(item, where: str, what: str) -> np.ndarray:
+        if item.label is not None:
+            if labels is None:
+                raise InputError(src, "a 'label' needs the case's 'labels' map", f"{where}.label")
+            m = labels == item.label
+            if not m.any():
+                present = [int(v) for v in np.unique(labels) if v != 0][:30]
+                raise InputError(src, f"label {item.label} does not occur in the label map "
+                                      f"(present: {present})", f"{where}.label")
+            return m
+        fpath = _resolve(base, item.file)
+        arr, grid = read_image(fpath, f"{what} mask", f"{src}: {where}.file")
+        inputs[f"{where}.file"] = fpath
+        arr = _on_ct_grid(arr, grid, ct_grid, f"{what} mask", src, f"{where}.file", notes)
+        m = arr != 0
+        if not m.any():
+            raise InputError(src, f"mask {fpath} is empty (no non-zero voxel)", f"{where}.file")
+        return m
+
+    structures = []
+    used = {s.label for s in spec.structures if s.label is not None}
+    next_label = max(used, default=0) + 1
+    for i, s in enumerate(spec.structures):
+        m = mask_of(s, f"structures[{i}]", f"structure '{s.name}'")
+        if s.label is not None:
+            lab = s.label
+        else:
+            lab, next_label = next_label, next_label + 1
+        levels = s.levels()
+        structures.append(Structure(s.name, i, lab, levels, m, list(s.penalty_weights or [1.0] * len(levels))))
+
+    target = mask_of(spec.target, "target", "target") if spec.target is not None else None
+
+    budget = load_budget(spec.errors, path, SourceContext(grid=ct_grid, image=ct, base_dir=base))
+    if isinstance(spec.errors, str):
+        inputs["errors"] = Path(budget.source_file)
+    for i, source in enumerate(budget.sources):
+        for k, f in enumerate(source.input_files):
+            inputs[f"errors.sources[{i}].file{k + 1}"] = Path(f)
+
+    settings = spec.simulation.merged(src, **(overrides or {}))
+    for i, s in enumerate(structures):
+        if not settings.certifiable(s.strictest):
+            raise InputError(src, f"{settings.validation_count(s.strictest)} validation trials can never certify "
+                                  f"{s.strictest} (even with no failure; at least "
+                                  f"{trials_to_certify(s.strictest, settings.confidence)} are needed)",
+                             "simulation.validation_trials")
+    if min(ct_grid.size) < 2:
+        raise InputError(src, f"the CT must be 3-D with at least 2 voxels along every axis (size {ct_grid.size})",
+                         "image")
+    if settings.region == "target" and target is None:
+        raise InputError(src, "region 'target' needs a 'target' in the case", "simulation.region")
+    name = spec.name or path.stem
+    out = output if output is not None else (_resolve(base, spec.output) if spec.output
+                                             else base / "out" / name)
+    return Case(path, spec, name, ct_grid, ct, structures, target, budget, settings, Path(out), notes, inputs)

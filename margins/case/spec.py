@@ -1,0 +1,97 @@
+"""The case file's schema: what `margin plan CASE.yaml` may say, validated by pydantic.
+
+Unknown keys are errors; the messages name the file and the field path (`margins.case.schema`).
+The `simulation:` block is `margins.case.settings.Settings`, the engine's settings themselves.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Annotated, Union
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from .schema import FieldError
+from .settings import Settings
+
+NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+Probability = Annotated[float, Field(gt=0.0, lt=1.0)]
+
+
+class StructureSpec(_Strict):
+    name: str
+    label: int | None = Field(default=None, ge=1)
+    file: str | None = None
+    preservation: Union[Probability, list[Probability]]   # one level, or nested levels
+    penalty_weights: list[Annotated[float, Field(ge=0.0)]] | None = None
+
+    @field_validator("preservation")
+    @classmethod
+    def _levels(cls, v):
+        if isinstance(v, list):
+            if not v:
+                raise ValueError("give at least one preservation level")
+            if sorted(set(v)) != list(v):
+                raise ValueError("nested levels must be strictly increasing (inner = less strict)")
+        return v
+
+    def levels(self) -> list[float]:
+        """The wanted preservation as nested levels, ascending (one number is a list of one)."""
+        return list(self.preservation) if isinstance(self.preservation, list) else [self.preservation]
+
+    @model_validator(mode="after")
+    def _weights(self):
+        n = len(self.levels())
+        if self.penalty_weights is not None and len(self.penalty_weights) != n:
+            raise FieldError(("penalty_weights",), f"give one weight per preservation level ({n})")
+        return self
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, v):
+        if not NAME_RE.match(v):
+            raise ValueError("use letters, digits, '_', '-' or '.' (it names output files)")
+        return v
+
+    @model_validator(mode="after")
+    def _one_source(self):
+        if (self.label is None) == (self.file is None):
+            raise ValueError("give exactly one of 'label' (a value of the label map) or 'file' (a 0/1 mask)")
+        return self
+
+
+class TargetSpec(_Strict):
+    label: int | None = Field(default=None, ge=1)
+    file: str | None = None
+
+    @model_validator(mode="after")
+    def _one_source(self):
+        if (self.label is None) == (self.file is None):
+            raise ValueError("give exactly one of 'label' or 'file'")
+        return self
+
+
+class CaseSpec(_Strict):
+    name: str | None = None
+    image: str
+    labels: str | None = None
+    structures: list[StructureSpec] = Field(min_length=1)
+    target: TargetSpec | None = None
+    errors: Union[str, dict]
+    simulation: Settings = Field(default_factory=Settings)
+    output: str | None = None
+
+    @model_validator(mode="after")
+    def _unique_names(self):
+        seen = set()
+        for i, s in enumerate(self.structures):
+            if s.name in seen:
+                raise FieldError(("structures", i, "name"), f"structure name '{s.name}' is used twice")
+            seen.add(s.name)
+        return self

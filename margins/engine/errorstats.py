@@ -1,0 +1,42 @@
+"""What each error source contributes at a structure: RMS, mean length, principal axes.
+
+Figures come from a pilot stream of trials (independent of every decision stream), at the points
+given (a structure's centre for reports; several points for `margin errors`,
+margins.characterise.error_table).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from errormodels.navigation import principal_axes
+
+from .errormodel import ErrorModel
+
+
+def displacement_stats(e: np.ndarray) -> dict:
+    """Statistics of displacements e (T, P, 3) pooled over points: RMS and mean length, the
+    principal standard deviations (descending) and axes of the covariance, the anisotropy (largest
+    over smallest principal std) and the share of variance of the first two components (H 4.4)."""
+    flat = e.reshape(-1, 3)
+    length = np.linalg.norm(flat, axis=1)
+    std, share, v = principal_axes(flat, return_axes=True)
+    return {"rms_mm": float(np.sqrt((length ** 2).mean())), "mean_mm": float(length.mean()),
+            "principal_std_mm": std.tolist(), "principal_axes": v.T.tolist(),
+            "anisotropy": float(std[0] / std[2]) if std[2] > 0 else float("inf"),
+            "share_first_two": share}
+
+
+def source_stats(model: ErrorModel, grid, points: np.ndarray, n_trials: int = 4000) -> list[dict]:
+    """One row per source of `model` and a final 'total' row, at physical `points` (P, 3)."""
+    points = np.asarray(points, dtype=float).reshape(-1, 3)
+    vids = grid.linear_ids(np.round(grid.physical_to_index(points)).astype(int))
+    rows = []
+    for sid, src in zip(model.source_ids, model.sources):
+        one = ErrorModel([src], model.seed, model.burr, source_ids=[sid])
+        e = one.displacements(points, one.stream("pilot", n_trials), vids)
+        rows.append({"name": src.name, "type": src.type_name, "coupling": src.coupling,
+                     **displacement_stats(e)})
+    e = model.displacements(points, model.stream("pilot", n_trials), vids)
+    rows.append({"name": "total", "type": "total", "coupling": "-", **displacement_stats(e)})
+    return rows

@@ -1,0 +1,265 @@
+"""The margin engine (docs/method.md section 2): grow, stop and certify on separate random streams.
+
+    M := {}
+    loop: shell := neighbours of S u M outside S u M (within the region)
+          preservation on stream B (stop) high enough  ->  certify on a fresh stream C_r;
+                                                           certified -> done, else keep growing
+          risk of each shell voxel on stream A (rank); add the top `add_fraction` of the shell
+          (at least one voxel; ties: closer to S first, then lower voxel index) to M
+
+Every voxel's failing trials on A and B are computed once, when it first enters the shell
+(common random numbers), and the union over the shell is updated incrementally. Certification
+evaluates the whole final shell on a stream no decision has seen. With nested levels, each level
+is grown from the previous one and certified on its own stream.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from margins.case.settings import Settings
+
+from . import shell as shell_mod
+from .errormodel import ErrorModel
+from .montecarlo import Certification, MonteCarloScorer, certify
+from .region import Crop, make_crop, signed_distance
+from .trial import TrialModel
+
+
+@dataclass
+class LevelResult:
+    """One preservation level of a structure's (possibly nested) margin."""
+
+    level: float                  # the wanted preservation of this level
+    margin: np.ndarray            # bool, crop-shaped (everything up to this level)
+    shell: np.ndarray             # (K, 3) crop indices of this level's final shell
+    iterations: int
+    converged: bool
+    stop_reason: str
+    in_sample_rank: float         # preservation on stream A at the end
+    in_sample_stop: float         # preservation on stream B at the end (the stopping estimate)
+    validation: Certification | None
+    certification_rounds: int
+
+    @property
+    def certified(self) -> bool:
+        return bool(self.validation and self.validation.certified)
+
+
+@dataclass
+class StructureResult:
+    """The grown margin of one structure: its levels (the last is the outer margin) and the run."""
+
+    name: str
+    levels: list[float]           # wanted preservation per level, ascending
+    crop: Crop
+    structure: np.ndarray         # bool, crop-shaped
+    sdf: np.ndarray               # crop-shaped signed distance (mm)
+    level_results: list[LevelResult]   # one per level grown (fewer when an inner level failed)
+    iterations: int
+    history: list[dict] = field(default_factory=list)
+    reach_mm: float = 0.0
+    region: str = "structure"
+    method: str = "monte_carlo"
+    timings: dict = field(default_factory=dict)
+    evaluations: int = 0          # voxel-trial evaluations
+
+    @property
+    def last(self) -> LevelResult:
+        return self.level_results[-1]
+
+    @property
+    def margin(self) -> np.ndarray:
+        return self.last.margin
+
+    @property
+    def shell(self) -> np.ndarray:
+        return self.last.shell
+
+    @property
+    def validation(self) -> Certification | None:
+        return self.last.validation
+
+    @property
+    def stop_reason(self) -> str:
+        return self.last.stop_reason
+
+    @property
+    def in_sample_rank(self) -> float:
+        return self.last.in_sample_rank
+
+    @property
+    def in_sample_stop(self) -> float:
+        return self.last.in_sample_stop
+
+    @property
+    def complete(self) -> bool:
+        """Every level was grown (an outer level is not grown from an inner one that failed)."""
+        return len(self.level_results) == len(self.levels)
+
+    @property
+    def converged(self) -> bool:
+        return self.last.converged and self.complete
+
+    @property
+    def certified(self) -> bool:
+        """Every requested level certified."""
+        return self.complete and all(lv.certified for lv in self.level_results)
+
+    @property
+    def certification_rounds(self) -> int:
+        return sum(lv.certification_rounds for lv in self.level_results)
+
+
+def structure_reach(mask: np.ndarray, grid, model: ErrorModel, settings: Settings) -> float:
+    """Largest plausible error reach (mm) around a structure: the pilot reach at its bounding-box
+    corners and centre, plus the burr radius and two voxels. It sizes the crop."""
+    idx = np.argwhere(mask)
+    lo, hi = idx.min(0), idx.max(0)
+    corners = np.array([[a, b, c] for a in (lo[0], hi[0]) for b in (lo[1], hi[1]) for c in (lo[2], hi[2])],
+                       dtype=float)
+    probe = np.vstack([corners, idx.mean(0, keepdims=True)])
+    return model.reach_mm(grid.index_to_physical(probe)) + settings.burr_radius_mm + 2 * max(grid.spacing)
+
+
+def _scorer(tm: TrialModel, settings: Settings, S: np.ndarray, sdf: np.ndarray):
+    if settings.method == "analytic":
+        from .analytic import AnalyticScorer
+        return AnalyticScorer(tm, settings, S, sdf)
+    return MonteCarloScorer(tm, settings)
+
+
+def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, levels: list[float], settings: Settings,
+         target: np.ndarray | None = None, progress=None) -> StructureResult:
+    """Plan the margin of one structure (`mask` on the image grid) for nested `levels` (inner =
+    less strict; a list of one for a single level); each level is grown from the previous one and
+    certified on its own. `settings.method` is the one engine switch: 'monte_carlo' or 'analytic'
+    (margins.engine.analytic; certification stays Monte Carlo, sized by `Settings.validation_count`
+    for that engine). `progress(name, iteration, preservation, level)` is called every iteration."""
+    levels = sorted(float(p) for p in levels)
+    t0 = time.perf_counter()
+    timings = {}
+    reach = structure_reach(mask, grid, model, settings)
+    crop = make_crop(mask, grid, reach)
+    S = np.ascontiguousarray(mask[crop.slices])
+    sdf = signed_distance(S, grid.spacing)
+    timings["sdf_s"] = time.perf_counter() - t0
+    allowed = np.ones(S.shape, dtype=bool)
+    region_note = "structure"
+    if settings.region == "target" and target is not None:
+        tgt = target[crop.slices]
+        allowed = ndimage.distance_transform_edt(~tgt, sampling=grid.spacing) <= reach if tgt.any() \
+            else np.zeros_like(tgt)
+        region_note = "target"
+    tm = TrialModel(model, crop, sdf, grid)
+
+    t1 = time.perf_counter()
+    scorer = _scorer(tm, settings, S, sdf)
+    occupied = S.copy()
+    in_shell = shell_mod.initial_shell(occupied, allowed, settings.connectivity)
+    shell_idx = np.argwhere(in_shell)                     # rows in flat order
+    scorer.enter(shell_idx, np.ravel_multi_index(shell_idx.T, S.shape))
+    timings["first_shell_s"] = time.perf_counter() - t1
+    history: list[dict] = []
+    results: list[LevelResult] = []
+    evaluations = 0
+    iteration = 0
+    level_start = 0
+
+    def certify_shell(round_: int, level: float) -> Certification:
+        nonlocal evaluations
+        tc = time.perf_counter()
+        n_valid = settings.validation_count(level)
+        cert = certify(tm, shell_idx, n_valid, len(results) * 1000 + round_, level, settings.confidence)
+        timings["certification_s"] = timings.get("certification_s", 0.0) + time.perf_counter() - tc
+        evaluations += len(shell_idx) * n_valid
+        return cert
+
+    while len(results) < len(levels):
+        level = levels[len(results)]
+        n_valid = settings.validation_count(level)
+        validation: Certification | None = None
+        rounds = 0
+        validated_at = -1
+        converged = False
+        stop_reason = "max_iterations"
+        while True:
+            hist = {"iteration": iteration, "level": len(results), "margin_voxels": int(occupied.sum() - S.sum()),
+                    "shell_voxels": int(len(shell_idx)), "preservation_rank": scorer.in_sample_rank}
+            history.append(hist)
+            ready = len(shell_idx) > 0 and scorer.ready(level, n_valid)
+            hist["preservation_stop"], hist["stop_trials"] = scorer.stop_estimate
+            if progress:
+                progress(name, iteration, hist["preservation_stop"], level)
+            if len(shell_idx) == 0:
+                stop_reason = "region_exhausted"
+                break
+            if ready:
+                if not settings.certify:
+                    converged, stop_reason = True, "stop_estimate_reached_target"
+                    break
+                rounds += 1
+                validation = certify_shell(rounds, level)
+                validated_at = iteration
+                hist["certification"] = {"round": rounds, "estimate": validation.estimate,
+                                         "lower_bound": validation.lower_bound}
+                if validation.certified:
+                    converged, stop_reason = True, "certified"
+                    break
+            if iteration >= settings.max_iterations:
+                break
+            # rank: risk desc, then distance to S asc, then flat index asc (deterministic ties)
+            flat = np.ravel_multi_index(shell_idx.T, S.shape)
+            order = np.lexsort((flat, sdf[tuple(shell_idx.T)], -scorer.risk(flat)))
+            k = max(1, int(math.ceil(settings.add_fraction * len(shell_idx))))
+            chosen = shell_idx[order[:k]]
+            occupied[tuple(chosen.T)] = True
+            in_shell[tuple(chosen.T)] = False
+            scorer.leave(flat[order[:k]])
+            new = shell_mod.new_neighbours(chosen, occupied, in_shell, allowed, settings.connectivity)
+            if len(new):
+                in_shell[tuple(new.T)] = True
+            scorer.enter(new, np.ravel_multi_index(new.T, S.shape) if len(new) else np.zeros(0, int))
+            # the shell's row order does not matter (ranking ties end on the flat index)
+            shell_idx = np.concatenate([np.delete(shell_idx, order[:k], axis=0), new.reshape(-1, 3)])
+            iteration += 1
+        scorer.finish()
+        history[-1]["preservation_stop"], history[-1]["stop_trials"] = scorer.stop_estimate
+        if validated_at != iteration:
+            # Growth ended without certifying this final shell (iteration cap, region exhausted,
+            # or certification off): report its independent estimate anyway; nothing decides on it.
+            rounds += 1
+            validation = certify_shell(rounds, level)
+        results.append(LevelResult(level, occupied & ~S, shell_idx.copy(), iteration - level_start, converged,
+                                   stop_reason, scorer.in_sample_rank, scorer.preservation, validation, rounds))
+        level_start = iteration
+        if not converged:
+            break          # an outer level cannot be grown from an inner one that failed
+    timings["growth_s"] = time.perf_counter() - t1 - timings.get("certification_s", 0.0)
+    timings["total_s"] = time.perf_counter() - t0
+    return StructureResult(name=name, levels=levels, crop=crop, structure=S, sdf=sdf, level_results=results,
+                           iterations=iteration, history=history, reach_mm=reach, region=region_note,
+                           method=scorer.method, timings=timings, evaluations=evaluations + scorer.evaluations)
+
+
+def thickness(result: StructureResult, level: LevelResult | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Margin thickness: the distance (mm) to the structure of the drillable voxels that bound the
+    margin (the final shell of the result, or of one nested level), and a crop-shaped map giving
+    each margin voxel the thickness of its nearest shell voxel."""
+    level = level or result.last
+    shell, margin = level.shell, level.margin
+    values = result.sdf[tuple(shell.T)] if len(shell) else np.zeros(0)
+    tmap = np.zeros(margin.shape, dtype=np.float32)
+    if len(shell) and margin.any():
+        marker = np.ones(margin.shape, dtype=bool)
+        marker[tuple(shell.T)] = False
+        _, nearest = ndimage.distance_transform_edt(marker, sampling=result.crop.grid.spacing,
+                                                   return_indices=True)
+        near_sdf = result.sdf[tuple(nearest)]
+        tmap[margin] = near_sdf[margin]
+    return values, tmap

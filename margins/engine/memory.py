@@ -1,0 +1,92 @@
+"""Work and memory of a plan, estimated before the heavy work: figures for `margin check`, and a
+guard that refuses what cannot fit.
+
+The estimate is deliberately on the high side: the images and masks already loaded, and per
+structure (planned one after another) its crop's arrays, the failing-trial sets of every voxel
+within error reach of the structure stored as dense bitsets on both decision streams, the
+per-stream draws, and the kernel's scratch. The limit is the memory available now
+(`MemAvailable`), or `MARGIN_MEMORY_LIMIT_GB` when set.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+from scipy import ndimage
+
+from margins.case.model import Case
+from margins.core.binomial import trials_to_certify
+from margins.core.exceptions import InputError
+
+from .growth import structure_reach
+from .region import make_crop
+from .shell import structure_element
+from .trial import CHUNK_PAIRS
+
+CROP_BYTES_PER_VOXEL = 64   # sdf (8), masks (4 x 1), EDT temporaries and nearest indices (~50)
+
+
+def available_bytes() -> int:
+    env = os.environ.get("MARGIN_MEMORY_LIMIT_GB")
+    if env:
+        return int(float(env) * 2 ** 30)
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+
+
+def estimate(case: Case, model) -> dict:
+    """Estimated peak bytes of the plan, with the largest structure's share."""
+    st = case.settings
+    base = case.image.nbytes + sum(s.mask.nbytes for s in case.structures) * 2
+    if case.target is not None:
+        base += case.target.nbytes * 3
+    m = sum(s.shared_dim for s in model.sources)
+    per_structure = {}
+    for s in case.structures:
+        reach = structure_reach(s.mask, case.grid, model, st)
+        crop = make_crop(s.mask, case.grid, reach)
+        n_crop = int(np.prod(crop.shape))
+        sub = s.mask[crop.slices]
+        steps = int(np.ceil(reach / min(case.grid.spacing)))
+        near = ndimage.binary_dilation(sub, iterations=max(1, steps)) & ~sub
+        n_valid = st.validation_count(s.strictest)
+        fail_sets = int(near.sum()) * 2 * (st.trials // 8 + 64)
+        draws = (2 * st.trials + n_valid) * (m + 2) * 8
+        scratch = CHUNK_PAIRS + CHUNK_PAIRS // max(1, st.trials) * 3 * (m + 32) * 8 * 2
+        per_structure[s.name] = n_crop * CROP_BYTES_PER_VOXEL + fail_sets + draws + scratch
+    outputs = case.grid.n_voxels * (len(case.structures) * 5 + 6)
+    peak = base + max(per_structure.values()) + outputs
+    return {"bytes": int(peak), "per_structure": per_structure, "available": available_bytes()}
+
+
+def guard(case: Case, model, source: str) -> dict:
+    """Raise InputError with a hint when the estimated peak exceeds 90 % of what is available."""
+    est = estimate(case, model)
+    if est["bytes"] > 0.9 * est["available"]:
+        worst = max(est["per_structure"], key=est["per_structure"].get)
+        raise InputError(source, f"the plan needs about {est['bytes'] / 2**30:.2f} GB of memory but "
+                                 f"{est['available'] / 2**30:.2f} GB are available (largest: structure "
+                                 f"'{worst}'); use fewer trials (--trials), fewer validation_trials, "
+                                 "crop the images to the region of surgery, or `region: target`",
+                         "simulation.trials")
+    return est
+
+
+def work_estimate(case: Case) -> dict:
+    """Rough work figures for `margin check`: shell sizes and voxel-trial evaluations per layer."""
+    out = {}
+    for s in case.structures:
+        shell = ndimage.binary_dilation(s.mask, structure=structure_element(26)) & ~s.mask
+        n_valid = case.settings.validation_count(s.strictest)
+        out[s.name] = {"first_shell_voxels": int(shell.sum()),
+                       "evaluations_per_layer": int(shell.sum()) * 2 * case.settings.trials,
+                       "validation_trials": n_valid,
+                       "validation_trials_floor": trials_to_certify(s.strictest, case.settings.confidence)}
+    return out

@@ -1,0 +1,145 @@
+"""Plan a whole case: one margin per structure, then the combined maps and the trimmed target.
+
+Structures are grown one after another on their own crops (`grow`). The full-grid arrays of the
+outputs (each margin and thickness map on the CT grid, the combined label map, the trimmed target)
+and the error statistics are derived on first use, so a study that only reads the figures
+(`margin sensitivity`) pays nothing for them.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+from margins.case.model import Case, Structure
+from margins.case.settings import Settings
+
+from .errormodel import ErrorModel
+from .errorstats import source_stats
+from .growth import StructureResult, grow, thickness
+
+
+def error_model(case: Case, keep: list[int] | None = None, settings: Settings | None = None) -> ErrorModel:
+    """The case's budget (or the sources at budget indices `keep`) as the engine's error model."""
+    settings = settings or case.settings
+    ids = list(range(len(case.budget.sources))) if keep is None else list(keep)
+    return ErrorModel([case.budget.sources[i] for i in ids], settings.seed, settings.burr_radius_mm, source_ids=ids)
+
+
+def _embed(crop_array: np.ndarray, crop, shape, dtype) -> np.ndarray:
+    full = np.zeros(shape, dtype=dtype)
+    full[crop.slices] = crop_array
+    return full
+
+
+@dataclass(eq=False)
+class StructurePlan:
+    """One structure's plan: the engine's result and the figures and maps derived from it."""
+
+    structure: Structure
+    result: StructureResult
+    grid: object                    # the CT's Grid
+    model: ErrorModel
+
+    @cached_property
+    def _values_and_map(self) -> tuple:
+        return thickness(self.result)
+
+    @property
+    def thickness_values(self) -> np.ndarray:
+        """mm, at the final shell."""
+        return self._values_and_map[0]
+
+    @cached_property
+    def margin(self) -> np.ndarray:
+        """bool on the CT grid."""
+        return _embed(self.result.margin, self.result.crop, self.grid.size, bool)
+
+    @cached_property
+    def thickness_map(self) -> np.ndarray:
+        """float32 on the CT grid."""
+        return _embed(self._values_and_map[1], self.result.crop, self.grid.size, np.float32)
+
+    @cached_property
+    def error_sources(self) -> list[dict]:
+        """Each source's and the total error at the structure's centre (pilot trials)."""
+        centre = self.grid.index_to_physical(np.argwhere(self.structure.mask).mean(0, keepdims=True))
+        return source_stats(self.model, self.grid, centre)
+
+    @cached_property
+    def level_map(self) -> np.ndarray | None:
+        """uint8 on the CT grid: each margin voxel's innermost nested level (1 = inner); None for one level."""
+        if len(self.structure.levels) < 2:
+            return None
+        levels = np.zeros(self.result.margin.shape, dtype=np.uint8)
+        for k, lv in reversed(list(enumerate(self.result.level_results, start=1))):
+            levels[lv.margin] = k           # inner levels overwrite: each voxel gets its innermost level
+        return _embed(levels, self.result.crop, self.grid.size, np.uint8)
+
+    @cached_property
+    def level_thickness(self) -> list[np.ndarray]:
+        """Thickness values at each grown level's final shell."""
+        return [thickness(self.result, lv)[0] for lv in self.result.level_results]
+
+    @property
+    def penalty(self) -> float:
+        """Haidegger's penalty eta = sum_k w_k P(level k violated), from the independent estimates."""
+        return float(sum(w * (1.0 - lv.validation.estimate)
+                         for w, lv in zip(self.structure.weights, self.result.level_results) if lv.validation))
+
+
+@dataclass(eq=False)
+class PlanResult:
+    case: Case
+    settings: Settings
+    structures: list[StructurePlan]
+    runtime_s: float
+    report: dict | None = None       # set when the outputs are written (margins.outputs)
+
+    @property
+    def all_certified(self) -> bool:
+        return all(p.result.certified if self.settings.certify else p.result.converged
+                   for p in self.structures)
+
+    @cached_property
+    def margins_label(self) -> np.ndarray:
+        """Combined label map (uint16): the stricter preservation wins where margins overlap (ties:
+        the structure listed first)."""
+        label = np.zeros(self.case.grid.size, dtype=np.uint16)
+        order = sorted(self.structures, key=lambda p: (p.structure.strictest, -p.structure.index))
+        for p in order:  # least strict first, so stricter ones overwrite
+            label[p.margin] = p.structure.label
+        return label
+
+    @cached_property
+    def _taken(self) -> np.ndarray:
+        taken = np.zeros(self.case.grid.size, dtype=bool)
+        for p in self.structures:
+            taken |= p.margin | p.structure.mask
+        return taken
+
+    @cached_property
+    def target_trimmed(self) -> np.ndarray | None:
+        """The target minus every structure and margin (None without a target)."""
+        return None if self.case.target is None else self.case.target & ~self._taken
+
+    @cached_property
+    def removed(self) -> np.ndarray | None:
+        """Target voxels the plan takes away (None without a target)."""
+        return None if self.case.target is None else self.case.target & self._taken
+
+
+def run_plan(case: Case, progress=None, model: ErrorModel | None = None,
+             settings: Settings | None = None) -> PlanResult:
+    """Grow every structure's margin. `model` and `settings` default to the case's (a study passes
+    a variant of the budget or of the settings)."""
+    t0 = time.perf_counter()
+    settings = settings or case.settings
+    model = model or error_model(case, settings=settings)
+    plans = [StructurePlan(s, grow(s.name, s.mask, case.grid, model, s.levels, settings, case.target, progress),
+                           case.grid, model)
+             for s in case.structures]
+    return PlanResult(case, settings, plans, time.perf_counter() - t0)

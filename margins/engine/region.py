@@ -1,0 +1,69 @@
+"""Signed distance and the region of interest (crop) around one structure.
+
+Signed distance (mm, anisotropic spacing honoured): the structure is the union of its voxels;
+distances are Euclidean distance transforms between voxel centres, shifted by half the smallest
+spacing so that the zero level lies midway between a structure voxel and its face neighbour
+(exact on isotropic grids, within half a voxel otherwise). Negative inside.
+
+The crop is the structure's bounding box grown by the largest plausible error reach (plus the burr
+radius and two voxels), clipped to the image. All work for the structure happens in the crop, so
+a 512^3 label map with small structures plans in little memory.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from margins.core.geometry import Grid
+
+
+def signed_distance(mask: np.ndarray, spacing) -> np.ndarray:
+    spacing = np.asarray(spacing, dtype=float)
+    half = 0.5 * float(spacing.min())
+    mask = np.asarray(mask, dtype=bool)
+    if not mask.any():
+        raise ValueError("empty structure")
+    outside = ndimage.distance_transform_edt(~mask, sampling=spacing)
+    if mask.all():
+        inside = np.full(mask.shape, np.inf)
+    else:
+        inside = ndimage.distance_transform_edt(mask, sampling=spacing)
+    return np.where(mask, -(inside - half), outside - half)
+
+
+@dataclass
+class Crop:
+    lo: np.ndarray          # index box [lo, hi) in the image
+    hi: np.ndarray
+    grid: Grid              # the crop's own grid (same physical frame)
+    extrude: np.ndarray     # (3, 2): image faces the structure touches (it continues beyond them)
+
+    @property
+    def slices(self) -> tuple[slice, slice, slice]:
+        return tuple(slice(int(a), int(b)) for a, b in zip(self.lo, self.hi))
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(int(v) for v in self.hi - self.lo)
+
+    def at_image_border(self, image_size) -> np.ndarray:
+        """(3, 2): which crop faces are image faces."""
+        size = np.asarray(image_size)
+        return np.stack([self.lo == 0, self.hi == size], axis=1)
+
+
+def make_crop(mask: np.ndarray, grid: Grid, reach_mm: float) -> Crop:
+    idx = np.argwhere(mask)
+    size = np.asarray(grid.size)
+    pad = np.ceil(reach_mm / np.asarray(grid.spacing)).astype(int) + 2
+    lo = np.maximum(idx.min(0) - pad, 0)
+    hi = np.minimum(idx.max(0) + 1 + pad, size)
+    touches = np.stack([idx.min(0) == 0, idx.max(0) == size - 1], axis=1)
+    crop = Crop(lo, hi, grid.sub_grid(lo, hi), np.zeros((3, 2), dtype=bool))
+    # A structure touching an image face may continue beyond the field of view: it is taken to
+    # continue straight out (extruded) across that face (documented in the README).
+    crop.extrude = crop.at_image_border(size) & touches
+    return crop

@@ -1,0 +1,450 @@
+"""`report.html`: a self-contained picture of the plan (issue 8), written beside report.md.
+
+One page, no external files: every figure is a PNG embedded as base64, drawn by matplotlib's
+Agg renderer (no pyplot, no display, no browser). On top, the case summary table; then per
+structure:
+
+* orthogonal slices (axial, coronal, sagittal) through the structure voxel nearest its centroid,
+  in the LPS frame and in mm (so the physical aspect follows the spacing), radiological layout:
+  axial with patient right on the viewer's left and anterior up, coronal with right on the left
+  and superior up, sagittal with anterior on the left and superior up. The image axes are
+  reordered and flipped exactly onto L, P, S (the nearest image axis for an oblique CT, noted on
+  the page). The CT is shown in a window chosen from its HU range (`ct_window`); the structures,
+  margins and trimmed target are overlaid in the colours of the viewer files
+  (`margins.viewers`);
+* a histogram of the margin thickness at the final shell (the report's thickness figures);
+* the convergence curve: preservation on the decision streams per iteration, the wanted
+  preservation, and each certification's independent estimate and 95 % lower bound
+  (logit axis, so 0.99 and 0.999 are far apart);
+* the error at the structure's centre: principal standard deviations per source and in total,
+  the total's 1-sigma ellipse projected onto the three view planes, and the principal axes as text.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+from pathlib import Path
+
+import numpy as np
+
+from . import viewers
+
+FIG_DPI = 90
+VIEW_PAD_MM = 3.0
+
+
+# --- CT window -------------------------------------------------------------------------------
+
+def ct_window(ct: np.ndarray) -> tuple[float, float, str]:
+    """(level, width, description) of the display window.
+
+    HU-like data (the image holds air: minimum below -500) with bone (99.5th percentile above
+    700 HU) gets the bone window W 4000 / L 700 (temporal bone, skull); HU-like data without bone
+    the soft-tissue window W 400 / L 40; anything else its 0.5th-99.5th percentile range."""
+    sample = np.asarray(ct).ravel()
+    if sample.size > 2_000_000:
+        sample = sample[:: sample.size // 2_000_000]
+    lo, hi = (float(v) for v in np.percentile(sample, [0.5, 99.5]))
+    if float(sample.min()) < -500:
+        if hi > 700:
+            return 700.0, 4000.0, "bone window (W 4000 HU, L 700 HU)"
+        return 40.0, 400.0, "soft-tissue window (W 400 HU, L 40 HU)"
+    width = max(hi - lo, 1e-6)
+    return (lo + hi) / 2, width, f"0.5-99.5 percentile window ({lo:.4g} to {hi:.4g})"
+
+
+# --- LPS view of a grid ------------------------------------------------------------------------
+
+class LPSView:
+    """Exact reordering of a grid's arrays onto axes along +L, +P, +S (nearest image axis each)."""
+
+    def __init__(self, grid):
+        d = grid.direction_matrix
+        perm = [-1, -1, -1]              # physical axis b takes image axis perm[b]
+        used = set()
+        for b in np.argsort(-np.abs(d).max(1)):
+            for a in np.argsort(-np.abs(d[b])):
+                if int(a) not in used:
+                    perm[int(b)] = int(a)
+                    used.add(int(a))
+                    break
+        self.perm = perm
+        self.signs = [1.0 if d[b, perm[b]] >= 0 else -1.0 for b in range(3)]
+        self.oblique = bool(np.any(np.abs(np.abs(d[range(3), perm]) - 1.0) > 1e-3))
+        self.spacing = np.array([grid.spacing[perm[b]] for b in range(3)])
+        self.shape = tuple(int(grid.size[perm[b]]) for b in range(3))
+        first = np.zeros(3)
+        for b in range(3):
+            if self.signs[b] < 0:
+                first[perm[b]] = grid.size[perm[b]] - 1
+        p0 = grid.index_to_physical(first[None, :])[0]
+        self.start = np.array([p0[b] for b in range(3)])   # mm of the first voxel centre per axis
+
+    def __call__(self, array: np.ndarray) -> np.ndarray:
+        out = np.transpose(array, self.perm)
+        for b in range(3):
+            if self.signs[b] < 0:
+                out = np.flip(out, axis=b)
+        return out
+
+    def coord(self, b: int, n) -> np.ndarray:
+        return self.start[b] + np.asarray(n) * self.spacing[b]
+
+    def edges(self, b: int, lo: int, hi: int) -> tuple[float, float]:
+        """mm of the outer faces of voxels lo .. hi-1 along axis b."""
+        return (self.coord(b, lo) - self.spacing[b] / 2, self.coord(b, hi - 1) + self.spacing[b] / 2)
+
+
+# --- figures ---------------------------------------------------------------------------------
+
+def _figure(w, h):
+    from matplotlib.figure import Figure
+    return Figure(figsize=(w, h), dpi=FIG_DPI)
+
+
+def png_bytes(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=FIG_DPI)
+    return buf.getvalue()
+
+
+def _rgba_overlay(layers: list[tuple[np.ndarray, tuple, float]]) -> np.ndarray:
+    """Compose (mask 2-D, rgb, alpha) layers, later ones on top, into one RGBA image."""
+    shape = layers[0][0].shape
+    out = np.zeros(shape + (4,))
+    for m, rgb, a in layers:
+        if not m.any():
+            continue
+        out[m, :3] = out[m, :3] * (1 - a) * out[m, 3:4] / np.maximum(1e-9, out[m, 3:4] * (1 - a) + a) \
+            + np.asarray(rgb) * a / np.maximum(1e-9, out[m, 3:4] * (1 - a) + a)
+        out[m, 3] = out[m, 3] * (1 - a) + a
+    return out
+
+
+def slices_figure(plan, sp, view: LPSView, ct_l: np.ndarray, masks_l: list, window) -> bytes:
+    """Axial, coronal and sagittal slices through structure `sp` (arrays already in LPS order)."""
+    s = sp.structure
+    mine = view(s.mask)
+    box = view(s.mask | sp.margin)
+    idx = np.argwhere(mine)
+    centroid = idx.mean(0)
+    centre = idx[np.argmin(((idx - centroid) ** 2).sum(1))]
+    bidx = np.argwhere(box)
+    pad = np.ceil(VIEW_PAD_MM / view.spacing).astype(int)
+    lo = np.maximum(bidx.min(0) - pad, 0)
+    hi = np.minimum(bidx.max(0) + pad + 1, view.shape)
+    level, width, _ = window
+    vmin, vmax = level - width / 2, level + width / 2
+    cx, cy, cz = (int(v) for v in centre)
+    # (title, 2-D selector on an LPS volume, horizontal axis, vertical axis, vertical flipped)
+    views = [("axial", lambda v: v[lo[0]:hi[0], lo[1]:hi[1], cz].T, 0, 1, True),
+             ("coronal", lambda v: v[lo[0]:hi[0], cy, lo[2]:hi[2]].T, 0, 2, False),
+             ("sagittal", lambda v: v[cx, lo[1]:hi[1], lo[2]:hi[2]].T, 1, 2, False)]
+    letters = {0: ("R", "L"), 1: ("A", "P"), 2: ("I", "S")}
+    names = {0: "x", 1: "y", 2: "z"}
+    fig = _figure(13.5, 5.0)
+    shown: set[str] = {s.name, viewers.margin_name(s.name)}
+    widths = [(hi[h] - lo[h]) * view.spacing[h] for _, _, h, _, _ in views]
+    heights = [(hi[v] - lo[v]) * view.spacing[v] for _, _, _, v, _ in views]
+    gs = fig.add_gridspec(1, 3, width_ratios=[w / max(hh, 1e-9) for w, hh in zip(widths, heights)],
+                          left=0.05, right=0.99, bottom=0.12, top=0.84, wspace=0.25)
+    where = {"axial": f"z = {view.coord(2, cz):.2f} mm", "coronal": f"y = {view.coord(1, cy):.2f} mm",
+             "sagittal": f"x = {view.coord(0, cx):.2f} mm"}
+    for n, (title, sel, h, v, flip) in enumerate(views):
+        ax = fig.add_subplot(gs[0, n])
+        x0, x1 = view.edges(h, lo[h], hi[h])
+        y0, y1 = view.edges(v, lo[v], hi[v])
+        extent = [x0, x1, y1, y0] if flip else [x0, x1, y0, y1]
+        origin = "upper" if flip else "lower"
+        ax.imshow(sel(ct_l), cmap="gray", vmin=vmin, vmax=vmax, extent=extent, origin=origin,
+                  interpolation="nearest", aspect="equal")
+        layers = [(sel(m), rgb, a) for m, rgb, a, _ in masks_l]
+        shown |= {name for (m2, _, _), (_, _, _, name) in zip(layers, masks_l) if m2.any()}
+        ax.imshow(_rgba_overlay(layers), extent=extent, origin=origin, interpolation="nearest", aspect="equal")
+        outline = sel(box).astype(float)
+        if outline.any() and outline.shape[0] > 1 and outline.shape[1] > 1:
+            xs = view.coord(h, np.arange(lo[h], hi[h]))
+            ys = view.coord(v, np.arange(lo[v], hi[v]))
+            ax.contour(xs, ys, outline, levels=[0.5], colors="white", linewidths=0.6)
+        if flip:
+            ax.set_ylim(y1, y0)
+        ax.set_title(f"{title} ({where[title]})", fontsize=10)
+        ax.set_xlabel(f"{names[h]} mm  ({letters[h][0]} \u2192 {letters[h][1]})", fontsize=8)
+        ax.set_ylabel(f"{names[v]} mm", fontsize=8)
+        ax.tick_params(labelsize=7)
+        lt, lb = (letters[v][0], letters[v][1]) if flip else (letters[v][1], letters[v][0])
+        for txt, xy, ha, va in ((letters[h][0], (0.01, 0.5), "left", "center"),
+                                (letters[h][1], (0.99, 0.5), "right", "center"),
+                                (lt, (0.5, 0.99), "center", "top"), (lb, (0.5, 0.01), "center", "bottom")):
+            ax.text(*xy, txt, transform=ax.transAxes, ha=ha, va=va, color="white", fontsize=9,
+                    fontweight="bold")
+    from matplotlib.patches import Patch
+    handles = [Patch(color=rgb, label=name) for _, rgb, _, name in masks_l[::-1] if name in shown]
+    fig.legend(handles=handles, loc="upper center", ncol=min(len(handles), 6), fontsize=8, frameon=False,
+               bbox_to_anchor=(0.5, 1.0))
+    return png_bytes(fig)
+
+
+def thickness_figure(sp) -> bytes:
+    fig = _figure(5.2, 3.4)
+    ax = fig.add_subplot(1, 1, 1)
+    t = np.asarray(sp.thickness_values, dtype=float)
+    colour = viewers.margin_colour(sp.structure.index)
+    if len(t):
+        bins = min(40, max(5, int(np.ceil(np.sqrt(len(t))))))
+        ax.hist(t, bins=bins, color=colour, edgecolor="black", linewidth=0.4)
+        med = float(np.median(t))
+        ax.axvline(med, color="black", linestyle="--", linewidth=1, label=f"median {med:.2f} mm")
+        ax.legend(fontsize=8)
+    else:
+        ax.text(0.5, 0.5, "no final shell", ha="center", va="center", transform=ax.transAxes)
+    ax.set_xlabel("margin thickness at the final shell (mm)", fontsize=9)
+    ax.set_ylabel("shell voxels", fontsize=9)
+    ax.set_title(f"{sp.structure.name}: thickness ({len(t)} shell voxels)", fontsize=10)
+    ax.tick_params(labelsize=8)
+    fig.subplots_adjust(left=0.14, right=0.97, bottom=0.15, top=0.9)   # fixed: no second draw
+    return png_bytes(fig)
+
+
+def convergence_figure(sp, trials: int) -> bytes:
+    r = sp.result
+    hist = r.history
+    eps = 0.5 / max(trials, 1)
+
+    def clip(v):
+        return float(np.clip(v, eps, 1 - eps))
+
+    fig = _figure(5.8, 3.4)
+    ax = fig.add_subplot(1, 1, 1)
+    it = [h["iteration"] for h in hist]
+    analytic = r.method == "analytic"
+    ax.plot(it, [clip(h["preservation_stop"]) for h in hist], "-o", ms=2.5, color="black",
+            label="analytic preservation (decides)" if analytic
+            else "stop stream (decides; far from the target, on its first trials)")
+    if not analytic:     # the analytic engine ranks on the same figures
+        ax.plot(it, [clip(h["preservation_rank"]) for h in hist], "--", color="grey", lw=1,
+                label="rank stream")
+    levels = r.levels
+    for n, p in enumerate(levels):
+        ax.axhline(p, color="tab:green", lw=1.2, ls="-" if p == levels[-1] else ":",
+                   label=f"wanted {', '.join(str(t) for t in levels)}" if n == 0 else None)
+    cert = [(h["iteration"], h["certification"]) for h in hist if "certification" in h]
+    # Final independent evaluations that no history entry shows (growth ended uncertified).
+    finals, end = [], 0
+    for lv in r.level_results:
+        end += lv.iterations
+        if lv.validation is not None:
+            finals.append((end, lv.validation))
+    for i, v in finals:
+        if not any(abs(c["estimate"] - v.estimate) < 1e-12 and abs(c["lower_bound"] - v.lower_bound) < 1e-12
+                   for _, c in cert):
+            cert.append((i, {"estimate": v.estimate, "lower_bound": v.lower_bound}))
+    v = r.validation
+    for n, (i, c) in enumerate(cert):
+        veps = 0.5 / max(v.trials if v else trials, 1)
+        e, lb = (float(np.clip(x, veps, 1 - veps)) for x in (c["estimate"], c["lower_bound"]))
+        ax.plot([i, i], [lb, e], color="tab:blue", lw=1.5)
+        ax.plot(i, e, "D", color="tab:blue", ms=5, label="independent estimate" if n == 0 else None)
+        ax.plot(i, lb, "v", color="tab:red", ms=6, label="95 % lower bound" if n == 0 else None)
+    lows = [clip(h["preservation_stop"]) for h in hist] + list(levels)
+    ax.set_yscale("logit")
+    y0, y1 = max(eps, min(lows) * 0.9), 1 - min(eps, (1 - levels[-1]) / 5)
+    ax.set_ylim(y0, y1)
+    from matplotlib.ticker import FixedLocator, FuncFormatter, NullFormatter, NullLocator
+    ticks = sorted({10.0 ** -k for k in range(1, 8)} | {0.5} | {1 - 10.0 ** -k for k in range(1, 8)})
+    ticks = [t for t in ticks if y0 <= t <= y1]
+    ax.yaxis.set_major_locator(FixedLocator(ticks))
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:.7f}".rstrip("0").rstrip(".")))
+    ax.yaxis.set_minor_locator(NullLocator())
+    ax.yaxis.set_minor_formatter(NullFormatter())
+    ax.grid(axis="y", color="0.9", lw=0.5)
+    ax.set_xlabel("iteration", fontsize=9)
+    ax.set_ylabel("preservation", fontsize=9)
+    ax.set_title(f"{sp.structure.name}: convergence ({r.stop_reason})", fontsize=10)
+    ax.tick_params(labelsize=7)
+    ax.legend(fontsize=7, loc="lower right")
+    fig.subplots_adjust(left=0.17, right=0.97, bottom=0.15, top=0.9)   # fixed: no second draw
+    return png_bytes(fig)
+
+
+def _cov(row) -> np.ndarray:
+    std = np.asarray(row["principal_std_mm"], dtype=float)
+    axes = np.asarray(row["principal_axes"], dtype=float)
+    return (axes.T * std ** 2) @ axes
+
+
+def error_figure(sp) -> bytes:
+    rows = sp.error_sources
+    fig = _figure(13.5, 3.4)
+    gs = fig.add_gridspec(1, 4, width_ratios=[1.6, 1, 1, 1], left=0.05, right=0.99, bottom=0.16,
+                          top=0.86, wspace=0.35)
+    ax = fig.add_subplot(gs[0, 0])
+    n = len(rows)
+    w = 0.8 / 3
+    cmap = __import__("matplotlib").colormaps["tab10"]
+    for k in range(3):
+        vals = [r["principal_std_mm"][k] for r in rows]
+        ax.bar(np.arange(n) + (k - 1) * w, vals, w, label=f"\u03c3{k + 1}",
+               color=["0.15", "0.45", "0.75"][k])
+    ax.set_xticks(np.arange(n))
+    ax.set_xticklabels([r["name"] for r in rows], fontsize=7, rotation=15)
+    ax.set_ylabel("principal std (mm)", fontsize=8)
+    ax.set_title("principal standard deviations at the centre", fontsize=9)
+    ax.tick_params(labelsize=7)
+    ax.legend(fontsize=7)
+    planes = [("axial (x, y)", 0, 1, True), ("coronal (x, z)", 0, 2, False), ("sagittal (y, z)", 1, 2, False)]
+    t = np.linspace(0, 2 * np.pi, 120)
+    reach = 1e-6
+    for r in rows:
+        reach = max(reach, float(np.max(r["principal_std_mm"])) * 1.15)
+    for j, (title, a, b, flip) in enumerate(planes):
+        ax = fig.add_subplot(gs[0, j + 1])
+        for n_, r in enumerate(rows):
+            c = _cov(r)[np.ix_([a, b], [a, b])]
+            wv, vv = np.linalg.eigh(c)
+            pts = vv @ (np.sqrt(np.clip(wv, 0, None))[:, None] * np.vstack([np.cos(t), np.sin(t)]))
+            total = r["type"] == "total"
+            ax.plot(pts[0], pts[1], color="black" if total else cmap(n_ % 10), lw=2 if total else 1,
+                    label=r["name"])
+        ax.set_aspect("equal")
+        ax.set_xlim(-reach, reach)
+        ax.set_ylim((reach, -reach) if flip else (-reach, reach))
+        ax.axhline(0, color="0.8", lw=0.5)
+        ax.axvline(0, color="0.8", lw=0.5)
+        ax.set_xlabel("xyz"[a] + " mm", fontsize=8)
+        ax.set_ylabel("xyz"[b] + " mm", fontsize=8)
+        ax.set_title(f"1\u03c3 ellipse, {title}", fontsize=9)
+        ax.tick_params(labelsize=7)
+        if j == 2:
+            ax.legend(fontsize=6, loc="upper right")
+    return png_bytes(fig)
+
+
+# --- page ------------------------------------------------------------------------------------
+
+CSS = """body{font-family:sans-serif;margin:1.5em;color:#222}table{border-collapse:collapse;font-size:0.9em}
+td,th{border:1px solid #bbb;padding:3px 7px;text-align:right}th{background:#eee}td:first-child{text-align:left}
+img{max-width:100%;display:block;margin:0.4em 0}.swatch{display:inline-block;width:0.9em;height:0.9em;
+border:1px solid #555;vertical-align:middle;margin-right:0.3em}.no{color:#b00;font-weight:bold}
+.row{display:flex;flex-wrap:wrap;gap:1em}.note{color:#555;font-size:0.9em}section{margin-top:2em}"""
+
+
+def _img(data: bytes, structure: str, kind: str, alt: str) -> str:
+    b64 = base64.b64encode(data).decode("ascii")
+    return (f'<img data-structure="{html.escape(structure)}" data-kind="{kind}" alt="{html.escape(alt)}" '
+            f'src="data:image/png;base64,{b64}">')
+
+
+def _swatch(rgb) -> str:
+    r, g, b = viewers.rgb255(rgb)
+    return f'<span class="swatch" style="background:rgb({r},{g},{b})"></span>'
+
+
+def _f(v, fmt="{:.5f}"):
+    return "-" if v is None else fmt.format(v)
+
+
+def summary_table(report: dict, plan) -> str:
+    e = html.escape
+    rows = ["<table><tr><th>structure</th><th>wanted</th><th>certified estimate</th><th>95 % lower bound</th>"
+            "<th>certified</th><th>margin mm³</th><th>thickness min / median / max mm</th>"
+            "<th>target removed mm³</th><th>iterations</th></tr>"]
+    by_name = {p.structure.name: p for p in plan.structures}
+    for s in report["structures"]:
+        v = s["validation"] or {}
+        t = s["thickness_mm"]
+        idx = by_name[s["name"]].structure.index
+        ok = "yes" if s["certified"] else '<span class="no">NO</span>'
+        rows.append(f"<tr><td>{_swatch(viewers.structure_colour(idx))}{e(s['name'])}</td>"
+                    f"<td>{s['preservation_target']}</td><td>{_f(v.get('estimate'))}</td>"
+                    f"<td>{_f(v.get('lower_bound'))}</td><td>{ok}</td><td>{s['margin_volume_mm3']:.2f}</td>"
+                    f"<td>{t['min']:.2f} / {t['median']:.2f} / {t['max']:.2f}</td>"
+                    f"<td>{s['target_overlap_mm3']:.2f}</td><td>{s['iterations']}</td></tr>")
+    rows.append("</table>")
+    out = "\n".join(rows)
+    if "target" in report:
+        t = report["target"]
+        out += (f"<p>{_swatch(viewers.TARGET_COLOUR)}Target: {t['voxels_before']} voxels before, "
+                f"{t['voxels_after']} after; {t['removed_voxels']} voxels ({t['removed_mm3']:.2f} mm³) "
+                "removed by the structures and margins.</p>")
+    return out
+
+
+def error_axes_table(rows: list[dict]) -> str:
+    e = html.escape
+    out = ["<table><tr><th>source</th><th>coupling</th><th>RMS mm</th><th>σ1 / σ2 / σ3 mm</th>"
+           "<th>axis 1 (x, y, z)</th><th>axis 2</th><th>axis 3</th><th>first two</th></tr>"]
+    for r in rows:
+        ax = ["(" + ", ".join(f"{c:+.3f}" for c in a) + ")" for a in r["principal_axes"]]
+        out.append(f"<tr><td>{e(r['name'])}</td><td>{e(r['coupling'])}</td><td>{r['rms_mm']:.3f}</td>"
+                   f"<td>{' / '.join(f'{v:.3f}' for v in r['principal_std_mm'])}</td>"
+                   f"<td>{ax[0]}</td><td>{ax[1]}</td><td>{ax[2]}</td>"
+                   f"<td>{100 * r['share_first_two']:.0f} %</td></tr>")
+    out.append("</table>")
+    return "\n".join(out)
+
+
+def render_html(plan, report: dict) -> str:
+    """The whole page as one string."""
+    e = html.escape
+    case = plan.case
+    view = LPSView(case.grid)
+    window = ct_window(case.image)
+    ct_l = view(case.image)
+    masks_l = []                       # drawn bottom to top: target, margins, structures
+    if plan.target_trimmed is not None:
+        masks_l.append((view(plan.target_trimmed), viewers.TARGET_COLOUR, 0.35, "target_trimmed"))
+    for p in plan.structures[::-1]:
+        masks_l.append((view(p.margin), viewers.margin_colour(p.structure.index), 0.6,
+                        viewers.margin_name(p.structure.name)))
+    for p in plan.structures[::-1]:
+        masks_l.append((view(p.structure.mask), viewers.structure_colour(p.structure.index), 0.9,
+                        p.structure.name))
+    ok = report["all_reached"]
+    parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>Margin plan: {e(case.name)}</title>"
+             f"<style>{CSS}</style></head><body>",
+             f"<h1>Margin plan: {e(case.name)}</h1>",
+             f"<p>margin {e(str(report['version']))}, seed {report['seed']}, {report['trials']} trials per "
+             f"decision stream. Every structure reached its preservation: "
+             f"<b>{'yes' if ok else '<span class=no>NO</span>'}</b>.</p>",
+             summary_table(report, plan),
+             f"<p class='note'>CT shown in a {e(window[2])}. Slices through the structure voxel nearest its "
+             "centroid, in the LPS frame (x towards patient left, y posterior, z superior), in mm with the "
+             "spacing's true aspect; radiological layout (patient right on the viewer's left, anterior up "
+             "in axial views). White line: outline of structure plus margin. Colours are those of "
+             "margins.itksnap.txt, margins.ctbl and plan.seg.nrrd."
+             + (" The CT is oblique: views follow the image axes nearest to L, P, S." if view.oblique else "")
+             + "</p>"]
+    by_name = {s["name"]: s for s in report["structures"]}
+    for p in plan.structures:
+        s = p.structure
+        rs = by_name[s.name]
+        v = rs["validation"] or {}
+        parts.append(f"<section id='structure-{e(s.name)}'><h2>{_swatch(viewers.structure_colour(s.index))}"
+                     f"{e(s.name)}</h2>")
+        parts.append(f"<p>wanted {s.strictest}; independent estimate {_f(v.get('estimate'))} "
+                     f"(95 % lower bound {_f(v.get('lower_bound'))}, n = {v.get('trials', '-')}); "
+                     f"{'certified' if rs['certified'] else '<span class=no>not certified</span>'}; "
+                     f"stopped: {e(rs['stop_reason'])} after {rs['iterations']} iterations; margin "
+                     f"{rs['margin_voxels']} voxels ({rs['margin_volume_mm3']:.2f} mm³).</p>")
+        parts.append(_img(slices_figure(plan, p, view, ct_l, masks_l, window), s.name, "slices",
+                          f"{s.name}: axial, coronal and sagittal slices"))
+        parts.append("<div class='row'>"
+                     + _img(thickness_figure(p), s.name, "thickness", f"{s.name}: thickness histogram")
+                     + _img(convergence_figure(p, plan.settings.trials), s.name, "convergence",
+                            f"{s.name}: convergence") + "</div>")
+        if p.error_sources:
+            parts.append("<h3>Error at the structure's centre (pilot trials)</h3>")
+            parts.append(_img(error_figure(p), s.name, "error", f"{s.name}: principal axes of the error"))
+            parts.append(error_axes_table(p.error_sources))
+        parts.append("</section>")
+    parts.append("<p class='note'>Independent estimates come from trials no decision has seen; a structure "
+                 "is certified when the one-sided 95 % Clopper-Pearson lower bound reaches the wanted "
+                 "preservation.</p></body></html>")
+    return "\n".join(parts) + "\n"
+
+
+def write_html_report(plan, report: dict, path: Path) -> None:
+    Path(path).write_text(render_html(plan, report), encoding="utf-8")

@@ -1,0 +1,159 @@
+"""The preservation report: `report.json` (for scripts) and `report.md` (for people)."""
+
+from __future__ import annotations
+
+import platform
+from importlib import metadata
+
+import numpy as np
+
+from margins import __version__
+from margins.engine.plan import PlanResult
+from margins.io.digest import sha256_of
+
+LIBRARIES = ("numpy", "scipy", "SimpleITK", "nibabel", "numba", "pydantic", "typer", "PyYAML")
+
+
+def library_versions() -> dict:
+    out = {"python": platform.python_version()}
+    for lib in LIBRARIES:
+        try:
+            out[lib] = metadata.version(lib)
+        except metadata.PackageNotFoundError:
+            out[lib] = None
+    return out
+
+
+def _r(x, nd=6):
+    return None if x is None else float(round(float(x), nd))
+
+
+def _rounded(value, nd=5):
+    if isinstance(value, float):
+        return _r(value, nd)
+    if isinstance(value, dict):
+        return {k: _rounded(v, nd) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_rounded(v, nd) for v in value]
+    return value
+
+
+def structure_entry(plan, case, settings) -> dict:
+    s, r = plan.structure, plan.result
+    vv = case.grid.voxel_volume_mm3
+    margin_voxels = int(plan.margin.sum())
+    overlap = int(((plan.margin | s.mask) & case.target).sum()) if case.target is not None else 0
+    val = _validation(r.validation)
+    entry = {
+        "name": s.name, "label": s.label, "preservation_target": s.strictest, "method": r.method,
+        "preservation_estimate": _r(r.in_sample_stop),
+        "in_sample": {"rank_stream": _r(r.in_sample_rank), "stop_stream": _r(r.in_sample_stop),
+                      "trials": settings.trials},
+        "validation": val,
+        "certified": r.certified,
+        "certification_rounds": r.certification_rounds,
+        "structure_voxels": s.voxels,
+        "structure_volume_mm3": _r(s.voxels * vv, 3),
+        "margin_voxels": margin_voxels,
+        "margin_volume_mm3": _r(margin_voxels * vv, 3),
+        "thickness_mm": _thickness(plan.thickness_values),
+        "target_overlap_voxels": overlap,
+        "target_overlap_mm3": _r(overlap * vv, 3),
+        "iterations": r.iterations,
+        "converged": bool(r.converged),
+        "stop_reason": r.stop_reason,
+        "region": r.region,
+        "reach_mm": _r(r.reach_mm, 4),
+        "shell_voxels": int(len(r.shell)),
+        "error_sources": [_rounded(row) for row in plan.error_sources],
+        "history": [_rounded(h, 6) for h in r.history],
+    }
+    if len(s.levels) > 1:
+        entry["levels"] = [_level_entry(lv, plan, k, vv) for k, lv in enumerate(r.level_results)]
+        entry["penalty"] = {"weights": list(s.weights), "eta": _r(plan.penalty, 8),
+                            "definition": "sum_k w_k (1 - independent estimate of level k)  (H 25)"}
+    return entry
+
+
+def _validation(v) -> dict | None:
+    if v is None:
+        return None
+    return {"trials": v.trials, "preserved": v.preserved, "estimate": _r(v.estimate),
+            "lower_bound": _r(v.lower_bound), "confidence": v.confidence, "certified": bool(v.certified),
+            "round": v.round}
+
+
+def _thickness(t) -> dict:
+    return {"min": _r(t.min() if len(t) else 0.0, 4), "median": _r(np.median(t) if len(t) else 0.0, 4),
+            "max": _r(t.max() if len(t) else 0.0, 4)}
+
+
+def _level_entry(lv, plan, k: int, vv: float) -> dict:
+    n = int(lv.margin.sum())
+    return {"level": k + 1, "preservation_target": lv.level, "preservation_estimate": _r(lv.in_sample_stop),
+            "validation": _validation(lv.validation), "certified": lv.certified,
+            "certification_rounds": lv.certification_rounds, "margin_voxels": n,
+            "margin_volume_mm3": _r(n * vv, 3), "thickness_mm": _thickness(plan.level_thickness[k]),
+            "iterations": lv.iterations, "converged": bool(lv.converged), "stop_reason": lv.stop_reason}
+
+
+def build_report(plan: PlanResult) -> dict:
+    case = plan.case
+    vv = case.grid.voxel_volume_mm3
+    st = plan.settings
+    rep = {
+        "case": case.name, "version": __version__, "seed": st.seed, "trials": st.trials,
+        "settings": st.model_dump(exclude={"trials", "seed", "method"}),   # method: per structure
+        "all_reached": plan.all_certified,
+        "structures": [structure_entry(p, case, st) for p in plan.structures],
+        "grid": case.grid.to_dict(),
+        "error_budget": {"file": case.budget.source_file, "sources": case.budget.describe()},
+        "notes": list(case.notes),
+        "inputs": {role: {"path": str(p), "sha256": sha256_of(p)} for role, p in case.inputs.items()},
+        "libraries": library_versions(),
+        "runtime_s": round(plan.runtime_s, 3),
+    }
+    if plan.target_trimmed is not None:
+        before = int(case.target.sum())
+        after = int(plan.target_trimmed.sum())
+        rep["target"] = {"voxels_before": before, "voxels_after": after, "removed_voxels": before - after,
+                         "removed_mm3": _r((before - after) * vv, 3)}
+    return rep
+
+
+def markdown(rep: dict) -> str:
+    lines = [f"# Margin plan: {rep['case']}", "",
+             f"margin {rep['version']}, seed {rep['seed']}, {rep['trials']} trials per decision stream. "
+             f"Every structure reached its preservation: **{'yes' if rep['all_reached'] else 'NO'}**.", "",
+             "| structure | wanted | in-sample | independent (95 % lower bound) | certified | margin mm³ "
+             "| thickness min / median / max mm | target removed mm³ | iterations |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for s in rep["structures"]:
+        v = s["validation"]
+        ind = f"{v['estimate']:.5f} ({v['lower_bound']:.5f}, n={v['trials']})" if v else "-"
+        t = s["thickness_mm"]
+        lines.append(f"| {s['name']} | {s['preservation_target']} | {s['preservation_estimate']:.5f} | {ind} | "
+                     f"{'yes' if s['certified'] else '**no**'} | {s['margin_volume_mm3']:.2f} | "
+                     f"{t['min']:.2f} / {t['median']:.2f} / {t['max']:.2f} | {s['target_overlap_mm3']:.2f} | "
+                     f"{s['iterations']} |")
+    if "target" in rep:
+        t = rep["target"]
+        lines += ["", f"Target: {t['voxels_before']} voxels before, {t['voxels_after']} after; "
+                      f"{t['removed_voxels']} voxels ({t['removed_mm3']:.2f} mm³) removed by the margins."]
+    lines += ["", "## Error sources at each structure (RMS displacement, mm)", ""]
+    for s in rep["structures"]:
+        cells = ", ".join(f"{e['name']} {e['rms_mm']:.3f}" for e in s["error_sources"])
+        lines.append(f"- **{s['name']}**: {cells}")
+    lines += ["", "## Per structure", ""]
+    for s in rep["structures"]:
+        lines.append(f"- **{s['name']}**: stopped because `{s['stop_reason']}` after {s['iterations']} iterations, "
+                     f"{s['certification_rounds']} certification round(s); region {s['region']}, "
+                     f"error reach {s['reach_mm']:.2f} mm; structure {s['structure_voxels']} voxels "
+                     f"({s['structure_volume_mm3']:.2f} mm³), margin {s['margin_voxels']} voxels.")
+    if rep["notes"]:
+        lines += ["", "## Notes", ""] + [f"- {n}" for n in rep["notes"]]
+    lines += ["", "## Inputs", ""] + [f"- {k}: `{v['path']}` sha256 `{v['sha256'][:16]}…`"
+                                       for k, v in rep["inputs"].items()]
+    lines += ["", "Independent estimates come from trials no decision has seen; a structure is certified "
+                  "when the one-sided 95 % Clopper-Pearson lower bound reaches the wanted preservation.", ""]
+    return "\n".join(lines)

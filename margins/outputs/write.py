@@ -1,0 +1,44 @@
+"""Output files of `plan`, all on the CT's exact grid, written atomically (margins.outputs.folder)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from margins.engine.plan import PlanResult
+from margins.io.images import write_image
+
+from .folder import atomic_folder
+from .htmlreport import write_html_report
+from .report import build_report, markdown
+from .viewers import write_viewer_files
+
+
+def write_outputs(plan: PlanResult, out: Path) -> dict:
+    """Write every output file of the plan into `out` (atomically); returns the report (also kept
+    as `plan.report`)."""
+    case = plan.case
+    grid = case.grid
+    report = build_report(plan)
+    with atomic_folder(out) as tmp:
+        for p in plan.structures:
+            n = p.structure.name
+            write_image(tmp / f"margin_{n}.nii.gz", p.margin.astype(np.uint8), grid, f"margin of {n}")
+            write_image(tmp / f"thickness_{n}.nii.gz", p.thickness_map, grid, f"margin thickness mm {n}")
+            if p.level_map is not None:
+                write_image(tmp / f"margin_{n}_levels.nii.gz", p.level_map, grid,
+                            f"nested levels of {n}: 1 = inner (least strict)")
+        write_image(tmp / "margins.nii.gz", plan.margins_label, grid, "margins: label of structure")
+        if plan.target_trimmed is not None:
+            write_image(tmp / "target_trimmed.nii.gz", plan.target_trimmed.astype(np.uint8), grid,
+                        "target minus structures and margins")
+            write_image(tmp / "removed_from_target.nii.gz", plan.removed.astype(np.uint8), grid,
+                        "target voxels removed by the plan")
+        (tmp / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+        (tmp / "report.md").write_text(markdown(report))
+        write_html_report(plan, report, tmp / "report.html")
+        write_viewer_files(plan, tmp)
+    plan.report = report
+    return report

@@ -1,0 +1,48 @@
+"""The plan service: one case file in, its outputs written, the result back.
+
+    prepare:   load and validate the case -> check the output folder -> memory guard
+    plan_case: prepare (unless given a prepared case) -> run the engine -> write the outputs
+
+Everything that can refuse a case happens in `prepare`, before any long work; `margin plan`,
+the batch and sweep workers (margins.studies.batch) and Python users all go through here.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from margins.case.model import Case, load_case
+from margins.engine import memory
+from margins.engine.plan import PlanResult, error_model, run_plan
+from margins.outputs.folder import check_output_folder
+from margins.outputs.write import write_outputs
+
+
+def prepare(path: Path, output: Path | None = None, overrides: dict | None = None, force: bool = False) -> Case:
+    """Load and check a case for planning: its inputs, its settings with `overrides` (e.g.
+    {'trials': 5000}), the output folder (`force` replaces a non-empty one) and the memory the
+    plan needs. Raises InputError (nothing written); returns the loaded case."""
+    case = load_case(path, output=output, overrides=overrides)
+    check_output_folder(case.output, case.inputs, force, str(path))
+    memory.guard(case, error_model(case), str(path))
+    return case
+
+
+def check_case(path: Path) -> tuple[Case, dict, dict]:
+    """`margin check`: the loaded case, its work figures and its memory estimate; simulates nothing."""
+    case = load_case(path)
+    return case, memory.work_estimate(case), memory.estimate(case, error_model(case))
+
+
+def plan_case(case: Case | Path | str, output: Path | None = None, overrides: dict | None = None,
+              force: bool = False, progress=None) -> PlanResult:
+    """Plan a case and write its outputs into its output folder: a case file's path (prepared
+    here, with `output`, `overrides` and `force`), or a case that `prepare` returned (already
+    checked; the other arguments are then ignored). The result carries the report
+    (`result.report`). `progress(name, iteration,
+    preservation, level)` is called every growth iteration."""
+    if not isinstance(case, Case):
+        case = prepare(Path(case), output, overrides, force)
+    result = run_plan(case, progress=progress)
+    write_outputs(result, case.output)
+    return result

@@ -1,0 +1,149 @@
+"""Batches of cases: one plan per case, each exactly as `margin plan` would, run by an executor
+(margins.studies.executors) and tabulated in batch.csv / batch.json. Resumable
+(margins.studies.resume): a case whose outputs are complete and current is skipped.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Callable, Iterable
+
+from margins import __version__
+from margins.case.schema import load_yaml
+from margins.core.exceptions import InputError
+
+from .executors import describe_executor, parse_scheduler, run_tasks
+from .tasks import STATUSES, Task, check_overrides
+
+RESERVED = {"batch.csv", "batch.json", "sweep.csv", "sweep.json", "sweep.png", "variants"}
+
+
+def safe_name(name: str) -> str:
+    s = re.sub(r"[^A-Za-z0-9_.-]+", "_", str(name)).strip("_")
+    if not s or s.startswith("."):
+        s = "case" + s
+    return s + "-case" if s in RESERVED else s
+
+
+def declared_name(path: Path) -> str:
+    """The case's name (its `name:` or the file stem), read without loading any image."""
+    try:
+        data = load_yaml(path, "case file")
+    except InputError:
+        data = None
+    name = data.get("name") if isinstance(data, dict) else None
+    return safe_name(name if isinstance(name, str) and name else Path(path).stem)
+
+
+def output_names(paths: list[Path]) -> list[str]:
+    """Folder name per case: its name, or name-<8 hex of its path's hash> where names collide."""
+    names = [declared_name(p) for p in paths]
+    counts = Counter(names)
+    return [n if counts[n] == 1 else f"{n}-{hashlib.sha256(str(Path(p).resolve()).encode()).hexdigest()[:8]}"
+            for n, p in zip(names, paths)]
+
+
+def make_tasks(cases: Iterable[Path], root: Path, trials=None, seed=None, redo=False) -> tuple[list[Task], list[str]]:
+    """Tasks for the case files (duplicates dropped, with a note); (tasks, notes)."""
+    root = Path(root).resolve()
+    paths, notes, seen = [], [], set()
+    for c in cases:
+        p = Path(c).expanduser().resolve()
+        if p in seen:
+            notes.append(f"{c}: listed more than once; planned once")
+            continue
+        seen.add(p)
+        paths.append(p)
+    names = output_names(paths)
+    return [Task(n, str(p), str(root / n), trials, seed, redo) for n, p in zip(names, paths)], notes
+
+
+def exit_code(results: list[dict]) -> int:
+    """1 if any case errored, else 3 if any did not reach its preservation, else 0."""
+    if any(r["status"] == "error" for r in results):
+        return 1
+    if any(not r.get("reached") for r in results):
+        return 3
+    return 0
+
+
+# --- tables -----------------------------------------------------------------------------------
+
+BATCH_COLUMNS = ["case", "status", "structure", "preservation_target", "validation_estimate", "lower_bound",
+                 "certified", "margin_voxels", "margin_volume_mm3", "target_removed_mm3", "runtime_s",
+                 "wall_s", "output", "case_file", "message"]
+
+
+def table_rows(results: list[dict], extra: Callable[[dict], dict] | None = None) -> list[dict]:
+    """One row per (case, structure); a case without structures (error) gets one row."""
+    rows = []
+    for r in results:
+        head = {"case": r["name"], "status": r["status"]}
+        if extra is not None:
+            head.update(extra(r))
+        tail = {"target_removed_mm3": r.get("target_removed_mm3"), "runtime_s": r.get("runtime_s"),
+                "wall_s": r.get("wall_s"), "output": r.get("output"), "case_file": r.get("case_file"),
+                "message": r.get("message", "")}
+        structures = r.get("structures") or [None]
+        for s in structures:
+            mid = ({"structure": s["name"], "preservation_target": s["preservation_target"],
+                    "validation_estimate": s["estimate"], "lower_bound": s["lower_bound"],
+                    "certified": s["certified"], "margin_voxels": s["margin_voxels"],
+                    "margin_volume_mm3": s["margin_volume_mm3"]} if s else
+                   {k: None for k in ("structure", "preservation_target", "validation_estimate", "lower_bound",
+                                      "certified", "margin_voxels", "margin_volume_mm3")})
+            rows.append({**head, **mid, **tail})
+    return rows
+
+
+def write_table(rows: list[dict], columns: list[str], path: Path) -> None:
+    import csv
+    tmp = Path(path).with_name(f".{Path(path).name}.tmp-{os.getpid()}")
+    with open(tmp, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in columns})
+    os.replace(tmp, path)
+
+
+def write_json(doc: dict, path: Path) -> None:
+    tmp = Path(path).with_name(f".{Path(path).name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(doc, indent=2, default=str) + "\n")
+    os.replace(tmp, path)
+
+
+def check_root(root: Path) -> Path:
+    root = Path(root).expanduser().resolve()
+    if root.exists() and not root.is_dir():
+        raise InputError("--output-root", f"{root} exists and is not a folder")
+    return root                  # created by the first output written into it
+
+
+def run_batch(cases: list[Path], output_root: Path, jobs: int = 2, scheduler: str | None = None,
+              redo: bool = False, trials: int | None = None, seed: int | None = None,
+              on_result: Callable[[Task, dict], None] | None = None) -> dict:
+    """Plan every case into <output_root>/<case name>/; write batch.csv and batch.json there.
+    Returns the batch document (also written as batch.json)."""
+    parse_scheduler(scheduler)
+    check_overrides(trials, seed)
+    root = check_root(output_root)
+    tasks, notes = make_tasks(cases, root, trials, seed, redo)
+    t0 = time.perf_counter()
+    results = run_tasks(tasks, jobs, scheduler, on_result)
+    wall = time.perf_counter() - t0
+    code = exit_code(results)
+    doc = {"version": __version__, "output_root": str(root), "executor": describe_executor(jobs, scheduler),
+           "wall_s": round(wall, 3), "exit_code": code, "notes": notes,
+           "counts": {s: sum(r["status"] == s for r in results) for s in STATUSES},
+           "cases": results}
+    root.mkdir(parents=True, exist_ok=True)
+    write_table(table_rows(results), BATCH_COLUMNS, root / "batch.csv")
+    write_json(doc, root / "batch.json")
+    return doc
