@@ -56,7 +56,7 @@ class PointTerm:
 class SourceContext:
     """What a source may know of the case: the CT grid, its voxels (HU) and the budget's folder."""
 
-    grid: Any  # margins.geometry.Grid
+    grid: Any  # margins.core.geometry.Grid
     image: np.ndarray | None = None
     base_dir: Path = field(default_factory=Path.cwd)
 

@@ -21,7 +21,7 @@ base-class form G(p) theta_k with (see `affine_sensitivity`)
 c the fiducial centroid (centring only keeps the numbers small; G theta = (R_k - I) p + t_k).
 
 method `tre_gaussian`: the seed's shortcut: a fresh Gaussian per point with the first-order TRE
-covariance at that point (`margins.pointreg.tre_covariance`). Right per point, but it ignores
+covariance at that point (`margins.core.pointreg.tre_covariance`). Right per point, but it ignores
 that one registration moves all points together.
 """
 

@@ -57,7 +57,8 @@ F = tip_force_n * safety_factor * density factor.
 Base form. theta = [homing (joints with std > 0), origin / tip calibration components (std > 0),
 axis calibration components (std > 0), attachment factors s - s_bar, 1 (weight constant)],
 G = the first-order sensitivities at (q(p), nominal geometry, s_bar): homing J_q, lengths and axes
-d FwdKin / d G by central differences, attachment as in `errormodels.attachment`. Point terms (in
+d FwdKin / d G from the analytic geometric Jacobian (`Chain.geometric_jacobian`; central
+differences are the tests' reference), attachment as in `errormodels.attachment`. Point terms (in
 this order, only those present): 'sign' J_q diag(b); 'uniform' J_q diag(res/2); 'uniform'
 diag(async bound); 'sphere' F(p) [C_robot(q) + C_attach,mean] (the attachment compliance averaged
 over the stiffness draws, see `errormodels.attachment`). `exact_displacement` evaluates the full

@@ -37,9 +37,9 @@ class Settings(BaseModel):
     method: Literal["monte_carlo", "analytic"] = "monte_carlo"
 
     def validation_count(self, level: float) -> int:
-        """Independent trials for certification. Default: enough that a margin whose true failure
-        rate is ~80 % of the allowed one certifies (50 / (1 - P*)), and for the Monte Carlo engine
-        never fewer than the `trials` its decisions used. The analytic engine decides on no
+        """Independent trials for certification. Default: 50 / (1 - P*), which certifies a margin
+        whose true failure rate is 60 % of the allowed one with probability ~0.94 (80 %: ~0.42), and
+        for the Monte Carlo engine never fewer than the `trials` its decisions used. The analytic engine decides on no
         trials (`trials` only sets the sample of its error moments), so the level alone sizes its
         certification."""
         if self.validation_trials:

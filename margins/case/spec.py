@@ -24,10 +24,21 @@ class _Strict(BaseModel):
 Probability = Annotated[float, Field(gt=0.0, lt=1.0)]
 
 
-class StructureSpec(_Strict):
-    name: str
+class VoxelSet(_Strict):
+    """A set of voxels: a value of the case's label map, or a 0/1 mask file on the CT grid."""
+
     label: int | None = Field(default=None, ge=1)
     file: str | None = None
+
+    @model_validator(mode="after")
+    def _one_source(self):
+        if (self.label is None) == (self.file is None):
+            raise ValueError("give exactly one of 'label' (a value of the label map) or 'file' (a 0/1 mask)")
+        return self
+
+
+class StructureSpec(VoxelSet):
+    name: str
     preservation: Union[Probability, list[Probability]]   # one level, or nested levels
     penalty_weights: list[Annotated[float, Field(ge=0.0)]] | None = None
 
@@ -59,22 +70,9 @@ class StructureSpec(_Strict):
             raise ValueError("use letters, digits, '_', '-' or '.' (it names output files)")
         return v
 
-    @model_validator(mode="after")
-    def _one_source(self):
-        if (self.label is None) == (self.file is None):
-            raise ValueError("give exactly one of 'label' (a value of the label map) or 'file' (a 0/1 mask)")
-        return self
 
-
-class TargetSpec(_Strict):
-    label: int | None = Field(default=None, ge=1)
-    file: str | None = None
-
-    @model_validator(mode="after")
-    def _one_source(self):
-        if (self.label is None) == (self.file is None):
-            raise ValueError("give exactly one of 'label' or 'file'")
-        return self
+class TargetSpec(VoxelSet):
+    """The bone volume planned for removal."""
 
 
 class CaseSpec(_Strict):

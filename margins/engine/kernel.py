@@ -4,7 +4,7 @@ For every (voxel, trial) the kernel forms the displacement in the crop's index s
 
     d = Gi[v] @ theta[k] + sum_c Li[v, :, c] * xi_c(k, v)
 
-draws xi from the counter-based hash (see `margins.streams`), interpolates the structure's signed
+draws xi from the counter-based hash (see `margins.engine.streams`), interpolates the structure's signed
 distance field trilinearly at idx[v] + d and flags damage when sdf < burr radius + shift[k].
 
 Points that leave the crop: the SDF is bounded below by the 1-Lipschitz bound

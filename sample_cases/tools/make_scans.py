@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from margins.pointreg import write_points_csv
-from margins.scanner import phantom_points, random_rotation, simulate_scan
+from margins.characterise.scanner import phantom_points, random_rotation, simulate_scan
+from margins.core.points import write_points_csv
 
 HERE = Path(__file__).resolve().parent
 A = np.array([[1.0012, 0.0002, -0.0001], [0.0002, 0.9991, 0.0003], [-0.0001, 0.0003, 1.0020]])
