@@ -8,10 +8,15 @@ Run ``python sample_cases/temporal_bone/make_phantom.py``. It writes, next to it
 and prints a summary. The output is deterministic (fixed seed, no time stamps): running the
 script again rewrites the same bytes.
 
+``--spacing 0.1 --dura --out DIR`` writes the same anatomy at 0.1 mm (400 x 420 x 380 voxels,
+clinical temporal-bone CT resolution) into DIR, with the sigmoid sinus extended by a dura-like
+sheet (label 4 as well) along the posterior fossa, so that one structure has a very large surface
+(the benchmark's fine case; not committed: about 20 MB and a minute to build).
+
 Grid
 ----
-0.25 mm isotropic voxels, 160 x 168 x 152 voxels (40 x 42 x 38 mm), origin (-20, -21, -19) mm,
-identity direction. The three axes deliberately have different sizes and origins so that a
+0.25 mm isotropic voxels (default; ``--spacing``), 160 x 168 x 152 voxels (40 x 42 x 38 mm),
+origin (-20, -21, -19) mm (the first voxel centre), identity direction. The three axes deliberately have different sizes and origins so that a
 swapped or transposed axis in a consumer shows up at once.
 
 Frame and side
@@ -44,6 +49,8 @@ radius to the centreline (rounded ends). The geometry is then sampled at the vox
   leaves the nerve, the nerve label takes precedence.
 * Label 4, sigmoid sinus (blood, 50 HU), 8 mm diameter, an S-shaped tube ~24 mm long behind
   the mastoid, from the transverse-sinus end (top) down and forwards towards the jugular bulb.
+  With ``--dura``: plus the dura of the posterior fossa next to it, a sheet 0.6 mm thick just
+  inside the fossa's bony surface, within 12 mm of the sinus centreline and below the tegmen.
 * Label 5, external auditory canal (air), 8 mm diameter, roughly horizontal (lateral-medial),
   anterior of the mastoid, from the skin surface to a rounded medial end at the ear drum.
   In the CT the air continues out through the skin; the label stops at the skin.
@@ -73,10 +80,13 @@ HERE = Path(__file__).resolve().parent
 SEED = 20240917
 
 # ---------------------------------------------------------------------------------------------
-# Grid (index i, j, k along physical x, y, z; identity direction)
-SIZE = (160, 168, 152)
+# Grid (index i, j, k along physical x, y, z; identity direction); --spacing changes SPACING and SIZE
+EXTENT_MM = (40.0, 42.0, 38.0)
 SPACING = 0.25
+SIZE = tuple(int(round(e / SPACING)) for e in EXTENT_MM)     # (160, 168, 152)
 ORIGIN = (-20.0, -21.0, -19.0)
+DURA = False                    # --dura: the sinus label includes the posterior fossa's dura
+DURA_MM, DURA_REACH_MM = 0.6, 12.0
 
 # ---------------------------------------------------------------------------------------------
 # Tissue values (HU)
@@ -223,6 +233,13 @@ def build():
     nerve = d_nerve <= 0
     chorda = (d_chorda <= 0) & ~nerve
     sinus = d_sinus <= 0
+    if DURA:    # the dura lining the posterior fossa next to the sinus, joined to it
+        n = POST_FOSSA_NORMAL
+        posterior = n[0] * f.x + n[1] * f.y + n[2] * f.z - POST_FOSSA_OFFSET   # > 0 in the fossa
+        sheet = ((posterior > 0) & (posterior <= DURA_MM) & (depth > SQUAMA_MM) & (f.z < TEGMEN_Z)
+                 & (f.distance_to_curve(sinus_c, DURA_REACH_MM + 1.0) <= DURA_REACH_MM))
+        sinus = sinus | sheet
+        d_sinus = np.where(sheet, np.minimum(d_sinus, 0.0), d_sinus)
     eac = (d_eac <= 0) & body
 
     keep = TARGET_KEEP_FROM
@@ -347,7 +364,22 @@ def summary(ct: np.ndarray, labels: np.ndarray, info: dict, paths: list[Path]) -
         print(f"{path.name}: {path.stat().st_size / 1e6:.2f} MB")
 
 
-def main() -> None:
+def configure(spacing: float, dura: bool, out: Path) -> None:
+    """Set the grid spacing (the anatomy stays in mm), the dura sheet and the output folder."""
+    global SPACING, SIZE, DURA, HERE
+    SPACING, DURA, HERE = float(spacing), bool(dura), Path(out)
+    SIZE = tuple(int(round(e / SPACING)) for e in EXTENT_MM)
+
+
+def main(argv=None) -> None:
+    import argparse
+    ap = argparse.ArgumentParser(description="Write the synthetic temporal-bone phantom.")
+    ap.add_argument("--spacing", type=float, default=0.25, help="voxel size, mm (default 0.25)")
+    ap.add_argument("--dura", action="store_true", help="extend the sinus label by a dura sheet")
+    ap.add_argument("--out", type=Path, default=HERE, help="output folder (default: beside this script)")
+    args = ap.parse_args(argv)
+    configure(args.spacing, args.dura, args.out)
+    HERE.mkdir(parents=True, exist_ok=True)
     ct, labels, info = build()
     check(labels)
     paths = [write(ct, "ct.nii.gz", "synthetic temporal bone phantom CT (HU)"),
