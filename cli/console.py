@@ -27,6 +27,20 @@ def fail(exc: InputError):
     raise typer.Exit(1)
 
 
+def interruption(exc: BaseException) -> int | None:
+    """130 / 143 when `exc` is, or was caused by, SIGINT / SIGTERM (a signal that lands while
+    compiled code calls back into Python comes out wrapped in another exception), else None."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, KeyboardInterrupt):
+            return 130
+        if isinstance(exc, Interrupted):
+            return exc.code
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
 @contextmanager
 def guarded(interrupted: str = "nothing was written"):
     """Turn InputError into exit 1 with one message, and SIGINT/SIGTERM into 130/143 with
@@ -47,5 +61,11 @@ def guarded(interrupted: str = "nothing was written"):
     except Interrupted as exc:
         err.print(f"terminated: {interrupted}")
         raise typer.Exit(exc.code)
+    except Exception as exc:          # noqa: BLE001 - only an interruption in disguise is handled
+        code = interruption(exc)
+        if code is None:
+            raise
+        err.print(f"{'interrupted' if code == 130 else 'terminated'}: {interrupted}")
+        raise typer.Exit(code) from None
     finally:
         signal.signal(signal.SIGTERM, previous)

@@ -41,17 +41,32 @@ def model(sources, seed=0, burr=0.0) -> ErrorModel:
     return ErrorModel(sources, seed=seed, burr_radius=burr)
 
 
-def test_sdf(mask: np.ndarray, spacing) -> np.ndarray:
-    """The documented signed distance, written independently: EDT to voxel centres minus half the
-    smallest spacing, negative inside."""
+def cell_sdf(mask: np.ndarray, spacing) -> np.ndarray:
+    """The documented signed distance, computed independently of margins.engine.cells: on a lattice
+    of half voxels the closed union of labelled cells is the 3x3x3 dilation of their centres, and
+    the nearest point of that union to a cell centre is a lattice point, so scipy's EDT of the
+    lattice, read at the centres, is the exact distance. Negative inside."""
     spacing = np.asarray(spacing, float)
-    out = ndimage.distance_transform_edt(~mask, sampling=spacing)
-    ins = ndimage.distance_transform_edt(mask, sampling=spacing)
-    half = spacing.min() / 2
-    return np.where(mask, half - ins, out - half)
+
+    def to_union(sites):
+        n = np.asarray(sites.shape)
+        up = np.zeros(tuple(2 * n + 1), bool)
+        up[1::2, 1::2, 1::2] = sites
+        up = ndimage.binary_dilation(up, structure=np.ones((3, 3, 3), bool))
+        if not up.any():
+            return np.full(sites.shape, np.inf)
+        return ndimage.distance_transform_edt(~up, sampling=spacing / 2)[1::2, 1::2, 1::2]
+
+    return np.where(mask, -to_union(~mask), to_union(mask))
 
 
-test_sdf.__test__ = False  # a helper, not a test
+def in_cells(S: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Whether continuous crop indices q (..., 3) lie in a labelled cell (nearest centre); points
+    beyond the crop are outside (the crop's border cells are padding)."""
+    i = np.rint(np.asarray(q)).astype(np.int64)
+    ok = np.all((i >= 0) & (i < np.asarray(S.shape)), axis=-1)
+    i = np.clip(i, 0, np.asarray(S.shape) - 1)
+    return ok & S[i[..., 0], i[..., 1], i[..., 2]]
 
 
 def drillable_shell(occupied: np.ndarray, connectivity: int = 26) -> np.ndarray:

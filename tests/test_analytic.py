@@ -64,7 +64,7 @@ def test_surface_points_sit_on_the_zero_level():
     mask = synth.sphere(grid, 3.0)
     pts = surface_points(mask, grid)
     from scipy import ndimage
-    from margins.engine.region import signed_distance
+    from margins.engine.cells import signed_distance
     sdf = signed_distance(mask, grid.spacing)
     val = ndimage.map_coordinates(sdf, grid.physical_to_index(pts).T, order=1)
     assert np.abs(val).max() < 1e-9

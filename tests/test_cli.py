@@ -85,7 +85,9 @@ def test_plan_report_json_has_the_documented_keys(planned):
     assert TARGET_KEYS <= set(rep["target"])
     assert s["name"] == "nerve" and s["label"] == ck.SPHERE_LABEL and s["preservation_target"] == 0.9
     v = s["validation"]
-    assert v["trials"] == 1000 and v["confidence"] == 0.95 and v["certified"] is True
+    # round r is at 1 - alpha / 2^r, so the plan as a whole is at the stated 95 %
+    assert v["trials"] == 1000 and v["confidence"] == 1 - 0.05 / 2 ** v["round"] and v["certified"] is True
+    assert rep["settings"]["confidence"] == 0.95
     assert v["estimate"] == pytest.approx(v["preserved"] / v["trials"])
     assert 0.9 <= v["lower_bound"] <= v["estimate"]
     assert s["converged"] is True and 1 <= s["iterations"] <= 60

@@ -31,16 +31,16 @@ def axis_thickness(res, axis: int) -> float:
 
 
 def independent_preservation_shared(res, sigma, n, seed):
-    """Shared translation: a trial preserves S when no drillable shell voxel, moved by t, lands in S."""
+    """Shared translation: a trial preserves S when no drillable voxel within the reach, moved by t,
+    lands in a labelled cell (cell membership, written independently of the engine)."""
     occ = res.structure | res.margin
-    shell = np.argwhere(synth.drillable_shell(occ)).astype(float)
-    sdf = synth.test_sdf(res.structure, res.crop.grid.spacing)
+    sdf = synth.cell_sdf(res.structure, res.crop.grid.spacing)
+    band = np.argwhere(~occ & (sdf < res.reach_mm)).astype(float)
     rng = np.random.default_rng(seed)
     t = rng.standard_normal((n, 3)) * np.asarray(sigma) / np.asarray(res.crop.grid.spacing)
     ok = np.empty(n, bool)
     for k in range(n):
-        q = (shell + t[k]).T
-        ok[k] = ndimage.map_coordinates(sdf, q, order=1, mode="nearest").min() >= 0.0
+        ok[k] = not synth.in_cells(res.structure, band + t[k]).any()
     return ok.mean()
 
 
@@ -101,7 +101,7 @@ def test_slab_per_point_margin_pays_for_the_union():
     # Independent check: only the z displacement matters for a laterally infinite slab.
     occ = res.structure | res.margin
     shell = np.argwhere(synth.drillable_shell(occ, 6))
-    sdf = synth.test_sdf(res.structure, grid.spacing)
+    sdf = synth.cell_sdf(res.structure, grid.spacing)
     z_sdf = sdf[shell[:, 0], shell[:, 1], shell[:, 2]]
     rng = np.random.default_rng(99)
     ok = np.ones(4000, bool)

@@ -10,23 +10,24 @@ from scipy.stats import beta
 from margins.engine import streams
 from margins.case.settings import Settings
 from margins.engine.growth import grow
-from margins.engine.montecarlo import MonteCarloScorer, certify
+from margins.engine.montecarlo import MonteCarloScorer, certify, round_confidence
 from margins.engine.kernel import point_draws
 from margins.core.binomial import lower_bound, trials_to_certify
-from margins.engine.preservation import FailSet, ShellUnion
+from margins.engine.preservation import FailStore
 from margins.engine.trial import TrialModel
 
 from . import synth
 
 
-def reference_margin(mask, grid, model, p_target, st: Settings, crop):
-    """Method.md section 2 written out plainly: every iteration re-simulates the whole shell.
+def reference_margin(mask, grid, model, level, st: Settings, crop, reach):
+    """docs/method.md section 2 written out plainly: every iteration re-simulates the whole
+    drillable band (every voxel outside S u M within the reach, and every shell voxel so far).
 
     Same random numbers as the engine (shared draws per stream, per-point draws by voxel id), its
-    own displacement (the sources' exact model), its own SDF and interpolation (scipy)."""
+    own displacement (the sources' exact model), its own cell distance and cell lookup."""
     S = mask[crop.slices]
     cg = crop.grid
-    sdf = synth.test_sdf(S, cg.spacing)
+    sdf = synth.cell_sdf(S, cg.spacing)
     st_el = ndimage.generate_binary_structure(3, {6: 1, 18: 2, 26: 3}[st.connectivity])
     streams_ = {name: model.stream(name, st.trials) for name in ("rank", "stop")}
 
@@ -48,19 +49,20 @@ def reference_margin(mask, grid, model, p_target, st: Settings, crop):
                 col += d
             e += src.exact_displacement(pts, th, xis)
         q = vox[None, :, :] + e @ np.linalg.inv(cg.index_to_physical_matrix).T
-        val = ndimage.map_coordinates(sdf, q.reshape(-1, 3).T, order=1, mode="nearest")
-        return (val.reshape(stream.n_trials, len(vox)) < stream.thresh[:, None]).T
+        return synth.in_cells(S, q).T
 
     occupied = S.copy()
+    ever = np.zeros_like(S)
     it = 0
     while True:
-        shell = np.argwhere(ndimage.binary_dilation(occupied, structure=st_el) & ~occupied)
-        fA = failures(shell, streams_["rank"])
-        fB = failures(shell, streams_["stop"])
-        pres = 1.0 - fB.any(axis=0).mean()
-        if pres >= p_target or it >= st.max_iterations:
-            return occupied & ~S, it, pres, 1.0 - fA.any(axis=0).mean()
-        risk = fA.sum(axis=1)
+        shell_mask = ndimage.binary_dilation(occupied, structure=st_el) & ~occupied
+        ever |= shell_mask
+        shell = np.argwhere(shell_mask)
+        band = np.argwhere(((~S & (sdf < reach)) | ever) & ~occupied)
+        pres = 1.0 - failures(band, streams_["stop"]).any(axis=0).mean()
+        if pres >= level or it >= st.max_iterations:
+            return occupied & ~S, it, pres, 1.0 - failures(band, streams_["rank"]).any(axis=0).mean()
+        risk = failures(shell, streams_["rank"]).sum(axis=1)
         flat = np.ravel_multi_index(shell.T, S.shape)
         order = np.lexsort((flat, sdf[tuple(shell.T)], -risk))
         k = max(1, int(np.ceil(st.add_fraction * len(shell))))
@@ -80,26 +82,28 @@ def mixed_case():
 @pytest.mark.parametrize("prefix", [None, 40])
 def test_engine_equals_full_resimulation(mixed_case, monkeypatch, prefix):
     """Identical to the reference; also when stream B starts on a 40-trial prefix (the upper
-    bound from a prefix only ever rules out stopping, so no decision changes) - and then B
-    costs fewer evaluations."""
+    bound from a prefix only ever rules out stopping, so no decision changes), and without
+    culling (which changes no boolean)."""
     grid, mask, model = mixed_case
     st = Settings(trials=600, seed=11, add_fraction=0.1, certify=False, max_iterations=60)
     if prefix:
         monkeypatch.setattr(MonteCarloScorer, "FIRST_PREFIX", prefix)
     res = grow("m", mask, grid, model, [0.95], st)
-    ref_margin, ref_it, ref_stop, ref_rank = reference_margin(mask, grid, model, 0.95, st, res.crop)
+    ref_margin, ref_it, ref_stop, ref_rank = reference_margin(mask, grid, model, 0.95, st, res.crop, res.reach_mm)
     assert res.iterations == ref_it > 3
     assert np.array_equal(res.margin, ref_margin)
     assert res.in_sample_stop == ref_stop
     assert res.in_sample_rank == ref_rank
     trials_b = [h["stop_trials"] for h in res.history]
     assert trials_b == sorted(trials_b) and trials_b[-1] == 600
-    entered = res.history[-1]["margin_voxels"] + res.history[-1]["shell_voxels"]
-    full = 2 * 600 * entered + len(res.shell) * st.validation_count(0.95)   # A, B, final check
     if prefix:
-        assert trials_b[0] == prefix and res.evaluations < full - 0.1 * 600 * entered
-    else:
-        assert res.evaluations == full
+        assert trials_b[0] == prefix
+    assert res.culled > 0 and res.evaluations > 0
+    monkeypatch.setattr(TrialModel, "__init__", _unculled(TrialModel.__init__))
+    plain = grow("m", mask, grid, model, [0.95], st)
+    assert plain.culled == 0 and plain.evaluations > res.evaluations
+    assert np.array_equal(plain.margin, res.margin) and plain.history == res.history
+    assert plain.validation == res.validation
     # stopped by the iteration cap far from the target: B is completed for the report, and the
     # last history entry shows the exact figure
     capped = grow("m", mask, grid, model, [0.95], st.model_copy(update={"max_iterations": 2}))
@@ -107,6 +111,12 @@ def test_engine_equals_full_resimulation(mixed_case, monkeypatch, prefix):
     assert capped.history[-1]["preservation_stop"] == capped.in_sample_stop < 0.95
     if prefix:
         assert capped.history[0]["stop_trials"] == prefix
+
+
+def _unculled(init):
+    def wrapped(self, *args, **kwargs):
+        init(self, *args, **{**kwargs, "cull": False})
+    return wrapped
 
 
 def test_same_seed_same_voxels_any_thread_count(mixed_case):
@@ -153,12 +163,30 @@ def test_an_undergrown_margin_is_not_certified(mixed_case):
     assert res.validation is not None and not res.validation.certified and not res.certified
     full = grow("m", mask, grid, model, [0.99], Settings(trials=800, seed=11))
     assert full.certified and full.validation.lower_bound >= 0.99
-    # the certification stream is not the stopping stream: re-certify the final shell on round 1
-    tm = TrialModel(model, full.crop, full.sdf, grid)
-    again = certify(tm, full.shell, full.validation.trials, full.validation.round, 0.99, 0.95)
-    assert again == full.validation
-    other = certify(tm, full.shell, full.validation.trials, full.validation.round + 7, 0.99, 0.95)
-    assert other.preserved != full.validation.preserved
+    v = full.validation
+    assert v.confidence == round_confidence(0.95, v.round) == 1 - 0.05 / 2 ** v.round
+    # the certification stream is not the stopping stream: re-certify the final band
+    tm = TrialModel(model, full.crop, full.structure, grid)
+    occ = full.structure | full.margin
+    band = np.argwhere(~occ & (tm.sd < full.reach_mm) | _shell_ever(full))
+    again = certify(tm, band, v.trials, v.round, v.round, 0.99, 0.95)
+    assert again == v
+    other = certify(tm, band, v.trials, v.round + 7, v.round, 0.99, 0.95)
+    assert other.preserved != v.preserved
+
+
+def _shell_ever(res):
+    """Voxels that were ever in the shell: the margin's first shell and the final shell."""
+    out = np.zeros(res.structure.shape, bool)
+    out[tuple(res.shell.T)] = True
+    return out & ~(res.structure | res.margin)
+
+
+def test_round_confidence_keeps_the_plan_at_its_level():
+    """Round r at 1 - alpha / 2^r: the rounds' error rates add up to less than alpha."""
+    rates = [1 - round_confidence(0.95, r) for r in range(1, 40)]
+    assert rates[0] == pytest.approx(0.025) and rates[1] == pytest.approx(0.0125)
+    assert sum(rates) < 0.05 and all(a > b for a, b in zip(rates, rates[1:]))
 
 
 def test_clopper_pearson_bounds_match_scipy_beta():
@@ -171,26 +199,23 @@ def test_clopper_pearson_bounds_match_scipy_beta():
     assert lower_bound(n, n) >= 0.999 > lower_bound(n - 1, n - 1)
 
 
-def test_fail_sets_and_union_are_exact():
+def test_fail_store_and_union_are_exact():
     rng = np.random.default_rng(0)
     rows = rng.random((30, 1000)) < rng.random((30, 1)) * np.where(np.arange(30) % 2, 1.0, 0.03)[:, None]
-    assert {bool(c * 32 > 1000) for c in rows.sum(1)} == {True, False}    # sparse and dense rows
-    sets = [FailSet.from_row(r) for r in rows]
-    for fs, r in zip(sets, rows):           # each set, alone in a union, is its row exactly
-        one = ShellUnion(1000)
-        one.add(fs)
-        assert np.array_equal(one.counts, r) and fs.count == r.sum()
-    u = ShellUnion(1000)
-    for fs in sets:
-        u.add(fs)
-    assert np.array_equal(u.counts, rows.sum(0))
-    for fs in sets[:10]:
-        u.remove(fs)
-    assert np.array_equal(u.counts, rows[10:].sum(0)) and u.failures == rows[10:].any(axis=0).sum()
-    # a window of trials [500, 1000): the union lands on the whole stream's trials
-    late = [FailSet.from_row(r, offset=500) for r in rows[:, 500:]]
-    w = ShellUnion(1000)
-    for fs in late:
-        w.add(fs)
-    assert np.array_equal(w.counts[:500], np.zeros(500)) and np.array_equal(w.counts[500:], rows[:, 500:].sum(0))
-    assert w.failures_before(500) == 0 and w.failures_before(1000) == rows[:, 500:].any(0).sum()
+    store = FailStore(100, 1000, 2)
+    flat = np.arange(30) * 3
+    for w, (a, b) in enumerate([(0, 400), (400, 1000)]):
+        part = rows[:, a:b]
+        ptr = np.concatenate([[0], np.cumsum(part.sum(1))])
+        trials = np.concatenate([np.flatnonzero(r) + a for r in part]).astype(np.int32)
+        store.add(flat, w, ptr, trials)
+    assert np.array_equal(store.counts, rows.sum(0))
+    assert store.failures_before(400) == rows[:, :400].any(0).sum()
+    store.drop(flat[:10])
+    assert np.array_equal(store.counts, rows[10:].sum(0)) and store.failures == rows[10:].any(axis=0).sum()
+    assert set(store.kept_flat()) == set(flat[10:]) and not store.kept(flat[:10]).any()
+    store._compact()                                  # compaction keeps every kept voxel's trials
+    assert np.array_equal(np.sort(store.trials_of(store.slot[flat[10:]])),
+                          np.sort(np.concatenate([np.flatnonzero(r) for r in rows[10:]])))
+    store.drop(flat[10:])
+    assert store.failures == 0 and store.estimate == 1.0

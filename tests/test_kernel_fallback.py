@@ -10,6 +10,8 @@ from scipy import stats
 from margins.engine import kernel as K
 from margins.engine import streams
 from margins.case.settings import Settings
+from margins.engine.cells import signed_distance
+from margins.engine.culling import point_parts
 from margins.engine.growth import grow
 
 from . import synth
@@ -26,13 +28,13 @@ def bits(a):
 
 
 # --- a small crop with every family and points leaving it ------------------------------------------
-def kernel_case(seed=0, T=1300, extrude=((True, False), (False, False), (False, True))):
+def kernel_case(seed=0, T=1300, extrude=((True, False), (False, False), (False, True)), zero_thresh=False):
     rng = np.random.default_rng(seed)
     shape = (11, 9, 13)
     spacing = np.array([0.4, 0.3, 0.5])
     g = np.indices(shape).transpose(1, 2, 3, 0) * spacing
     centre = np.array([0.0, 1.2, 5.9])                 # touches the low x face and the high z face
-    sdf = np.linalg.norm(g - centre, axis=-1) - 1.5
+    structure = np.linalg.norm(g - centre, axis=-1) <= 1.5
     idx = np.argwhere(np.ones(shape, dtype=bool))[::7].astype(float)
     P = len(idx)
     vids = (np.arange(P, dtype=np.uint64) * np.uint64(13) + np.uint64(5))
@@ -43,18 +45,34 @@ def kernel_case(seed=0, T=1300, extrude=((True, False), (False, False), (False, 
     Li[:, 1, 0] = 0.0                                  # zeros take the skip path
     Li[::2, :, 4] = 0.0
     theta = rng.normal(size=(T, m))
-    thresh = rng.uniform(-0.2, 0.4, T)
+    thresh = np.zeros(T) if zero_thresh else rng.uniform(-0.2, 0.4, T)
+    if not zero_thresh:
+        thresh[::5] = 0.0                              # the exact cell test on some trials
     return dict(idx=idx, vids=vids, Gi=Gi, theta=theta, Li=Li, fam=fam, colkey=keys(d),
-                skey=np.uint64(streams.stream_key(3, "rank")), trial0=0, thresh=thresh, sdf=sdf,
+                skey=np.uint64(streams.stream_key(3, "rank")), trial0=0, thresh=thresh,
+                cells=structure.astype(np.uint8), sd=signed_distance(structure, spacing),
                 spacing=spacing, extrude=np.array(extrude, dtype=bool))
 
 
-def run(case, kernel, **over):
+def run(case, kernel, shortcut=False, subset=None, **over):
+    """Damage (P, T); with `subset` only those (voxel, trial) pairs are candidates (the rest False)."""
     c = {**case, **over}
-    out = np.zeros((len(c["idx"]), len(c["theta"])), dtype=bool)
+    P, T = len(c["idx"]), len(c["theta"])
+    pick = np.ones((P, T), bool) if subset is None else subset
+    ptr = np.concatenate([[0], np.cumsum(pick.sum(1))])
+    cand = np.nonzero(pick)[1]
+    out = np.zeros(len(cand), dtype=bool)
+    bounds = None
+    if shortcut:
+        L_mm = c["Li"] * c["spacing"][None, :, None]
+        bnn, normn, _ = point_parts(L_mm, c["fam"])
+        bounds = (bnn, normn)
     K.damage_kernel(c["idx"], c["vids"], c["Gi"], c["theta"], c["Li"], c["fam"], c["colkey"], c["skey"],
-                    c["trial0"], c["thresh"], c["sdf"], c["spacing"], c["extrude"], out, kernel=kernel)
-    return out
+                    c["trial0"], c["thresh"], c["cells"], c["sd"], c["spacing"], c["extrude"], ptr, cand, out,
+                    kernel=kernel, bounds=bounds)
+    full = np.zeros((P, T), bool)
+    full[pick] = out
+    return full
 
 
 def displaced(case):
@@ -65,32 +83,48 @@ def displaced(case):
     return case["idx"][:, None, :] + e
 
 
-@pytest.mark.parametrize("seed,order", [(0, "voxel-major"), (1, "voxel-major"), (0, "block-major")])
-def test_numpy_fallback_gives_bit_identical_damage(seed, order, monkeypatch):
-    if order == "block-major":         # the order (and block size) used for large theta
-        monkeypatch.setattr(K, "WIDE_THETA_BYTES", 0)
-    case = kernel_case(seed)
+@pytest.mark.parametrize("seed,zero", [(0, False), (1, False), (2, True)])
+def test_numpy_fallback_gives_bit_identical_damage(seed, zero):
+    """numba (with and without its early decisions) and numpy agree on every pair."""
+    case = kernel_case(seed, zero_thresh=zero)
     q = displaced(case)
-    n = np.array(case["sdf"].shape) - 1
-    # points leave the crop through extruded faces and through Lipschitz-bound faces
+    n = np.array(case["sd"].shape) - 1
+    # points leave the crop through extruded faces and through faces the structure does not touch
     assert (q[..., 0] < 0).mean() > 0.02 and (q[..., 2] > n[2]).mean() > 0.02       # extruded
     assert (q[..., 0] > n[0]).mean() > 0.02 and (q[..., 1] < 0).mean() > 0.02       # bounded
     a = run(case, "numba")
     b = run(case, "numpy")
     assert 0.05 < a.mean() < 0.95
     assert np.array_equal(a, b)
+    assert np.array_equal(run(case, "numba", shortcut=True), a)
     # every face rule flips some decisions: the cases above really exercise them
     other = run(case, "numpy", extrude=~case["extrude"])
     assert not np.array_equal(a, other)
-    assert np.array_equal(run(case, "numba", extrude=~case["extrude"]), other)
+    assert np.array_equal(run(case, "numba", extrude=~case["extrude"], shortcut=True), other)
 
 
-def test_trial_offset_and_block_boundaries_do_not_change_draws(monkeypatch):
+def test_exact_cell_test_is_cell_membership():
+    """Threshold 0: damage iff the tip lies in a labelled cell (independent lookup)."""
+    case = kernel_case(5, zero_thresh=True)
+    q = displaced(case)
+    ext = case["extrude"]
+    n = np.array(case["sd"].shape) - 1
+    for a in range(3):                  # across an extruded face the tip moves onto the face
+        if ext[a, 0]:
+            q[..., a] = np.maximum(q[..., a], 0.0)
+        if ext[a, 1]:
+            q[..., a] = np.minimum(q[..., a], n[a])
+    assert np.array_equal(run(case, "numba", shortcut=True), synth.in_cells(case["cells"].astype(bool), q))
+    assert np.array_equal(run(case, "numpy"), synth.in_cells(case["cells"].astype(bool), q))
+
+
+def test_candidate_subsets_trial_offset_and_blocks():
     case = kernel_case(2, T=1300)
     full = run(case, "numba")
-    monkeypatch.setattr(K, "WIDE_THETA_BYTES", 0)
-    assert np.array_equal(run(case, "numba"), full)    # the other order and block size
-    monkeypatch.undo()
+    rng = np.random.default_rng(1)
+    subset = rng.random(full.shape) < 0.3              # scattered candidates: the gather path
+    assert np.array_equal(run(case, "numba", subset=subset), full & subset)
+    assert np.array_equal(run(case, "numba", subset=subset, shortcut=True), full & subset)
     s = 517                                            # not a multiple of the block
     part = run(case, "numba", theta=case["theta"][s:], thresh=case["thresh"][s:], trial0=s)
     assert np.array_equal(full[:, s:], part)

@@ -428,3 +428,18 @@ def test_report_hashes_the_fiducials_file_a_budget_names(tmp_path):
     assert digest in {v["sha256"] for v in rep["inputs"].values()}, sorted(rep["inputs"])
 
 
+
+
+def test_an_interruption_wrapped_in_another_exception_is_still_an_interruption():
+    """A signal that lands while compiled code calls back into Python (numba unpickling a constant)
+    comes out as another exception caused by KeyboardInterrupt / Interrupted: still 130 / 143."""
+    from cli.console import interruption
+    for inner, code in ((KeyboardInterrupt(), 130), (margins.Interrupted(143), 143)):
+        try:
+            try:
+                raise inner
+            except BaseException as exc:
+                raise SystemError("numba: error in callback") from exc
+        except SystemError as wrapped:
+            assert interruption(wrapped) == code
+    assert interruption(ValueError("a real error")) is None

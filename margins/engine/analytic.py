@@ -38,6 +38,8 @@ from scipy.stats import chi2, norm
 
 from errormodels.base import NORMAL, SIGN, SPHERE, UNIFORM
 
+from .montecarlo import BandScorer
+
 FAMILY_VARIANCE = {NORMAL: 1.0, UNIFORM: 1.0 / 3.0, SIGN: 1.0, SPHERE: 1.0 / 3.0}
 
 
@@ -60,13 +62,15 @@ def surface_points(S: np.ndarray, grid) -> np.ndarray:
     return grid.index_to_physical(idx)
 
 
-class AnalyticScorer:
-    """Drop-in for the Monte Carlo scorer (margins.engine.montecarlo; same enter/leave/risk interface)."""
+class AnalyticScorer(BandScorer):
+    """Drop-in for the Monte Carlo scorer (margins.engine.montecarlo; same enter/leave/risk interface;
+    certification of the drillable band stays Monte Carlo)."""
 
     method = "analytic"
 
-    def __init__(self, tm, settings, S: np.ndarray, sdf: np.ndarray):
-        self.tm, self.settings = tm, settings
+    def __init__(self, tm, settings, occupied: np.ndarray, band: np.ndarray):
+        super().__init__(tm, settings, occupied, band)
+        S, sdf = tm.cells.astype(bool), tm.sd
         model = tm.model
         stream = model.stream("rank", settings.trials)
         theta = stream.theta
@@ -87,7 +91,6 @@ class AnalyticScorer:
         self.chi = np.ones(S.size)
         self.pp = np.zeros(S.size)
         self.member = np.zeros(S.size, dtype=bool)
-        self.evaluations = 0
 
     def _voxel_stats(self, rows: np.ndarray):
         pts = self.grid.index_to_physical(rows)
@@ -158,7 +161,6 @@ class AnalyticScorer:
             return 1.0
         return float(self.chi[shell].min() * np.exp(np.log1p(-np.minimum(self.pp[shell], 1.0 - 1e-300)).sum()))
 
-    @property
     def in_sample_rank(self) -> float:
         return self.preservation
 

@@ -70,14 +70,16 @@ class ErrorModel:
         return Stream(name, round_, n_trials, np.ascontiguousarray(theta), self.burr + shift,
                       streams.stream_key(self.seed, name, round_))
 
+    def shared_form(self, points: np.ndarray) -> np.ndarray:
+        """G (P,3,m) in physical mm: the shared sensitivity of every source, concatenated."""
+        gs = [s.shared_sensitivity(points) for s in self.sources if s.shared_dim]
+        return np.concatenate(gs, axis=2) if gs else np.zeros((len(points), 3, 0))
+
     def linear_form(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(G, L) in physical mm: (P,3,m) and (P,3,d)."""
-        P = len(points)
-        gs = [s.shared_sensitivity(points) for s in self.sources if s.shared_dim]
-        G = np.concatenate(gs, axis=2) if gs else np.zeros((P, 3, 0))
         ls = [t.L for s in self.sources for t in s.point_terms(points)]
-        L = np.concatenate(ls, axis=2) if ls else np.zeros((P, 3, 0))
-        return G, L
+        L = np.concatenate(ls, axis=2) if ls else np.zeros((len(points), 3, 0))
+        return self.shared_form(points), L
 
     def displacements(self, points: np.ndarray, stream: Stream, vids: np.ndarray) -> np.ndarray:
         """Total displacement (T, P, 3) mm at physical points, in the kernel's linear form."""

@@ -7,10 +7,12 @@
           risk of each shell voxel on stream A (rank); add the top `add_fraction` of the shell
           (at least one voxel; ties: closer to S first, then lower voxel index) to M
 
-Every voxel's failing trials on A and B are computed once, when it first enters the shell
-(common random numbers), and the union over the shell is updated incrementally. Certification
-evaluates the whole final shell on a stream no decision has seen. With nested levels, each level
-is grown from the previous one and certified on its own stream.
+Every voxel's risk on A and failing trials on B are computed once (common random numbers), and
+B's union is updated incrementally. Stopping and certification look at the drillable band: every
+voxel of the region outside S u M within the error reach of S (the shell stands in for it only
+while growth is far from the level). Certification evaluates that band on a stream no decision
+has seen, round r at confidence 1 - alpha / 2^r. With nested levels, each level is grown from the
+previous one and certified on its own streams.
 """
 
 from __future__ import annotations
@@ -26,8 +28,8 @@ from margins.case.settings import Settings
 
 from . import shell as shell_mod
 from .errormodel import ErrorModel
-from .montecarlo import Certification, MonteCarloScorer, certify
-from .region import Crop, make_crop, signed_distance
+from .montecarlo import Certification, MonteCarloScorer
+from .region import Crop, make_crop
 from .trial import TrialModel
 
 
@@ -41,8 +43,8 @@ class LevelResult:
     iterations: int
     converged: bool
     stop_reason: str
-    in_sample_rank: float         # preservation on stream A at the end
-    in_sample_stop: float         # preservation on stream B at the end (the stopping estimate)
+    in_sample_rank: float         # preservation of the final band on stream A (ranked on it)
+    in_sample_stop: float         # preservation of the final band on stream B (the stopping estimate)
     validation: Certification | None
     certification_rounds: int
 
@@ -67,7 +69,8 @@ class StructureResult:
     region: str = "structure"
     method: str = "monte_carlo"
     timings: dict = field(default_factory=dict)
-    evaluations: int = 0          # voxel-trial evaluations
+    evaluations: int = 0          # voxel-trial pairs run through the kernel
+    culled: int = 0               # voxel-trial pairs left out as provably safe (exact culling)
 
     @property
     def last(self) -> LevelResult:
@@ -127,11 +130,16 @@ def structure_reach(mask: np.ndarray, grid, model: ErrorModel, settings: Setting
     return model.reach_mm(grid.index_to_physical(probe)) + settings.burr_radius_mm + 2 * max(grid.spacing)
 
 
-def _scorer(tm: TrialModel, settings: Settings, S: np.ndarray, sdf: np.ndarray):
+def validation_band(scorer) -> int:
+    """Voxels of the drillable band the certification evaluated."""
+    return int(np.count_nonzero(scorer.band & ~scorer.occupied))
+
+
+def _scorer(tm: TrialModel, settings: Settings, occupied: np.ndarray, band: np.ndarray):
     if settings.method == "analytic":
         from .analytic import AnalyticScorer
-        return AnalyticScorer(tm, settings, S, sdf)
-    return MonteCarloScorer(tm, settings)
+        return AnalyticScorer(tm, settings, occupied, band)
+    return MonteCarloScorer(tm, settings, occupied, band)
 
 
 def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, levels: list[float], settings: Settings,
@@ -147,7 +155,8 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, levels: list[floa
     reach = structure_reach(mask, grid, model, settings)
     crop = make_crop(mask, grid, reach)
     S = np.ascontiguousarray(mask[crop.slices])
-    sdf = signed_distance(S, grid.spacing)
+    tm = TrialModel(model, crop, S, grid)
+    sdf = tm.sd
     timings["sdf_s"] = time.perf_counter() - t0
     allowed = np.ones(S.shape, dtype=bool)
     region_note = "structure"
@@ -156,28 +165,25 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, levels: list[floa
         allowed = ndimage.distance_transform_edt(~tgt, sampling=grid.spacing) <= reach if tgt.any() \
             else np.zeros_like(tgt)
         region_note = "target"
-    tm = TrialModel(model, crop, sdf, grid)
 
     t1 = time.perf_counter()
-    scorer = _scorer(tm, settings, S, sdf)
     occupied = S.copy()
+    band = allowed & ~S & (sdf < reach)                   # drillable voxels within the error reach
     in_shell = shell_mod.initial_shell(occupied, allowed, settings.connectivity)
+    band |= in_shell
+    scorer = _scorer(tm, settings, occupied, band)
     shell_idx = np.argwhere(in_shell)                     # rows in flat order
     scorer.enter(shell_idx, np.ravel_multi_index(shell_idx.T, S.shape))
     timings["first_shell_s"] = time.perf_counter() - t1
     history: list[dict] = []
     results: list[LevelResult] = []
-    evaluations = 0
     iteration = 0
     level_start = 0
 
-    def certify_shell(round_: int, level: float) -> Certification:
-        nonlocal evaluations
+    def certify_band(round_: int, level: float) -> Certification:
         tc = time.perf_counter()
-        n_valid = settings.validation_count(level)
-        cert = certify(tm, shell_idx, n_valid, len(results) * 1000 + round_, level, settings.confidence)
+        cert = scorer.certify(settings.validation_count(level), level, len(results) * 1000 + round_)
         timings["certification_s"] = timings.get("certification_s", 0.0) + time.perf_counter() - tc
-        evaluations += len(shell_idx) * n_valid
         return cert
 
     while len(results) < len(levels):
@@ -190,7 +196,7 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, levels: list[floa
         stop_reason = "max_iterations"
         while True:
             hist = {"iteration": iteration, "level": len(results), "margin_voxels": int(occupied.sum() - S.sum()),
-                    "shell_voxels": int(len(shell_idx)), "preservation_rank": scorer.in_sample_rank}
+                    "shell_voxels": int(len(shell_idx))}
             history.append(hist)
             ready = len(shell_idx) > 0 and scorer.ready(level, n_valid)
             hist["preservation_stop"], hist["stop_trials"] = scorer.stop_estimate
@@ -204,10 +210,11 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, levels: list[floa
                     converged, stop_reason = True, "stop_estimate_reached_target"
                     break
                 rounds += 1
-                validation = certify_shell(rounds, level)
+                validation = certify_band(rounds, level)
                 validated_at = iteration
                 hist["certification"] = {"round": rounds, "estimate": validation.estimate,
-                                         "lower_bound": validation.lower_bound}
+                                         "lower_bound": validation.lower_bound,
+                                         "confidence": validation.confidence, "band_voxels": validation_band(scorer)}
                 if validation.certified:
                     converged, stop_reason = True, "certified"
                     break
@@ -224,6 +231,7 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, levels: list[floa
             new = shell_mod.new_neighbours(chosen, occupied, in_shell, allowed, settings.connectivity)
             if len(new):
                 in_shell[tuple(new.T)] = True
+                band[tuple(new.T)] = True
             scorer.enter(new, np.ravel_multi_index(new.T, S.shape) if len(new) else np.zeros(0, int))
             # the shell's row order does not matter (ranking ties end on the flat index)
             shell_idx = np.concatenate([np.delete(shell_idx, order[:k], axis=0), new.reshape(-1, 3)])
@@ -234,9 +242,10 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, levels: list[floa
             # Growth ended without certifying this final shell (iteration cap, region exhausted,
             # or certification off): report its independent estimate anyway; nothing decides on it.
             rounds += 1
-            validation = certify_shell(rounds, level)
+            validation = certify_band(rounds, level)
         results.append(LevelResult(level, occupied & ~S, shell_idx.copy(), iteration - level_start, converged,
-                                   stop_reason, scorer.in_sample_rank, scorer.preservation, validation, rounds))
+                                   stop_reason, scorer.in_sample_rank(), scorer.preservation, validation, rounds))
+        scorer.level_done()
         level_start = iteration
         if not converged:
             break          # an outer level cannot be grown from an inner one that failed
@@ -244,7 +253,8 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, levels: list[floa
     timings["total_s"] = time.perf_counter() - t0
     return StructureResult(name=name, levels=levels, crop=crop, structure=S, sdf=sdf, level_results=results,
                            iterations=iteration, history=history, reach_mm=reach, region=region_note,
-                           method=scorer.method, timings=timings, evaluations=evaluations + scorer.evaluations)
+                           method=scorer.method, timings=timings, evaluations=scorer.evaluations,
+                           culled=tm.culled)
 
 
 def thickness(result: StructureResult, level: LevelResult | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -1,16 +1,30 @@
 """The hot loop: does targeting voxel v in trial k put the drill into the structure?
 
-For every (voxel, trial) the kernel forms the displacement in the crop's index space
+For every candidate pair (voxel v, trial k) (margins.engine.culling leaves out the pairs that
+cannot fail) the kernel forms the displacement in the crop's index space
 
     d = Gi[v] @ theta[k] + sum_c Li[v, :, c] * xi_c(k, v)
 
-draws xi from the counter-based hash (see `margins.engine.streams`), interpolates the structure's signed
-distance field trilinearly at idx[v] + d and flags damage when sdf < burr radius + shift[k].
+draws xi from the counter-based hash (see `margins.engine.streams`) and tests the tip q = idx[v] + d
+against the structure's voxel cells (docs/method.md, the hit test):
 
-Points that leave the crop: the SDF is bounded below by the 1-Lipschitz bound
-sdf(clamped) - |p - clamped| (conservative), except across an image face that the structure
-touches: there the structure is taken to continue straight out of the field of view (the label map
-extruded across that face), so the SDF is that of the clamped point along that axis.
+* threshold 0 (point tip, no boundary shift): damage iff the cell containing q (its nearest
+  centre) is labelled. A voxel labelled as the structure is the structure: exact.
+* a threshold t = burr radius + shift[k] != 0: damage iff sd(i) - |q - c_i| < t, with sd the exact
+  signed distance to the union of cells at the centre c_i of q's cell (margins.engine.cells):
+  a lower bound of the distance at q, so never less conservative than the exact test.
+
+Points that leave the crop: beyond a face the structure does not touch, a point is in no cell and
+the distance out counts; across an image face the structure touches, it is taken to continue
+straight out of the field of view (the label map extruded across that face): the point is moved
+onto the face.
+
+Early decisions (numba kernel, exact): after the shared part, the tip's distance is bounded at
+q_s = idx + Gi theta by sd(c) -+ |q_s - c|, and the per-point part moves it at most by its bounded
+families' largest values plus, for normal columns, the radius ||L_N|| sqrt(-2 log prod u_c) of
+this pair's own draws (one log instead of a log and a cosine per column). Pairs that this decides
+either way skip the per-point draws; the others are evaluated in full. The decisions are those of
+the full evaluation (tests/test_culling.py compares every boolean).
 
 Per-point draws
 ---------------
@@ -36,10 +50,10 @@ its ~1.5 % slow draws need a scalar pass, and it was no faster here).
 
 Two implementations
 -------------------
-The numba kernel (default) works on blocks of trials of one voxel, in loops LLVM turns
-into AVX-512/AVX2 code (shared part, hashes and draws, trilinear SDF and the test). With
+The numba kernel (default) works on blocks of candidate trials of one voxel, in loops LLVM turns
+into AVX-512/AVX2 code (shared part, hashes and draws, the cell test). With
 ``MARGIN_KERNEL=numpy`` a pure numpy implementation of the same arithmetic runs instead (no numba
-on that path, some 20 times slower). Both evaluate every floating-point operation in the same
+on that path, some 20 times slower; it evaluates every candidate in full). Both evaluate every floating-point operation in the same
 order, with no fast-math and no fused multiply-add (numba contracts nothing without fastmath), and
 the only transcendental functions, log, sin and cos, are fdlibm's kernels written once below in
 plain arithmetic (`_log_kernel`, `_sin_kernel`, `_cos_kernel`) and run by both; sqrt is correctly
@@ -48,7 +62,7 @@ rounded in both. So the draws and the damage booleans of the two are bit-identic
 
 Keep numba's parallel alias analysis happy: the prange body must not read boolean arrays or unpack
 tuples holding booleans, or numba drops the `noalias` flag of the parallel body and LLVM no longer
-vectorises the trilinear gathers and the draws (about 2x slower).
+vectorises the gathers and the draws (about 2x slower); the cells are uint8 for that reason.
 
 `point_draws` gives the same draws as an array (pilot sampling, the tests' reference).
 """
@@ -96,15 +110,10 @@ _INV52 = 2.0 ** -52
 _INV53 = 2.0 ** -53
 _HALFPI = 1.5707963267948966
 
-# Trials per block of the numba kernel (its scratch is 7 x block numbers). While a stream's theta
-# fits in cache, a voxel's blocks run in turn (voxel-major, 512 trials: scratch in L1, the SDF
-# around the voxel hot). A larger theta (the robot preset: 62 parameters x 20 000 trials, 10 MB)
-# would stream from L3 for every voxel; then a block of it (m x 1024 numbers, 0.5 MB) stays in L2
-# and is evaluated for many voxels in turn (block-major). Measured on the reference machine
-# (benchmarks/README.md); the order changes no result.
+# Candidate trials per block of the numba kernel (its scratch is ~16 x block numbers, in L1).
 BLOCK = 512
-BLOCK_WIDE = 1024
-WIDE_THETA_BYTES = 4 << 20
+# Slack (mm) of the kernel's early decisions: far above the rounding of crop positions (~1e-13).
+_EPS = 1e-9
 ENV = "MARGIN_KERNEL"
 
 # --- elementary functions in plain arithmetic ----------------------------------------------------
@@ -241,67 +250,68 @@ def _point_columns_np(base, fam, colkey):
     return cols
 
 
-def _sdf_np(sdf, q, spacing, extrude):
-    """Trilinear SDF at continuous crop indices q = (q0, q1, q2) (arrays), out-of-crop rules."""
-    n = sdf.shape
-    fs, ii, out2 = [], [], None
+def _cell_test_np(q, thresh, cells, sd, spacing, extrude):
+    """The hit test at continuous crop indices q = (q0, q1, q2) (arrays), per-pair thresholds.
+
+    Along an axis the structure is extruded through, a point beyond the crop face is moved onto
+    the face's cells; elsewhere a point beyond the crop is in no cell, and the distance out counts.
+    The containing cell i is the nearest centre. Threshold 0 (a point tip, no boundary shift): damage iff cell i is
+    labelled (exact). Otherwise damage iff sd(i) - |q - c_i| < threshold, a lower bound of the
+    signed distance at q (never less conservative than the exact distance to the cells)."""
+    n = sd.shape
+    ii, r2, within = [], None, None
     for a in range(3):
         v = q[a]
         hi = n[a] - 1.0
+        if extrude[a, 0]:
+            v = np.where(v < 0.0, 0.0, v)
+        if extrude[a, 1]:
+            v = np.where(v > hi, hi, v)
         c = np.where(v < 0.0, 0.0, np.where(v > hi, hi, v))
-        flo = 0.0 if extrude[a, 0] else 1.0
-        fhi = 0.0 if extrude[a, 1] else 1.0
-        dist = np.where(v < 0.0, (v * spacing[a]) * flo,
-                        np.where(v > hi, ((v - hi) * spacing[a]) * fhi, 0.0))
-        o = dist * dist
-        out2 = o if out2 is None else out2 + o
-        i = np.minimum(c.astype(np.int64), n[a] - 2)
-        fs.append(c - i)
+        i = np.minimum((c + 0.5).astype(np.int64), n[a] - 1)
+        d = (v - i) * spacing[a]
+        r2 = d * d if r2 is None else r2 + d * d
+        ok = np.abs(d) <= 0.5 * spacing[a]          # beyond a face the structure does not touch: outside
+        within = ok if within is None else within & ok
         ii.append(i)
-    f0, f1, f2 = fs
-    i0, i1, i2 = ii
-    w0 = 1.0 - f0
-    a00 = sdf[i0, i1, i2] * w0 + sdf[i0 + 1, i1, i2] * f0
-    a10 = sdf[i0, i1 + 1, i2] * w0 + sdf[i0 + 1, i1 + 1, i2] * f0
-    a01 = sdf[i0, i1, i2 + 1] * w0 + sdf[i0 + 1, i1, i2 + 1] * f0
-    a11 = sdf[i0, i1 + 1, i2 + 1] * w0 + sdf[i0 + 1, i1 + 1, i2 + 1] * f0
-    b0 = a00 + (a10 - a00) * f1
-    b1 = a01 + (a11 - a01) * f1
-    return (b0 + (b1 - b0) * f2) - np.sqrt(out2)
+    flat = (ii[0] * n[1] + ii[1]) * n[2] + ii[2]
+    inside = (cells.ravel()[flat] != 0) & within
+    lower = sd.ravel()[flat] - np.sqrt(r2)
+    return np.where(thresh == 0.0, inside, lower < thresh)
 
 
-# Voxel-trial pairs per numpy step: bounds the fallback's temporaries (~40 arrays of 2 MB).
+# Candidate pairs per numpy step: bounds the fallback's temporaries (~40 arrays of 2 MB).
 _NP_PAIRS = 1 << 18
 
 
-def _damage_numpy(idx, vkey, Gi, theta, Li, fam, colkey, trial0, thresh, sdf, spacing, extrude, out):
-    P, T = out.shape
+def _damage_numpy(idx, vkey, Gi, theta, Li, fam, colkey, trial0, thresh, cells, sd, spacing, extrude,
+                  cand_ptr, cand, out):
+    """Every candidate pair evaluated in full (the fallback has no shortcut: being exact, the
+    numba kernel's early decisions must give the very same booleans)."""
     m = theta.shape[1]
-    tb = max(1, min(T, _NP_PAIRS))
-    pb = max(1, _NP_PAIRS // tb)
-    for a0 in range(0, P, pb):
-        a1 = min(P, a0 + pb)
-        for t0 in range(0, T, tb):
-            t1 = min(T, t0 + tb)
-            th = theta[t0:t1]
-            e = []
-            for a in range(3):
-                if m:
-                    ea = Gi[a0:a1, a, 0, None] * th[None, :, 0]
-                    for j in range(1, m):
-                        ea = ea + Gi[a0:a1, a, j, None] * th[None, :, j]
-                else:
-                    ea = np.zeros((a1 - a0, t1 - t0))
-                e.append(ea)
-            if len(fam):
-                base = _trial_bases_np(vkey[a0:a1], np.arange(trial0 + t0, trial0 + t1, dtype=np.int64))
-                for c, x in enumerate(_point_columns_np(base, fam, colkey)):
-                    for a in range(3):
-                        L = Li[a0:a1, a, c, None]
-                        if np.any(L != 0.0):   # e + 0 * x == e for finite x: skipping changes nothing
-                            e[a] = e[a] + L * x
-            q = [idx[a0:a1, a, None] + e[a] for a in range(3)]
-            out[a0:a1, t0:t1] = _sdf_np(sdf, q, spacing, extrude) < thresh[None, t0:t1]
+    vox = np.repeat(np.arange(len(idx)), np.diff(cand_ptr))
+    for a0 in range(0, len(cand), _NP_PAIRS):
+        a1 = min(len(cand), a0 + _NP_PAIRS)
+        pv, tc = vox[a0:a1], cand[a0:a1].astype(np.int64)
+        th = theta[tc]
+        e = []
+        for a in range(3):
+            if m:
+                ea = Gi[pv, a, 0] * th[:, 0]
+                for j in range(1, m):
+                    ea = ea + Gi[pv, a, j] * th[:, j]
+            else:
+                ea = np.zeros(a1 - a0)
+            e.append(ea)
+        if len(fam):
+            base = _mix_np(vkey[pv] + (trial0 + tc).astype(np.uint64) * _M1)
+            for c, x in enumerate(_point_columns_np(base, fam, colkey)):
+                for a in range(3):
+                    L = Li[pv, a, c]
+                    if np.any(L != 0.0):   # e + 0 * x == e for finite x: skipping changes nothing
+                        e[a] = e[a] + L * x
+        q = [idx[pv, a] + e[a] for a in range(3)]
+        out[a0:a1] = _cell_test_np(q, thresh[tc], cells, sd, spacing, extrude)
 
 
 def _point_draws_np(vkey, trials, fam, colkey):
@@ -380,12 +390,15 @@ if nb is not None:
         return math.sqrt(-2.0 * _log01(u)) * _cos2pi(_mix(base ^ key2))
 
     @_jit
-    def _axis(v, hi, h, flo, fhi):
-        """(clamped index, squared mm outside the crop along this axis); flo, fhi are 0 across a
-        face the structure is extruded through, else 1. Selects only, so the loop vectorises."""
-        c = 0.0 if v < 0.0 else (hi if v > hi else v)
-        dist = (v * h) * flo if v < 0.0 else (((v - hi) * h) * fhi if v > hi else 0.0)
-        return c, dist * dist
+    def _cell(v, hi, h, elo, ehi):
+        """One axis of the hit test: (containing cell, mm from its centre) of crop index v. elo / ehi
+        are 1 where the structure is extruded through that crop face (v is moved onto it). Selects
+        only, so the loops vectorise."""
+        w = 0.0 if (v < 0.0 and elo != 0.0) else v
+        w = hi if (w > hi and ehi != 0.0) else w
+        c = 0.0 if w < 0.0 else (hi if w > hi else w)
+        i = min(np.float64(np.int64(c + 0.5)), hi)
+        return i, (w - i) * h
 
     @_jit
     def _accumulate(e0, e1, e2, x, l0, l1, l2, n):
@@ -409,8 +422,8 @@ if nb is not None:
                 e2[t] += l2 * x[t]
 
     @_jit
-    def _shared_axis(e, thetaT, jl, gl, a, cnt, t0, n):
-        """e[:n] = sum_k gl[a, k] * theta[t0 + t, jl[a, k]], k in order, four terms per pass."""
+    def _shared_axis(e, thetaT, jl, gl, a, cnt, tr, n):
+        """e[:n] = sum_k gl[a, k] * theta[tr[t], jl[a, k]], k in order, four terms per pass."""
         for t in range(n):
             e[t] = 0.0
         k = 0
@@ -418,7 +431,7 @@ if nb is not None:
             ja, jb, jc, jd = jl[a, k], jl[a, k + 1], jl[a, k + 2], jl[a, k + 3]
             ga, gb, gc, gd = gl[a, k], gl[a, k + 1], gl[a, k + 2], gl[a, k + 3]
             for t in range(n):
-                u = np.uint64(t0 + t)
+                u = tr[t]
                 e[t] = (((e[t] + ga * thetaT[ja, u]) + gb * thetaT[jb, u]) + gc * thetaT[jc, u]) \
                     + gd * thetaT[jd, u]
             k += 4
@@ -426,139 +439,252 @@ if nb is not None:
             j = jl[a, k]
             g = gl[a, k]
             for t in range(n):
-                e[t] += g * thetaT[j, np.uint64(t0 + t)]
+                e[t] += g * thetaT[j, tr[t]]
             k += 1
 
-    @nb.njit(cache=True, parallel=True)
-    def _damage_numba(idx, vkey, Gi, thetaT, Li, fam, colkey, colkey2, trial0, thresh, sdf,
-                      spacing, extrude, out, block, block_major):
-        P = idx.shape[0]
-        m = thetaT.shape[0]
-        T = thetaT.shape[1]
+    @_jit
+    def _shared_axis_run(e, thetaT, jl, gl, a, cnt, u0, n):
+        """_shared_axis for the consecutive trials u0, u0 + 1, ... (contiguous loads)."""
+        for t in range(n):
+            e[t] = 0.0
+        k = 0
+        while k + 4 <= cnt:
+            ja, jb, jc, jd = jl[a, k], jl[a, k + 1], jl[a, k + 2], jl[a, k + 3]
+            ga, gb, gc, gd = gl[a, k], gl[a, k + 1], gl[a, k + 2], gl[a, k + 3]
+            for t in range(n):
+                u = u0 + t
+                e[t] = (((e[t] + ga * thetaT[ja, u]) + gb * thetaT[jb, u]) + gc * thetaT[jc, u]) \
+                    + gd * thetaT[jd, u]
+            k += 4
+        while k < cnt:
+            j = jl[a, k]
+            g = gl[a, k]
+            for t in range(n):
+                e[t] += g * thetaT[j, u0 + t]
+            k += 1
+
+    @_jit
+    def _hits(x0, x1, x2, th, res, n, p0, p1, p2, hi0, hi1, hi2, h0, h1, h2, x0lo, x0hi, x1lo, x1hi,
+              x2lo, x2hi, s0, s1, cel, sdf, all_zero):
+        """The hit test of n tips p + x: res[t] = 1 for damage (see the module docstring)."""
+        for t in range(n):
+            q0, d0 = _cell(p0 + x0[t], hi0, h0, x0lo, x0hi)
+            q1, d1 = _cell(p1 + x1[t], hi1, h1, x1lo, x1hi)
+            q2, d2 = _cell(p2 + x2[t], hi2, h2, x2lo, x2hi)
+            q = np.int64(q0) * s0 + np.int64(q1) * s1 + np.int64(q2)
+            # in a labelled cell (beyond a crop face the structure does not touch: outside)
+            within = abs(d0) <= 0.5 * h0 and abs(d1) <= 0.5 * h1 and abs(d2) <= 0.5 * h2
+            inside = np.int64(cel[q]) if within else np.int64(0)
+            if all_zero != 0:
+                res[t] = inside
+            else:
+                lower = sdf[q] - math.sqrt((d0 * d0 + d1 * d1) + d2 * d2)
+                res[t] = (inside if th[t] == 0.0 else (1 if lower < th[t] else 0))
+
+    @_jit
+    def _point_part(e0, e1, e2, base, xs, ys, zs, Li, p, fam, colkey, colkey2, n):
+        """Add the per-point terms of voxel p to e for the n hash bases, column by column."""
         d = fam.shape[0]
-        n0, n1, n2 = sdf.shape
+        c = 0
+        while c < d:
+            f = fam[c]
+            k = colkey[c]
+            if f == 0:  # NORMAL: radius, then angle (two short loops spill less)
+                k2 = colkey2[c]
+                for t in range(n):
+                    u = (np.float64(_mix(base[t] ^ k) >> _S12) + 0.5) * _INV52
+                    xs[t] = math.sqrt(-2.0 * _log01(u))
+                for t in range(n):
+                    xs[t] = xs[t] * _cos2pi(_mix(base[t] ^ k2))
+                _accumulate(e0, e1, e2, xs, Li[p, 0, c], Li[p, 1, c], Li[p, 2, c], n)
+                c += 1
+            elif f == 1:  # UNIFORM on [-1, 1]
+                for t in range(n):
+                    xs[t] = _pm1(_mix(base[t] ^ k))
+                _accumulate(e0, e1, e2, xs, Li[p, 0, c], Li[p, 1, c], Li[p, 2, c], n)
+                c += 1
+            elif f == 2:  # SIGN
+                for t in range(n):
+                    xs[t] = 1.0 if (_mix(base[t] ^ k) >> _S63) == _ONE else -1.0
+                _accumulate(e0, e1, e2, xs, Li[p, 0, c], Li[p, 1, c], Li[p, 2, c], n)
+                c += 1
+            else:  # SPHERE: three columns, a uniformly random unit vector
+                k2 = colkey2[c]
+                for t in range(n):
+                    z = _pm1(_mix(base[t] ^ k))
+                    rho = math.sqrt((1.0 - z) * (1.0 + z))
+                    C, S, sel, sgn_c, sgn_s = _phase(_mix(base[t] ^ k2))
+                    xs[t] = rho * (sgn_c * (S if sel == _ONE else C))
+                    ys[t] = rho * (sgn_s * (C if sel == _ONE else S))
+                    zs[t] = z
+                _accumulate(e0, e1, e2, xs, Li[p, 0, c], Li[p, 1, c], Li[p, 2, c], n)
+                _accumulate(e0, e1, e2, ys, Li[p, 0, c + 1], Li[p, 1, c + 1], Li[p, 2, c + 1], n)
+                _accumulate(e0, e1, e2, zs, Li[p, 0, c + 2], Li[p, 1, c + 2], Li[p, 2, c + 2], n)
+                c += 3
+
+    @nb.njit(cache=True, parallel=True)
+    def _damage_numba(idx, vkey, Gi, thetaT, Li, fam, colkey, colkey2, trial0, thresh, cells, sd,
+                      spacing, extrude, cand, job_p, job_c0, job_n, block, all_zero, shortcut, bnn_v,
+                      normn_v, out):
+        m = thetaT.shape[0]
+        d = fam.shape[0]
+        n0, n1, n2 = sd.shape
         s0 = n1 * n2
         s1 = n2
-        flat = sdf.ravel()
+        sdf = sd.ravel()
+        cel = cells.ravel()
         h0, h1, h2 = spacing[0], spacing[1], spacing[2]
         hi0, hi1, hi2 = n0 - 1.0, n1 - 1.0, n2 - 1.0
-        x0lo = 0.0 if extrude[0, 0] else 1.0
-        x0hi = 0.0 if extrude[0, 1] else 1.0
-        x1lo = 0.0 if extrude[1, 0] else 1.0
-        x1hi = 0.0 if extrude[1, 1] else 1.0
-        x2lo = 0.0 if extrude[2, 0] else 1.0
-        x2hi = 0.0 if extrude[2, 1] else 1.0
-        nblk = (T + block - 1) // block
-        jobs = P * nblk                       # (voxel, block of trials) pairs, in groups per task
+        x0lo = 1.0 if extrude[0, 0] else 0.0
+        x0hi = 1.0 if extrude[0, 1] else 0.0
+        x1lo = 1.0 if extrude[1, 0] else 0.0
+        x1hi = 1.0 if extrude[1, 1] else 0.0
+        x2lo = 1.0 if extrude[2, 0] else 0.0
+        x2hi = 1.0 if extrude[2, 1] else 0.0
+        two_rho = math.sqrt(h0 * h0 + h1 * h1 + h2 * h2)      # twice the cell's half-diagonal
+        n_normal = 0
+        for c in range(d):
+            if fam[c] == 0:
+                n_normal += 1
+        jobs = job_p.shape[0]
         ngroups = min(jobs, 1024)
         for grp in nb.prange(ngroups):
             e0 = np.empty(block)
             e1 = np.empty(block)
             e2 = np.empty(block)
+            f0 = np.empty(block)
+            f1 = np.empty(block)
+            f2 = np.empty(block)
             base = np.empty(block, dtype=np.uint64)
+            b2 = np.empty(block, dtype=np.uint64)
+            tr = np.empty(block, dtype=np.int64)
+            amb = np.empty(block, dtype=np.int64)
+            rad = np.empty(block)
+            thr = np.empty(block)
             xs = np.empty(block)
             ys = np.empty(block)
             zs = np.empty(block)
+            res = np.empty(block, dtype=np.int64)
             jl = np.empty((3, max(m, 1)), dtype=np.int64)
             gl = np.empty((3, max(m, 1)))
+            last_p = -1
+            c0 = c1 = c2 = 0
+            bnn = 0.0
+            normn = 0.0
             for job in range(grp * jobs // ngroups, (grp + 1) * jobs // ngroups):
-                if block_major != 0:  # consecutive jobs share a block of trials (and its theta)
-                    b = job // P
-                    p = job - b * P
-                else:                 # consecutive jobs are one voxel's blocks
-                    p = job // nblk
-                    b = job - p * nblk
-                t0 = b * block
+                p = job_p[job]
+                start = job_c0[job]
+                n = job_n[job]
                 vk = vkey[p]
                 p0, p1, p2 = idx[p, 0], idx[p, 1], idx[p, 2]
-                n = min(block, T - t0)
-                # shared part e_a = sum_j Gi[p, a, j] theta[t, j], in the order j = 0, 1, ... as
-                # numpy sums it, skipping Gi == 0 (affine sources are sparse: ~1/3 non-zero)
-                c0 = c1 = c2 = 0
-                for j in range(m):
-                    v = Gi[p, 0, j]
-                    if v != 0.0:
-                        jl[0, c0] = j
-                        gl[0, c0] = v
-                        c0 += 1
-                    v = Gi[p, 1, j]
-                    if v != 0.0:
-                        jl[1, c1] = j
-                        gl[1, c1] = v
-                        c1 += 1
-                    v = Gi[p, 2, j]
-                    if v != 0.0:
-                        jl[2, c2] = j
-                        gl[2, c2] = v
-                        c2 += 1
-                _shared_axis(e0, thetaT, jl, gl, 0, c0, t0, n)
-                _shared_axis(e1, thetaT, jl, gl, 1, c1, t0, n)
-                _shared_axis(e2, thetaT, jl, gl, 2, c2, t0, n)
-                # per-point part, column by column
-                if d > 0:
-                    tr = np.uint64(trial0 + t0)
+                if p != last_p:
+                    # shared sensitivity of this voxel, in the order j = 0, 1, ... as numpy sums
+                    # it, skipping Gi == 0 (affine sources are sparse: ~1/3 non-zero)
+                    c0 = c1 = c2 = 0
+                    for j in range(m):
+                        v = Gi[p, 0, j]
+                        if v != 0.0:
+                            jl[0, c0] = j
+                            gl[0, c0] = v
+                            c0 += 1
+                        v = Gi[p, 1, j]
+                        if v != 0.0:
+                            jl[1, c1] = j
+                            gl[1, c1] = v
+                            c1 += 1
+                        v = Gi[p, 2, j]
+                        if v != 0.0:
+                            jl[2, c2] = j
+                            gl[2, c2] = v
+                            c2 += 1
+                    bnn = bnn_v[p]          # the per-point part's bounds (mm), culling.point_parts
+                    normn = normn_v[p]
+                    last_p = p
+                u0 = cand[start]
+                if cand[start + n - 1] - u0 == n - 1:      # consecutive trials (dense or unculled)
                     for t in range(n):
-                        base[t] = _mix(vk + (tr + np.uint64(t)) * _M1)
-                    c = 0
-                    while c < d:
-                        f = fam[c]
-                        k = colkey[c]
-                        if f == 0:  # NORMAL: radius, then angle (two short loops spill less)
-                            k2 = colkey2[c]
-                            for t in range(n):
-                                u = (np.float64(_mix(base[t] ^ k) >> _S12) + 0.5) * _INV52
-                                xs[t] = math.sqrt(-2.0 * _log01(u))
-                            for t in range(n):
-                                xs[t] = xs[t] * _cos2pi(_mix(base[t] ^ k2))
-                            _accumulate(e0, e1, e2, xs, Li[p, 0, c], Li[p, 1, c], Li[p, 2, c], n)
-                            c += 1
-                        elif f == 1:  # UNIFORM on [-1, 1]
-                            for t in range(n):
-                                xs[t] = _pm1(_mix(base[t] ^ k))
-                            _accumulate(e0, e1, e2, xs, Li[p, 0, c], Li[p, 1, c], Li[p, 2, c], n)
-                            c += 1
-                        elif f == 2:  # SIGN
-                            for t in range(n):
-                                xs[t] = 1.0 if (_mix(base[t] ^ k) >> _S63) == _ONE else -1.0
-                            _accumulate(e0, e1, e2, xs, Li[p, 0, c], Li[p, 1, c], Li[p, 2, c], n)
-                            c += 1
-                        else:  # SPHERE: three columns, a uniformly random unit vector
-                            k2 = colkey2[c]
-                            for t in range(n):
-                                z = _pm1(_mix(base[t] ^ k))
-                                rho = math.sqrt((1.0 - z) * (1.0 + z))
-                                C, S, sel, sgn_c, sgn_s = _phase(_mix(base[t] ^ k2))
-                                xs[t] = rho * (sgn_c * (S if sel == _ONE else C))
-                                ys[t] = rho * (sgn_s * (C if sel == _ONE else S))
-                                zs[t] = z
-                            _accumulate(e0, e1, e2, xs, Li[p, 0, c], Li[p, 1, c], Li[p, 2, c], n)
-                            _accumulate(e0, e1, e2, ys, Li[p, 0, c + 1], Li[p, 1, c + 1],
-                                        Li[p, 2, c + 1], n)
-                            _accumulate(e0, e1, e2, zs, Li[p, 0, c + 2], Li[p, 1, c + 2],
-                                        Li[p, 2, c + 2], n)
-                            c += 3
-                # trilinear SDF and the test
+                        tr[t] = u0 + t
+                        thr[t] = thresh[u0 + t]
+                    _shared_axis_run(e0, thetaT, jl, gl, 0, c0, u0, n)
+                    _shared_axis_run(e1, thetaT, jl, gl, 1, c1, u0, n)
+                    _shared_axis_run(e2, thetaT, jl, gl, 2, c2, u0, n)
+                else:
+                    for t in range(n):
+                        u = cand[start + t]
+                        tr[t] = u
+                        thr[t] = thresh[u]
+                    _shared_axis(e0, thetaT, jl, gl, 0, c0, tr, n)
+                    _shared_axis(e1, thetaT, jl, gl, 1, c1, tr, n)
+                    _shared_axis(e2, thetaT, jl, gl, 2, c2, tr, n)
+                if d == 0:
+                    _hits(e0, e1, e2, thr, res, n, p0, p1, p2, hi0, hi1, hi2, h0, h1, h2, x0lo, x0hi,
+                          x1lo, x1hi, x2lo, x2hi, s0, s1, cel, sdf, all_zero)
+                    for t in range(n):
+                        out[start + t] = res[t] != 0
+                    continue
                 for t in range(n):
-                    c0, o0 = _axis(p0 + e0[t], hi0, h0, x0lo, x0hi)
-                    c1, o1 = _axis(p1 + e1[t], hi1, h1, x1lo, x1hi)
-                    c2, o2 = _axis(p2 + e2[t], hi2, h2, x2lo, x2hi)
-                    i0 = min(int(c0), n0 - 2)
-                    i1 = min(int(c1), n1 - 2)
-                    i2 = min(int(c2), n2 - 2)
-                    f0 = c0 - i0
-                    f1 = c1 - i1
-                    f2 = c2 - i2
-                    w0 = 1.0 - f0
-                    q = i0 * s0 + i1 * s1 + i2
-                    a00 = flat[q] * w0 + flat[q + s0] * f0
-                    a10 = flat[q + s1] * w0 + flat[q + s0 + s1] * f0
-                    a01 = flat[q + 1] * w0 + flat[q + s0 + 1] * f0
-                    a11 = flat[q + s1 + 1] * w0 + flat[q + s0 + s1 + 1] * f0
-                    b0 = a00 + (a10 - a00) * f1
-                    b1 = a01 + (a11 - a01) * f1
-                    val = (b0 + (b1 - b0) * f2) - math.sqrt((o0 + o1) + o2)
-                    u = np.uint64(t0 + t)
-                    out[p, u] = val < thresh[u]
+                    base[t] = _mix(vk + np.uint64(trial0 + tr[t]) * _M1)
+                na = n                       # pairs that need the full per-point part
+                if shortcut != 0:
+                    # exact early decisions: the hit test's distance at the shared-displaced
+                    # point, +- the largest the per-point part can move it in this pair
+                    if n_normal > 0:
+                        for t in range(n):
+                            rad[t] = 1.0
+                            f0[t] = 0.0
+                        cnt = 0
+                        for c in range(d):
+                            if fam[c] == 0:
+                                k = colkey[c]
+                                for t in range(n):
+                                    rad[t] *= (np.float64(_mix(base[t] ^ k) >> _S12) + 0.5) * _INV52
+                                cnt += 1
+                                if cnt == 16:     # 16 factors >= 2^-848: no underflow
+                                    for t in range(n):
+                                        f0[t] += _log01(rad[t])
+                                        rad[t] = 1.0
+                                    cnt = 0
+                        for t in range(n):
+                            lg = f0[t] + (_log01(rad[t]) if cnt > 0 else 0.0)
+                            rad[t] = normn * math.sqrt(-2.0 * lg)
+                    else:
+                        for t in range(n):
+                            rad[t] = 0.0
+                    for t in range(n):
+                        q0, d0 = _cell(p0 + e0[t], hi0, h0, x0lo, x0hi)
+                        q1, d1 = _cell(p1 + e1[t], hi1, h1, x1lo, x1hi)
+                        q2, d2 = _cell(p2 + e2[t], hi2, h2, x2lo, x2hi)
+                        s = sdf[np.int64(q0) * s0 + np.int64(q1) * s1 + np.int64(q2)]
+                        rho = math.sqrt((d0 * d0 + d1 * d1) + d2 * d2)
+                        bp = (bnn + rad[t]) * (1.0 + 1e-9) + _EPS
+                        th = thr[t]
+                        adj = 0.0 if th == 0.0 else two_rho
+                        res[t] = 0 if (s - rho) - bp - adj > th else (1 if (s + rho) + bp < th else 2)
+                    na = 0
+                    for t in range(n):
+                        if res[t] == 2:
+                            amb[na] = t
+                            na += 1
+                        else:
+                            out[start + t] = res[t] == 1
+                    for k in range(na):
+                        t = amb[k]
+                        f0[k] = e0[t]
+                        f1[k] = e1[t]
+                        f2[k] = e2[t]
+                        b2[k] = base[t]
+                        rad[k] = thr[t]
+                    _point_part(f0, f1, f2, b2, xs, ys, zs, Li, p, fam, colkey, colkey2, na)
+                    _hits(f0, f1, f2, rad, res, na, p0, p1, p2, hi0, hi1, hi2, h0, h1, h2, x0lo, x0hi,
+                          x1lo, x1hi, x2lo, x2hi, s0, s1, cel, sdf, all_zero)
+                    for k in range(na):
+                        out[start + amb[k]] = res[k] != 0
+                else:
+                    _point_part(e0, e1, e2, base, xs, ys, zs, Li, p, fam, colkey, colkey2, n)
+                    _hits(e0, e1, e2, thr, res, n, p0, p1, p2, hi0, hi1, hi2, h0, h1, h2, x0lo, x0hi,
+                          x1lo, x1hi, x2lo, x2hi, s0, s1, cel, sdf, all_zero)
+                    for t in range(n):
+                        out[start + t] = res[t] != 0
 
     @nb.njit(cache=True)
     def _point_draws_numba(vkey, trials, fam, colkey, colkey2, out):
@@ -601,19 +727,23 @@ def _second_keys(colkey):
     return np.array([_second_key(k) for k in colkey], dtype=np.uint64)
 
 
-def damage_kernel(idx, vids, Gi, theta, Li, fam, colkey, skey, trial0, thresh, sdf, spacing,
-                  extrude, out, kernel: str | None = None):
-    """out[p, t] = True when targeting voxel p in trial trial0 + t damages the structure.
+def damage_kernel(idx, vids, Gi, theta, Li, fam, colkey, skey, trial0, thresh, cells, sd, spacing,
+                  extrude, cand_ptr, cand, out, kernel: str | None = None, bounds=None):
+    """out[j] = True when the j-th candidate pair damages the structure.
 
-    idx (P,3) crop index of the voxels; vids (P,) grid-wide voxel ids (uint64); Gi (P,3,m) shared
-    sensitivity in index units; theta (T,m); Li (P,3,d) per-point scales in index units; fam, colkey
-    (d,) family codes and column keys; thresh (T,) burr radius + boundary shift per trial; out (P,T)
-    boolean, C-contiguous. `kernel` overrides MARGIN_KERNEL ('numba' or 'numpy')."""
-    P, T = out.shape
-    if P == 0 or T == 0:
+    The pairs of voxel p are its candidate trials cand[cand_ptr[p]:cand_ptr[p + 1]] (indices into
+    theta / thresh; trial number trial0 + cand for the per-point draws). idx (P,3) crop index of
+    the voxels; vids (P,) grid-wide voxel ids (uint64); Gi (P,3,m) shared sensitivity in index units;
+    theta (T,m); Li (P,3,d) per-point scales in index units; fam, colkey (d,) family codes and column
+    keys; thresh (T,) burr radius + boundary shift per trial; cells (crop) uint8, 1 on the
+    structure's cells; sd (crop) signed distance at the cell centres (margins.engine.cells); out
+    (len(cand),) boolean. `kernel` overrides MARGIN_KERNEL ('numba' or 'numpy'). `bounds` =
+    (bounded, normal) per voxel from `culling.point_parts` (mm) lets the numba kernel decide pairs
+    early where the per-point part cannot change the answer (exact); None evaluates every pair."""
+    if len(cand) == 0:
         return
-    if not (out.flags.c_contiguous and out.dtype == np.bool_):
-        raise ValueError("out must be a C-contiguous boolean array")
+    if not (out.flags.c_contiguous and out.dtype == np.bool_ and len(out) == len(cand)):
+        raise ValueError("out must be a C-contiguous boolean array, one entry per candidate")
     idx = np.ascontiguousarray(idx, dtype=np.float64)
     vkey = voxel_keys(vids, skey)
     Gi = np.ascontiguousarray(Gi, dtype=np.float64)
@@ -622,17 +752,28 @@ def damage_kernel(idx, vids, Gi, theta, Li, fam, colkey, skey, trial0, thresh, s
     fam = np.ascontiguousarray(fam, dtype=np.int64)
     colkey = np.ascontiguousarray(colkey, dtype=np.uint64)
     thresh = np.ascontiguousarray(thresh, dtype=np.float64)
-    sdf = np.ascontiguousarray(sdf, dtype=np.float64)
+    cells = np.ascontiguousarray(cells, dtype=np.uint8)
+    sd = np.ascontiguousarray(sd, dtype=np.float64)
     spacing = np.ascontiguousarray(spacing, dtype=np.float64)
     extrude = np.ascontiguousarray(extrude, dtype=np.bool_)
+    cand_ptr = np.ascontiguousarray(cand_ptr, dtype=np.int64)
+    cand = np.ascontiguousarray(cand, dtype=np.int64)
     if (kernel or backend()) == "numpy":
-        _damage_numpy(idx, vkey, Gi, theta, Li, fam, colkey, int(trial0), thresh, sdf, spacing,
-                      extrude, out)
+        _damage_numpy(idx, vkey, Gi, theta, Li, fam, colkey, int(trial0), thresh, cells, sd, spacing,
+                      extrude, cand_ptr, cand, out)
         return
-    wide = theta.nbytes > WIDE_THETA_BYTES
+    counts = np.diff(cand_ptr)
+    nblk = (counts + BLOCK - 1) // BLOCK
+    job_p = np.repeat(np.arange(len(counts), dtype=np.int64), nblk)
+    k = np.arange(len(job_p), dtype=np.int64) - np.repeat(np.cumsum(nblk) - nblk, nblk)   # block in voxel
+    job_c0 = np.repeat(cand_ptr[:-1], nblk) + k * BLOCK
+    job_n = np.minimum(BLOCK, np.repeat(cand_ptr[1:], nblk) - job_c0)
+    P = len(idx)
+    bnn, normn = bounds if bounds is not None else (np.zeros(P), np.zeros(P))
     _damage_numba(idx, vkey, Gi, np.ascontiguousarray(theta.T), Li, fam, colkey, _second_keys(colkey),
-                  np.int64(trial0), thresh, sdf, spacing, extrude, out,
-                  np.int64(BLOCK_WIDE if wide else BLOCK), np.int64(wide))
+                  np.int64(trial0), thresh, cells, sd, spacing, extrude, cand, job_p, job_c0, job_n,
+                  np.int64(BLOCK), np.int64(bool(np.all(thresh == 0.0))), np.int64(bounds is not None),
+                  np.ascontiguousarray(bnn, dtype=np.float64), np.ascontiguousarray(normn, dtype=np.float64), out)
 
 
 def point_draws(vids, trials, fam, colkey, skey, kernel: str | None = None) -> np.ndarray:

@@ -1,9 +1,4 @@
-"""Signed distance and the region of interest (crop) around one structure.
-
-Signed distance (mm, anisotropic spacing honoured): the structure is the union of its voxels;
-distances are Euclidean distance transforms between voxel centres, shifted by half the smallest
-spacing so that the zero level lies midway between a structure voxel and its face neighbour
-(exact on isotropic grids, within half a voxel otherwise). Negative inside.
+"""The region of interest (crop) around one structure.
 
 The crop is the structure's bounding box grown by the largest plausible error reach (plus the burr
 radius and two voxels), clipped to the image. All work for the structure happens in the crop, so
@@ -15,23 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
 
 from margins.core.geometry import Grid
-
-
-def signed_distance(mask: np.ndarray, spacing) -> np.ndarray:
-    spacing = np.asarray(spacing, dtype=float)
-    half = 0.5 * float(spacing.min())
-    mask = np.asarray(mask, dtype=bool)
-    if not mask.any():
-        raise ValueError("empty structure")
-    outside = ndimage.distance_transform_edt(~mask, sampling=spacing)
-    if mask.all():
-        inside = np.full(mask.shape, np.inf)
-    else:
-        inside = ndimage.distance_transform_edt(mask, sampling=spacing)
-    return np.where(mask, -(inside - half), outside - half)
 
 
 @dataclass

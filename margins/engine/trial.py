@@ -1,77 +1,125 @@
 """Monte Carlo trials of one structure: which trials fail when a given voxel is targeted.
 
-`TrialModel` binds an `ErrorModel` (margins.engine.errormodel) to one structure's crop and
-evaluates, for a batch of voxels and one random stream, the set of failing trials of every voxel.
-Shared draws of a stream are made once and reused (common random numbers); per-point draws are a
-function of (stream, voxel, trial), so a voxel's failing trials never depend on when it is evaluated.
+`TrialModel` binds an `ErrorModel` (margins.engine.errormodel) to one structure's crop: its cells
+(the labelled voxels) and their exact signed distance (margins.engine.cells). For a batch of
+voxels and a window of one random stream it culls the trials that cannot fail
+(margins.engine.culling), runs the kernel on the rest and returns what the caller needs: each
+voxel's number of failing trials (ranking), each voxel's failing trials (the stopping union), or
+the trials in which any voxel fails (certification). Shared draws of a stream are made once;
+per-point draws are a function of (stream, voxel, trial), so a voxel's failing trials never depend
+on when or with which other voxels it is evaluated.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from . import cells, culling
 from .errormodel import ErrorModel, Stream
 from .kernel import damage_kernel
-from .preservation import FailSet
 
-# Voxel-trial pairs per kernel call; bounds the boolean scratch array (~32 MB).
-CHUNK_PAIRS = 32_000_000
+CHUNK_VOXELS = 8192          # voxels per linear form and candidate selection
+CHUNK_PAIRS = 16_000_000     # candidate pairs per kernel call (~150 MB of scratch)
 
 
 class TrialModel:
     """The error model bound to one structure's crop: failing trials of voxels, per stream."""
 
-    def __init__(self, model: ErrorModel, crop, sdf: np.ndarray, image_grid):
+    def __init__(self, model: ErrorModel, crop, structure: np.ndarray, image_grid, cull: bool = True):
         self.model = model
         self.crop = crop
         self.grid = image_grid
-        self.sdf = np.ascontiguousarray(sdf, dtype=np.float64)
-        self.minv = np.linalg.inv(crop.grid.index_to_physical_matrix)
+        self.cells = np.ascontiguousarray(structure, dtype=np.uint8)
         self.spacing = np.asarray(crop.grid.spacing, dtype=np.float64)
+        self.sd = np.ascontiguousarray(cells.signed_distance(structure, self.spacing))
+        self.two_rho = 2.0 * cells.half_diagonal(self.spacing)
+        self.M = crop.grid.index_to_physical_matrix
+        self.minv = np.linalg.inv(self.M)
+        self.cull = cull
+        self.evaluations = 0          # candidate pairs run through the kernel
+        self.culled = 0               # pairs left out as provably safe
+        self._bounds: dict = {}
 
     def voxel_ids(self, crop_idx: np.ndarray) -> np.ndarray:
         return self.grid.linear_ids(np.asarray(crop_idx) + self.crop.lo)
 
-    def index_form(self, crop_idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The voxels' linear form (Gi, Li) in crop index units."""
-        G, L = self.model.linear_form(self.crop.grid.index_to_physical(crop_idx))
-        return np.ascontiguousarray(self.minv @ G), np.ascontiguousarray(self.minv @ L)
+    def bound(self, stream: Stream) -> culling.SharedBound:
+        key = (stream.name, stream.round, stream.n_trials, stream.key)
+        if key not in self._bounds:
+            self._bounds[key] = culling.SharedBound(self.model, stream, self.crop.grid, self.sd.shape,
+                                                    self.two_rho)
+        return self._bounds[key]
 
-    def damage_matrix(self, crop_idx: np.ndarray, stream: Stream, form=None) -> np.ndarray:
-        """Boolean (P, T): voxel p targeted in trial t damages the structure."""
+    def forget(self, stream: Stream) -> None:
+        """Drop the culling tables of a stream that will not be evaluated again."""
+        self._bounds.pop((stream.name, stream.round, stream.n_trials, stream.key), None)
+
+    def _pairs(self, crop_idx: np.ndarray, stream: Stream, window):
+        """Yield (first voxel, cand_ptr, cand, hits) per chunk: candidate trials relative to the
+        window's start and whether each damages the structure."""
+        a, b = window if window is not None else (0, stream.n_trials)
         crop_idx = np.asarray(crop_idx, dtype=np.int64).reshape(-1, 3)
-        P, T = len(crop_idx), stream.n_trials
-        out = np.empty((P, T), dtype=np.bool_)      # the kernel writes every element
-        if P == 0:
-            return out
-        Gi, Li = form if form is not None else self.index_form(crop_idx)
-        damage_kernel(np.ascontiguousarray(crop_idx, dtype=np.float64), self.voxel_ids(crop_idx), Gi,
-                      stream.theta, Li, self.model.fam, self.model.colkey, np.uint64(stream.key),
-                      stream.trial0,
-                      np.ascontiguousarray(stream.thresh), self.sdf, self.spacing,
-                      np.ascontiguousarray(self.crop.extrude), out)
+        theta, thresh = stream.theta[a:b], stream.thresh[a:b]
+        for v0 in range(0, len(crop_idx), CHUNK_VOXELS):
+            rows = crop_idx[v0:v0 + CHUNK_VOXELS]
+            G, L = self.model.linear_form(self.crop.grid.index_to_physical(rows))
+            if self.cull:
+                ptr, cand = culling.candidates(self.bound(stream), rows, G, L, self.model.fam,
+                                               self.sd[tuple(rows.T)], (a, b))
+            else:
+                ptr, cand = culling.all_trials(len(rows), (a, b))
+            self.culled += len(rows) * (b - a) - len(cand)
+            Gi, Li = np.ascontiguousarray(self.minv @ G), np.ascontiguousarray(self.minv @ L)
+            bnn, normn, _ = culling.point_parts(L, self.model.fam)
+            hits = np.zeros(len(cand), dtype=np.bool_)
+            vids = self.voxel_ids(rows)
+            # kernel calls of at most CHUNK_PAIRS pairs, whole voxels each
+            p0 = 0
+            while p0 < len(rows):
+                p1 = int(np.searchsorted(ptr, ptr[p0] + CHUNK_PAIRS, side="right")) - 1
+                p1 = min(len(rows), max(p1, p0 + 1))
+                lo, hi = ptr[p0], ptr[p1]
+                if hi > lo:
+                    damage_kernel(rows[p0:p1].astype(np.float64), vids[p0:p1], Gi[p0:p1], theta, Li[p0:p1],
+                                  self.model.fam, self.model.colkey, np.uint64(stream.key), stream.trial0 + a,
+                                  thresh, self.cells, self.sd, self.spacing, self.crop.extrude,
+                                  ptr[p0:p1 + 1] - lo, cand[lo:hi], hits[lo:hi],
+                                  bounds=(bnn[p0:p1], normn[p0:p1]) if self.cull else None)
+                p0 = p1
+            self.evaluations += len(cand)
+            yield v0, ptr, cand, hits
+
+    def counts(self, crop_idx: np.ndarray, stream: Stream, window=None) -> np.ndarray:
+        """Failing trials of each voxel in the window (int64, one per voxel): the risk."""
+        crop_idx = np.asarray(crop_idx).reshape(-1, 3)
+        out = np.zeros(len(crop_idx), dtype=np.int64)
+        for v0, ptr, cand, hits in self._pairs(crop_idx, stream, window):
+            n = len(ptr) - 1
+            owner = np.repeat(np.arange(n), np.diff(ptr))
+            out[v0:v0 + n] = np.bincount(owner[hits], minlength=n)
         return out
 
-    def fail_sets(self, crop_idx: np.ndarray, *streams: Stream):
-        """Failing trials of each voxel on each stream (a list per stream; the list itself when one
-        stream is given), in chunks that bound memory; the linear form is built once per chunk."""
+    def failing(self, crop_idx: np.ndarray, stream: Stream, window=None) -> tuple[np.ndarray, np.ndarray]:
+        """Each voxel's failing trials in the window, as CSR (ptr (P+1,), trials): trial numbers of
+        the stream, ascending per voxel."""
+        a = window[0] if window is not None else 0
         crop_idx = np.asarray(crop_idx).reshape(-1, 3)
-        per = max(1, CHUNK_PAIRS // max(1, max(s.n_trials for s in streams)))
-        result: list[list[FailSet]] = [[] for _ in streams]
-        for a in range(0, len(crop_idx), per):
-            rows = crop_idx[a:a + per]
-            form = self.index_form(rows)
-            for out, stream in zip(result, streams):
-                out.extend(FailSet.from_row(row, stream.trial0)
-                           for row in self.damage_matrix(rows, stream, form))
-        return result[0] if len(streams) == 1 else result
+        counts = np.zeros(len(crop_idx), dtype=np.int64)
+        parts = []
+        for v0, ptr, cand, hits in self._pairs(crop_idx, stream, window):
+            n = len(ptr) - 1
+            owner = np.repeat(np.arange(n), np.diff(ptr))
+            counts[v0:v0 + n] = np.bincount(owner[hits], minlength=n)
+            parts.append((cand[hits] + a).astype(np.int32))
+        ptr = np.zeros(len(crop_idx) + 1, dtype=np.int64)
+        np.cumsum(counts, out=ptr[1:])
+        return ptr, (np.concatenate(parts) if parts else np.zeros(0, np.int32))
 
-    def union_failures(self, crop_idx: np.ndarray, stream: Stream) -> np.ndarray:
-        """Boolean (T,): the trials of `stream` in which some voxel of `crop_idx` fails (the shell's
-        union, without keeping any voxel's set)."""
-        crop_idx = np.asarray(crop_idx).reshape(-1, 3)
-        failed = np.zeros(stream.n_trials, dtype=bool)
-        per = max(1, CHUNK_PAIRS // max(1, stream.n_trials))
-        for a in range(0, len(crop_idx), per):
-            failed |= self.damage_matrix(crop_idx[a:a + per], stream).any(axis=0)
+    def union_failures(self, crop_idx: np.ndarray, stream: Stream, window=None) -> np.ndarray:
+        """Boolean over the window's trials: some voxel of `crop_idx` fails in it (no voxel's set
+        is kept)."""
+        a, b = window if window is not None else (0, stream.n_trials)
+        failed = np.zeros(b - a, dtype=bool)
+        for _, _, cand, hits in self._pairs(crop_idx, stream, window):
+            failed[cand[hits]] = True
         return failed

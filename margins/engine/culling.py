@@ -1,0 +1,239 @@
+"""Exact culling: the trials in which a voxel cannot fail are left out before the kernel runs.
+
+Targeting voxel v (a cell centre, signed distance D_v to the structure's cells) in trial k moves
+the tip by e = G(v) theta_k + L(v) xi. The signed distance is 1-Lipschitz, so the tip can reach
+the structure only if |e| >= D_v - t_k, with t_k the trial's threshold (burr radius + boundary
+shift; where t_k != 0 the kernel's lower-bound test can lose up to one cell diagonal more). Bound
+both parts:
+
+* shared: tiles of about TILE_MM cover the crop; at a tile's anchor a (its centre) the table of
+  s_k = |G(a) theta_k| is computed once per stream. For v in the tile,
+  |G(v) theta_k| <= s_k + delta_v n_k with delta_v = ||(G(v) - G(a)) diag(w)||_F and
+  n_k = ||theta_k / w|| (w: each parameter's RMS over the stream), by Cauchy-Schwarz;
+* per point: B_v = the largest value of every bounded family (uniform, sign: |L_c|; unit vector:
+  ||L||_2) plus, for normal columns, R_max sqrt(#normal) ||L_N||_2 with R_max = sqrt(-2 ln 2^-53)
+  the largest radius the kernel's Box-Muller can draw.
+
+Trial k is a candidate for v when key_k + delta_v n_k >= D_v - B_v - eps, key_k = s_k + t_k
+(+ the cell diagonal where t_k != 0). Keys are kept sorted per tile, so a voxel's candidates are a
+prefix found by binary search (with n_k <= max n), filtered exactly; a voxel with many candidates
+scans its trials in order instead. Every other pair provably gives False: the fail sets are the
+unculled ones, bit for bit (tests/test_culling.py).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from errormodels.base import FAMILIES
+
+try:
+    import numba as nb
+except ImportError:  # pragma: no cover
+    nb = None
+
+TILE_MM = 3.0
+R_MAX = math.sqrt(-2.0 * math.log(2.0 ** -53)) * (1.0 + 1e-9)   # largest |z| of one normal column
+EPS = 1e-9                                                     # mm, as the kernel's
+_UP = 1.0 + 1e-6                                               # float32 tables rounded upwards
+
+
+def _spectral(L: np.ndarray) -> np.ndarray:
+    """Largest singular value of each (3, k) matrix of L (P, 3, k): the most it stretches a vector."""
+    if L.shape[2] == 0:
+        return np.zeros(len(L))
+    w = np.linalg.eigvalsh(L @ np.swapaxes(L, 1, 2))
+    return np.sqrt(np.maximum(w[:, -1], 0.0))
+
+
+def point_parts(L_mm: np.ndarray, fam: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """(bounded, normal, n_normal) per voxel: the largest displacement (mm) of the bounded families
+    (uniform, sign: sum |L_c|; unit vector: ||L||_2 per group) and ||L_N||_2 of the normal
+    columns, whose displacement is at most ||L_N||_2 |z| (|z| over the pair's normal draws)."""
+    bounded = np.zeros(len(L_mm))
+    normal = []
+    c, d = 0, len(fam)
+    while c < d:
+        w = 3 if fam[c] == FAMILIES["sphere"] else 1
+        if fam[c] == FAMILIES["normal"]:
+            normal.append(c)
+        elif w == 3:
+            bounded += _spectral(L_mm[:, :, c:c + 3])
+        else:
+            bounded += np.sqrt((L_mm[:, :, c] ** 2).sum(axis=1))
+        c += w
+    pad = 1.0 + 1e-9
+    return bounded * pad, _spectral(L_mm[:, :, normal]) * pad, len(normal)
+
+
+def point_bounds(L_mm: np.ndarray, fam: np.ndarray) -> np.ndarray:
+    """B_v (P,): the largest |sum_c L_c xi_c| (mm) the per-point terms can give at each voxel."""
+    bounded, normal, n_normal = point_parts(L_mm, fam)
+    return bounded + R_MAX * math.sqrt(n_normal) * normal
+
+
+class SharedBound:
+    """Per-tile tables of the shared displacement bound on one stream (see the module docstring)."""
+
+    def __init__(self, model, stream, crop_grid, shape, two_rho: float):
+        theta = np.asarray(stream.theta, dtype=float)
+        self.T = theta.shape[0]
+        self.model, self.grid = model, crop_grid
+        rms = np.sqrt((theta ** 2).mean(axis=0)) if theta.shape[1] else np.zeros(0)
+        self.w = np.where(rms > 0, rms, 1.0)
+        n = np.sqrt(((theta / self.w) ** 2).sum(axis=1)) if theta.shape[1] else np.zeros(self.T)
+        self.n32 = (n * _UP).astype(np.float32)
+        self.n_max = float(self.n32.max()) if self.T else 0.0
+        t = np.asarray(stream.thresh, dtype=float)
+        self.extra = t + np.where(t != 0.0, two_rho, 0.0)
+        self.theta = theta
+        spacing = np.asarray(crop_grid.spacing, dtype=float)
+        self.tile = np.maximum(1, np.round(TILE_MM / spacing)).astype(np.int64)
+        self.ntiles = -(-np.asarray(shape, dtype=np.int64) // self.tile)
+        self._index = {}              # tile id -> position in the tables
+        self._count = 0
+        self._sorted = np.zeros(0, np.float32)     # per table: T keys sorted descending
+        self._order = np.zeros(0, np.int32)        # their trials
+        self._trial = np.zeros(0, np.float32)      # the keys in trial order
+        self._G = []
+
+    def tile_ids(self, crop_idx: np.ndarray) -> np.ndarray:
+        t = np.asarray(crop_idx, dtype=np.int64) // self.tile
+        return (t[:, 0] * self.ntiles[1] + t[:, 1]) * self.ntiles[2] + t[:, 2]
+
+    def anchors(self, tiles: np.ndarray) -> np.ndarray:
+        """Tables for `tiles` (built on first use); their positions and anchors' G (mm)."""
+        new = [int(t) for t in np.unique(tiles) if int(t) not in self._index]
+        if new:
+            t = np.asarray(new, dtype=np.int64)
+            k = np.stack([t // (self.ntiles[1] * self.ntiles[2]), (t // self.ntiles[2]) % self.ntiles[1],
+                          t % self.ntiles[2]], axis=1)
+            centre = (k * self.tile + (self.tile - 1) / 2.0).astype(float)
+            G = self.model.shared_form(self.grid.index_to_physical(centre))
+            need = (self._count + len(new)) * self.T
+            if need > len(self._trial):                   # grow the tables (amortised doubling)
+                cap = max(need, 2 * len(self._trial))
+                for name, dt in (("_sorted", np.float32), ("_order", np.int32), ("_trial", np.float32)):
+                    grown = np.empty(cap, dtype=dt)
+                    old = getattr(self, name)
+                    grown[:len(old)] = old
+                    setattr(self, name, grown)
+            for tid, g in zip(new, G):
+                s = np.sqrt(((self.theta @ g.T) ** 2).sum(axis=1)) if g.shape[1] else np.zeros(self.T)
+                key = ((s + self.extra) * _UP + 1e-9).astype(np.float32)   # never below the true key
+                order = np.argsort(-key, kind="stable").astype(np.int32)
+                at = slice(self._count * self.T, (self._count + 1) * self.T)
+                self._sorted[at], self._order[at], self._trial[at] = key[order], order, key
+                self._index[tid] = self._count
+                self._count += 1
+                self._G.append(g)
+        return np.fromiter((self._index[int(t)] for t in tiles), dtype=np.int64, count=len(tiles))
+
+    def packed(self):
+        n = self._count * self.T
+        return self._sorted[:n], self._order[:n], self._trial[:n]
+
+    def anchor_G(self, pos: np.ndarray) -> np.ndarray:
+        return np.stack([self._G[int(i)] for i in pos]) if len(pos) else np.zeros((0, 3, len(self.w)))
+
+
+def candidates(bound: SharedBound, crop_idx, G_mm, L_mm, fam, D, window: tuple[int, int]):
+    """(cand_ptr, cand): for each voxel its candidate trials in [a, b), relative to a, ascending."""
+    a, b = window
+    pos = bound.anchors(bound.tile_ids(crop_idx))
+    if len(bound.w):
+        diff = (G_mm - bound.anchor_G(pos)) * bound.w[None, None, :]
+        delta = np.sqrt((diff ** 2).sum(axis=(1, 2))) * (1.0 + 1e-9)
+    else:
+        delta = np.zeros(len(crop_idx))
+    c = np.asarray(D, dtype=float) - point_bounds(L_mm, fam) - EPS
+    keys_sorted, order, keys_trial = bound.packed()
+    return _select(pos, c, delta, keys_sorted, order, keys_trial, bound.n32, bound.n_max, bound.T,
+                   int(a), int(b))
+
+
+def all_trials(n_voxels: int, window: tuple[int, int]):
+    """(cand_ptr, cand) with every trial of the window for every voxel: no culling."""
+    a, b = window
+    n = b - a
+    return (np.arange(n_voxels + 1, dtype=np.int64) * n,
+            np.tile(np.arange(n, dtype=np.int64), n_voxels))
+
+
+def _select_py(pos, c, delta, keys_sorted, order, keys_trial, n32, n_max, T, a, b):
+    P = len(pos)
+    counts = np.zeros(P, dtype=np.int64)
+    lists = []
+    for p in range(P):
+        key = keys_trial[pos[p] * T:(pos[p] + 1) * T][a:b].astype(np.float64)
+        ok = np.flatnonzero(key + delta[p] * n32[a:b] >= c[p])
+        lists.append(ok)
+        counts[p] = len(ok)
+    ptr = np.concatenate([[0], np.cumsum(counts)])
+    return ptr, (np.concatenate(lists) if lists else np.zeros(0, np.int64)).astype(np.int64)
+
+
+if nb is not None:
+    @nb.njit(cache=True)
+    def _count_prefix(ks, base, T, lo):
+        """Number of sorted (descending) keys of table `base` that are >= lo (compared in float64)."""
+        left, right = 0, T
+        while left < right:
+            mid = (left + right) // 2
+            if np.float64(ks[base + mid]) >= lo:
+                left = mid + 1
+            else:
+                right = mid
+        return left
+
+    @nb.njit(cache=True, parallel=True)
+    def _select_nb(pos, c, delta, keys_sorted, order, keys_trial, n32, n_max, T, a, b):
+        P = pos.shape[0]
+        width = b - a
+        counts = np.zeros(P, dtype=np.int64)
+        prefix = np.zeros(P, dtype=np.int64)
+        for p in nb.prange(P):
+            base = pos[p] * T
+            L = _count_prefix(keys_sorted, base, T, c[p] - delta[p] * n_max)
+            prefix[p] = L
+            k = 0
+            if L > width // 8:
+                for t in range(a, b):
+                    if np.float64(keys_trial[base + t]) + delta[p] * np.float64(n32[t]) >= c[p]:
+                        k += 1
+            else:
+                for j in range(L):
+                    t = order[base + j]
+                    if t >= a and t < b and \
+                            np.float64(keys_sorted[base + j]) + delta[p] * np.float64(n32[t]) >= c[p]:
+                        k += 1
+            counts[p] = k
+        ptr = np.zeros(P + 1, dtype=np.int64)
+        for p in range(P):
+            ptr[p + 1] = ptr[p] + counts[p]
+        cand = np.empty(ptr[P], dtype=np.int64)
+        for p in nb.prange(P):
+            base = pos[p] * T
+            L = prefix[p]
+            k = ptr[p]
+            if L > width // 8:
+                for t in range(a, b):
+                    if np.float64(keys_trial[base + t]) + delta[p] * np.float64(n32[t]) >= c[p]:
+                        cand[k] = t - a
+                        k += 1
+            else:
+                for j in range(L):
+                    t = order[base + j]
+                    if t >= a and t < b and \
+                            np.float64(keys_sorted[base + j]) + delta[p] * np.float64(n32[t]) >= c[p]:
+                        cand[k] = t - a
+                        k += 1
+                cand[ptr[p]:k] = np.sort(cand[ptr[p]:k])
+        return ptr, cand
+
+    def _select(*args):
+        return _select_nb(*args)
+else:  # pragma: no cover
+    _select = _select_py
