@@ -15,12 +15,14 @@ against the structure's voxel cells (docs/method.md, the hit test):
   a lower bound of the distance at q, so never less conservative than the exact test.
 
 Points that leave the crop: beyond a face the structure does not touch, a point is in no cell and
-the distance out counts; across an image face the structure touches, it is taken to continue
-straight out of the field of view (the label map extruded across that face): the point is moved
-onto the face.
+is projected onto the crop's box for the distance (the structure lies in the box, so the distance
+only grows beyond it); across an image face the structure touches, the structure is taken to
+continue straight out of the field of view (the label map extruded across that face): the point
+is moved onto the face.
 
-Early decisions (numba kernel, exact): after the shared part, the tip's distance is bounded at
-q_s = idx + Gi theta by sd(c) -+ |q_s - c|, and the per-point part moves it at most by its bounded
+Early decisions (numba kernel, exact): after the shared part, the tip's distance at
+q_s = idx + Gi theta is bounded below by sd(c) - |b_s - c| (b_s: q_s on the box) and above by
+sd(c) + |q_s - c|, and the per-point part moves it at most by its bounded
 families' largest values plus, for normal columns, the radius ||L_N|| sqrt(-2 log prod u_c) of
 this pair's own draws (one log instead of a log and a cosine per column). Pairs that this decides
 either way skip the per-point draws; the others are evaluated in full. The decisions are those of
@@ -254,29 +256,38 @@ def _cell_test_np(q, thresh, cells, sd, spacing, extrude):
     """The hit test at continuous crop indices q = (q0, q1, q2) (arrays), per-pair thresholds.
 
     Along an axis the structure is extruded through, a point beyond the crop face is moved onto
-    the face's cells; elsewhere a point beyond the crop is in no cell, and the distance out counts.
-    The containing cell i is the nearest centre. Threshold 0 (a point tip, no boundary shift): damage iff cell i is
-    labelled (exact). Otherwise damage iff sd(i) - |q - c_i| < threshold, a lower bound of the
-    signed distance at q (never less conservative than the exact distance to the cells)."""
+    the face's cells; elsewhere a point beyond the crop's box is in no cell, and is projected onto
+    the box for the distance (the structure lies inside the box: the projection is never farther
+    from it). The containing cell i is the nearest centre. Threshold 0 (a point tip, no boundary
+    shift): damage iff the point is in cell i and i is labelled (exact). Otherwise damage iff
+    l < threshold with l = sd(i) - |b - c_i| (b the point on the box), or, where l > 0 and q was
+    projected, sqrt(l^2 + |q - b|^2): a lower bound of the signed distance at q (never less
+    conservative than the exact distance to the cells)."""
     n = sd.shape
-    ii, r2, within = [], None, None
+    ii, r2, out2, within = [], None, None, None
     for a in range(3):
-        v = q[a]
+        w = q[a]
         hi = n[a] - 1.0
         if extrude[a, 0]:
-            v = np.where(v < 0.0, 0.0, v)
+            w = np.where(w < 0.0, 0.0, w)
         if extrude[a, 1]:
-            v = np.where(v > hi, hi, v)
-        c = np.where(v < 0.0, 0.0, np.where(v > hi, hi, v))
+            w = np.where(w > hi, hi, w)
+        b = np.where(w < -0.5, -0.5, np.where(w > hi + 0.5, hi + 0.5, w))
+        c = np.where(b < 0.0, 0.0, np.where(b > hi, hi, b))
         i = np.minimum((c + 0.5).astype(np.int64), n[a] - 1)
-        d = (v - i) * spacing[a]
+        d = (b - i) * spacing[a]
         r2 = d * d if r2 is None else r2 + d * d
-        ok = np.abs(d) <= 0.5 * spacing[a]          # beyond a face the structure does not touch: outside
+        f = (w - i) * spacing[a]
+        ok = d == f                                   # not projected: inside the crop's box
         within = ok if within is None else within & ok
+        o = f - d
+        out2 = o * o if out2 is None else out2 + o * o
         ii.append(i)
     flat = (ii[0] * n[1] + ii[1]) * n[2] + ii[2]
     inside = (cells.ravel()[flat] != 0) & within
     lower = sd.ravel()[flat] - np.sqrt(r2)
+    # beyond the box (convex, holding the structure): Pythagoras on the projection
+    lower = np.where((lower > 0.0) & ~within, np.sqrt(lower * lower + out2), lower)
     return np.where(thresh == 0.0, inside, lower < thresh)
 
 
@@ -391,14 +402,17 @@ if nb is not None:
 
     @_jit
     def _cell(v, hi, h, elo, ehi):
-        """One axis of the hit test: (containing cell, mm from its centre) of crop index v. elo / ehi
-        are 1 where the structure is extruded through that crop face (v is moved onto it). Selects
-        only, so the loops vectorise."""
+        """One axis of the hit test at crop index v: (containing cell, mm from its centre after the
+        point is brought onto the crop's box, mm from its centre before). elo / ehi are 1 where
+        the structure is extruded through that crop face (the point is moved onto the face);
+        elsewhere a point beyond the box is projected onto it (the structure lies inside the box,
+        so the projection is never farther from it). Selects only, so the loops vectorise."""
         w = 0.0 if (v < 0.0 and elo != 0.0) else v
         w = hi if (w > hi and ehi != 0.0) else w
-        c = 0.0 if w < 0.0 else (hi if w > hi else w)
+        b = -0.5 if w < -0.5 else (hi + 0.5 if w > hi + 0.5 else w)
+        c = 0.0 if b < 0.0 else (hi if b > hi else b)
         i = min(np.float64(np.int64(c + 0.5)), hi)
-        return i, (w - i) * h
+        return i, (b - i) * h, (w - i) * h
 
     @_jit
     def _accumulate(e0, e1, e2, x, l0, l1, l2, n):
@@ -468,17 +482,20 @@ if nb is not None:
               x2lo, x2hi, s0, s1, cel, sdf, all_zero):
         """The hit test of n tips p + x: res[t] = 1 for damage (see the module docstring)."""
         for t in range(n):
-            q0, d0 = _cell(p0 + x0[t], hi0, h0, x0lo, x0hi)
-            q1, d1 = _cell(p1 + x1[t], hi1, h1, x1lo, x1hi)
-            q2, d2 = _cell(p2 + x2[t], hi2, h2, x2lo, x2hi)
+            q0, d0, f0 = _cell(p0 + x0[t], hi0, h0, x0lo, x0hi)
+            q1, d1, f1 = _cell(p1 + x1[t], hi1, h1, x1lo, x1hi)
+            q2, d2, f2 = _cell(p2 + x2[t], hi2, h2, x2lo, x2hi)
             q = np.int64(q0) * s0 + np.int64(q1) * s1 + np.int64(q2)
-            # in a labelled cell (beyond a crop face the structure does not touch: outside)
-            within = abs(d0) <= 0.5 * h0 and abs(d1) <= 0.5 * h1 and abs(d2) <= 0.5 * h2
+            # in a labelled cell (beyond a crop face the structure does not touch: in none)
+            within = d0 == f0 and d1 == f1 and d2 == f2
             inside = np.int64(cel[q]) if within else np.int64(0)
             if all_zero != 0:
                 res[t] = inside
             else:
                 lower = sdf[q] - math.sqrt((d0 * d0 + d1 * d1) + d2 * d2)
+                if lower > 0.0 and not within:      # beyond the box: Pythagoras (the box is convex)
+                    o0, o1, o2 = f0 - d0, f1 - d1, f2 - d2
+                    lower = math.sqrt(lower * lower + ((o0 * o0 + o1 * o1) + o2 * o2))
                 res[t] = (inside if th[t] == 0.0 else (1 if lower < th[t] else 0))
 
     @_jit
@@ -651,15 +668,16 @@ if nb is not None:
                         for t in range(n):
                             rad[t] = 0.0
                     for t in range(n):
-                        q0, d0 = _cell(p0 + e0[t], hi0, h0, x0lo, x0hi)
-                        q1, d1 = _cell(p1 + e1[t], hi1, h1, x1lo, x1hi)
-                        q2, d2 = _cell(p2 + e2[t], hi2, h2, x2lo, x2hi)
+                        q0, d0, g0 = _cell(p0 + e0[t], hi0, h0, x0lo, x0hi)
+                        q1, d1, g1 = _cell(p1 + e1[t], hi1, h1, x1lo, x1hi)
+                        q2, d2, g2 = _cell(p2 + e2[t], hi2, h2, x2lo, x2hi)
                         s = sdf[np.int64(q0) * s0 + np.int64(q1) * s1 + np.int64(q2)]
-                        rho = math.sqrt((d0 * d0 + d1 * d1) + d2 * d2)
+                        low = s - math.sqrt((d0 * d0 + d1 * d1) + d2 * d2)     # <= sd at the box point
+                        up = s + math.sqrt((g0 * g0 + g1 * g1) + g2 * g2)      # >= sd at q_s
                         bp = (bnn + rad[t]) * (1.0 + 1e-9) + _EPS
                         th = thr[t]
                         adj = 0.0 if th == 0.0 else two_rho
-                        res[t] = 0 if (s - rho) - bp - adj > th else (1 if (s + rho) + bp < th else 2)
+                        res[t] = 0 if low - bp - adj > th else (1 if up + bp < th else 2)
                     na = 0
                     for t in range(n):
                         if res[t] == 2:

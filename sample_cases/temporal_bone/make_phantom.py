@@ -161,24 +161,24 @@ class Field:
         self.z = self.axes[2][None, None, :]
 
     def distance_to_curve(self, curve: np.ndarray, reach: float) -> np.ndarray:
-        """Exact distance (mm) to the polyline `curve`; +inf farther than ~`reach` from it."""
+        """Exact distance (mm) to the polyline `curve` where it is below `reach`; elsewhere a value
+        >= reach (or +inf). Each segment is evaluated on its own box grown by `reach`."""
         out = np.full(SIZE, np.inf)
-        box = []
-        for d in range(3):
-            lo = np.searchsorted(self.axes[d], curve[:, d].min() - reach)
-            hi = np.searchsorted(self.axes[d], curve[:, d].max() + reach, side="right")
-            box.append(slice(lo, hi))
-        px, py, pz = (self.axes[d][box[d]] for d in range(3))
-        px, py, pz = px[:, None, None], py[None, :, None], pz[None, None, :]
-        best = np.full((len(px), py.shape[1], pz.shape[2]), np.inf)
         for a, b in zip(curve[:-1], curve[1:]):
+            box = []
+            for d in range(3):
+                lo = np.searchsorted(self.axes[d], min(a[d], b[d]) - reach)
+                hi = np.searchsorted(self.axes[d], max(a[d], b[d]) + reach, side="right")
+                box.append(slice(lo, hi))
+            px, py, pz = (self.axes[d][box[d]] for d in range(3))
+            px, py, pz = px[:, None, None], py[None, :, None], pz[None, None, :]
             ab = b - a
             t = ((px - a[0]) * ab[0] + (py - a[1]) * ab[1] + (pz - a[2]) * ab[2]) / (ab @ ab)
             t = np.clip(t, 0.0, 1.0)
             d2 = ((px - a[0] - t * ab[0]) ** 2 + (py - a[1] - t * ab[1]) ** 2
                   + (pz - a[2] - t * ab[2]) ** 2)
-            np.minimum(best, d2, out=best)
-        out[tuple(box)] = np.sqrt(best)
+            view = out[tuple(box)]
+            np.minimum(view, np.sqrt(d2), out=view)
         return out
 
     def ellipsoid(self, centre, axes) -> np.ndarray:
@@ -236,8 +236,10 @@ def build():
     if DURA:    # the dura lining the posterior fossa next to the sinus, joined to it
         n = POST_FOSSA_NORMAL
         posterior = n[0] * f.x + n[1] * f.y + n[2] * f.z - POST_FOSSA_OFFSET   # > 0 in the fossa
+        inner = np.zeros(SIZE, bool)          # clear of the volume border, as every label
+        inner[tuple(slice(int(np.ceil(3.5 / SPACING)), n - int(np.ceil(3.5 / SPACING))) for n in SIZE)] = True
         sheet = ((posterior > 0) & (posterior <= DURA_MM) & (depth > SQUAMA_MM) & (f.z < TEGMEN_Z)
-                 & (f.distance_to_curve(sinus_c, DURA_REACH_MM + 1.0) <= DURA_REACH_MM))
+                 & (f.distance_to_curve(sinus_c, DURA_REACH_MM + 1.0) <= DURA_REACH_MM) & inner)
         sinus = sinus | sheet
         d_sinus = np.where(sheet, np.minimum(d_sinus, 0.0), d_sinus)
     eac = (d_eac <= 0) & body
