@@ -6,7 +6,6 @@ interpolation (scipy map_coordinates), its own random numbers (numpy, a fresh se
 
 import numpy as np
 import pytest
-from scipy import ndimage
 from scipy.stats import chi2, norm
 
 from margins.case.settings import Settings

@@ -61,7 +61,7 @@ def reference_margin(mask, grid, model, level, st: Settings, crop, reach):
         band = np.argwhere(((~S & (sdf < reach)) | ever) & ~occupied)
         pres = 1.0 - failures(band, streams_["stop"]).any(axis=0).mean()
         if pres >= level or it >= st.max_iterations:
-            return occupied & ~S, it, pres, 1.0 - failures(band, streams_["rank"]).any(axis=0).mean()
+            return occupied & ~S, it, pres, 1.0 - failures(shell, streams_["rank"]).any(axis=0).mean()
         risk = failures(shell, streams_["rank"]).sum(axis=1)
         flat = np.ravel_multi_index(shell.T, S.shape)
         order = np.lexsort((flat, sdf[tuple(shell.T)], -risk))

@@ -11,7 +11,7 @@ from margins.engine import kernel as K
 from margins.engine import streams
 from margins.case.settings import Settings
 from margins.engine.cells import signed_distance
-from margins.engine.culling import point_parts
+from margins.engine.culling import Candidates, all_trials, point_parts
 from margins.engine.growth import grow
 
 from . import synth
@@ -55,23 +55,28 @@ def kernel_case(seed=0, T=1300, extrude=((True, False), (False, False), (False, 
 
 
 def run(case, kernel, shortcut=False, subset=None, **over):
-    """Damage (P, T); with `subset` only those (voxel, trial) pairs are candidates (the rest False)."""
+    """Damage (P, T); with `subset` only those (voxel, trial) pairs are candidates (the rest
+    False). Every output mode is checked against the pairs on the way."""
     c = {**case, **over}
     P, T = len(c["idx"]), len(c["theta"])
-    pick = np.ones((P, T), bool) if subset is None else subset
-    ptr = np.concatenate([[0], np.cumsum(pick.sum(1))])
-    cand = np.nonzero(pick)[1]
-    out = np.zeros(len(cand), dtype=bool)
+    if subset is None:
+        cands, pick = all_trials(P, (0, T)), np.ones((P, T), bool)
+    else:
+        pick = subset
+        cands = Candidates(pick.sum(1).astype(np.int64), np.concatenate([[0], np.cumsum(pick.sum(1))[:-1]]),
+                           np.nonzero(pick)[1].astype(np.int32))
     bounds = None
     if shortcut:
         L_mm = c["Li"] * c["spacing"][None, :, None]
         bnn, normn, _ = point_parts(L_mm, c["fam"])
         bounds = (bnn, normn)
-    K.damage_kernel(c["idx"], c["vids"], c["Gi"], c["theta"], c["Li"], c["fam"], c["colkey"], c["skey"],
-                    c["trial0"], c["thresh"], c["cells"], c["sd"], c["spacing"], c["extrude"], ptr, cand, out,
-                    kernel=kernel, bounds=bounds)
+    args = (c["idx"], c["vids"], c["Gi"], c["theta"], c["Li"], c["fam"], c["colkey"], c["skey"], c["trial0"],
+            c["thresh"], c["cells"], c["sd"], c["spacing"], c["extrude"], cands)
+    out = K.damage_kernel(*args, K.PAIRS, kernel=kernel, bounds=bounds)
     full = np.zeros((P, T), bool)
     full[pick] = out
+    assert np.array_equal(K.damage_kernel(*args, K.COUNTS, kernel=kernel, bounds=bounds), full.sum(1))
+    assert np.array_equal(K.damage_kernel(*args, K.UNION, kernel=kernel, bounds=bounds), full.any(0))
     return full
 
 

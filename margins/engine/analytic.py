@@ -161,7 +161,7 @@ class AnalyticScorer(BandScorer):
             return 1.0
         return float(self.chi[shell].min() * np.exp(np.log1p(-np.minimum(self.pp[shell], 1.0 - 1e-300)).sum()))
 
-    def in_sample_rank(self) -> float:
+    def in_sample_rank(self, shell) -> float:
         return self.preservation
 
     def ready(self, level: float, n_valid: int) -> bool:

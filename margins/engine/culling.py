@@ -29,6 +29,8 @@ import numpy as np
 
 from errormodels.base import FAMILIES
 
+from .preservation import ranges
+
 try:
     import numba as nb
 except ImportError:  # pragma: no cover
@@ -139,8 +141,51 @@ class SharedBound:
         return np.stack([self._G[int(i)] for i in pos]) if len(pos) else np.zeros((0, 3, len(self.w)))
 
 
-def candidates(bound: SharedBound, crop_idx, G_mm, L_mm, fam, D, window: tuple[int, int]):
-    """(cand_ptr, cand): for each voxel its candidate trials in [a, b), relative to a, ascending."""
+class Candidates:
+    """Candidate pairs of a batch of voxels on one window of a stream: voxel p has count[p] pairs,
+    numbered from pair_ptr[p]; its trials are cand[off[p]:off[p] + count[p]] (relative to the
+    window's start, ascending), or the whole window when off[p] < 0 (no list is kept)."""
+
+    def __init__(self, count, off, cand):
+        self.count, self.off, self.cand = count, off, cand
+        self.pair_ptr = np.zeros(len(count) + 1, dtype=np.int64)
+        np.cumsum(count, out=self.pair_ptr[1:])
+
+    @property
+    def pairs(self) -> int:
+        return int(self.pair_ptr[-1])
+
+    def trials(self) -> np.ndarray:
+        """Every pair's trial (relative to the window), voxel by voxel."""
+        out = np.empty(self.pairs, dtype=np.int64)
+        listed = self.off >= 0
+        for sel in (listed, ~listed):
+            if not sel.any():
+                continue
+            at = ranges(self.pair_ptr[:-1][sel], self.count[sel])
+            out[at] = (self.cand[ranges(self.off[sel], self.count[sel])] if sel is listed
+                       else ranges(np.zeros(int(sel.sum()), np.int64), self.count[sel]))
+        return out
+
+    def failing(self, hits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(failing trials per voxel, their trials relative to the window) from the pairs' booleans."""
+        if nb is None:  # pragma: no cover
+            c = np.zeros(self.pairs + 1, dtype=np.int64)
+            np.cumsum(hits, out=c[1:])
+            return c[self.pair_ptr[1:]] - c[self.pair_ptr[:-1]], self.trials()[hits]
+        return _failing_nb(self.count, self.off, self.cand, self.pair_ptr, np.ascontiguousarray(hits, dtype=np.bool_))
+
+    def subset(self, p0: int, p1: int) -> "Candidates":
+        return Candidates(self.count[p0:p1], self.off[p0:p1], self.cand)
+
+
+def candidates(bound: SharedBound, crop_idx, G_mm, L_mm, fam, colkey, vkey, trial0: int, D,
+               window: tuple[int, int]) -> Candidates:
+    """For each voxel its candidate trials in the window [a, b) of the stream. `vkey` are the
+    voxels' hash keys (kernel.voxel_keys), `trial0` the stream's first trial number: where the
+    per-point part has normal columns, each remaining pair's own radius is drawn from its hashes
+    (kernel.py's Box-Muller: |z| <= sqrt(-2 log prod u_c)), so only pairs that can reach the
+    structure are kept."""
     a, b = window
     pos = bound.anchors(bound.tile_ids(crop_idx))
     if len(bound.w):
@@ -148,31 +193,33 @@ def candidates(bound: SharedBound, crop_idx, G_mm, L_mm, fam, D, window: tuple[i
         delta = np.sqrt((diff ** 2).sum(axis=(1, 2))) * (1.0 + 1e-9)
     else:
         delta = np.zeros(len(crop_idx))
-    c = np.asarray(D, dtype=float) - point_bounds(L_mm, fam) - EPS
+    bounded, normal, n_normal = point_parts(L_mm, fam)
+    room = np.asarray(D, dtype=float) - bounded - EPS        # what the shared part and normals must cover
+    loose = room - R_MAX * math.sqrt(n_normal) * normal       # ... with every normal at its largest
+    nkeys = np.asarray([k for k, f in zip(colkey, fam) if f == FAMILIES["normal"]], dtype=np.uint64)
     keys_sorted, order, keys_trial = bound.packed()
-    return _select(pos, c, delta, keys_sorted, order, keys_trial, bound.n32, bound.n_max, bound.T,
-                   int(a), int(b))
+    return Candidates(*_select(pos, room, loose, normal, delta, keys_sorted, order, keys_trial, bound.n32,
+                               bound.n_max, bound.T, int(a), int(b), np.ascontiguousarray(vkey, dtype=np.uint64),
+                               nkeys, int(trial0)))
 
 
-def all_trials(n_voxels: int, window: tuple[int, int]):
-    """(cand_ptr, cand) with every trial of the window for every voxel: no culling."""
+def all_trials(n_voxels: int, window: tuple[int, int]) -> Candidates:
+    """Every trial of the window for every voxel: no culling."""
     a, b = window
-    n = b - a
-    return (np.arange(n_voxels + 1, dtype=np.int64) * n,
-            np.tile(np.arange(n, dtype=np.int64), n_voxels))
+    return Candidates(np.full(n_voxels, b - a, dtype=np.int64), np.full(n_voxels, -1, dtype=np.int64),
+                      np.zeros(0, np.int32))
 
 
-def _select_py(pos, c, delta, keys_sorted, order, keys_trial, n32, n_max, T, a, b):
-    P = len(pos)
-    counts = np.zeros(P, dtype=np.int64)
+def _select_py(pos, room, loose, normal, delta, keys_sorted, order, keys_trial, n32, n_max, T, a, b,
+                vkey, nkeys, trial0):
+    """What _select_nb computes, with every normal column at its largest (superset)."""
     lists = []
-    for p in range(P):
+    for p in range(len(pos)):
         key = keys_trial[pos[p] * T:(pos[p] + 1) * T][a:b].astype(np.float64)
-        ok = np.flatnonzero(key + delta[p] * n32[a:b] >= c[p])
-        lists.append(ok)
-        counts[p] = len(ok)
-    ptr = np.concatenate([[0], np.cumsum(counts)])
-    return ptr, (np.concatenate(lists) if lists else np.zeros(0, np.int64)).astype(np.int64)
+        lists.append(np.flatnonzero(key + delta[p] * n32[a:b] >= loose[p]))
+    count = np.array([len(x) for x in lists], dtype=np.int64)
+    off = np.concatenate([[0], np.cumsum(count)[:-1]]).astype(np.int64)
+    return count, off, (np.concatenate(lists) if lists else np.zeros(0)).astype(np.int32)
 
 
 if nb is not None:
@@ -188,50 +235,106 @@ if nb is not None:
                 right = mid
         return left
 
+    from .kernel import _M1, _S12, _INV52, _mix
+
+    @nb.njit(cache=True, inline="always")
+    def _keep(key, dn, room, loose, normal, vk, nkeys, tnum):
+        """Can the pair reach the structure? key + delta n bounds the shared part, `room` is what it
+        and the normal columns must cover; the normals' radius is this pair's own."""
+        g = room - (key + dn)
+        if g <= 0.0:
+            return True
+        if nkeys.shape[0] == 0 or key + dn < loose:
+            return False
+        base = _mix(vk + np.uint64(tnum) * _M1)
+        lg = 0.0
+        prod = 1.0
+        for c in range(nkeys.shape[0]):
+            prod *= (np.float64(_mix(base ^ nkeys[c]) >> _S12) + 0.5) * _INV52
+            if c % 16 == 15:                 # 16 factors >= 2^-848: no underflow
+                lg += math.log(prod)
+                prod = 1.0
+        lg += math.log(prod)
+        r = normal * math.sqrt(max(-2.0 * lg, 0.0)) * (1.0 + 1e-9) + 1e-12
+        return r >= g
+
     @nb.njit(cache=True, parallel=True)
-    def _select_nb(pos, c, delta, keys_sorted, order, keys_trial, n32, n_max, T, a, b):
+    def _select_nb(pos, room, loose, normal, delta, keys_sorted, order, keys_trial, n32, n_max, T, a, b,
+                   vkey, nkeys, trial0):
         P = pos.shape[0]
         width = b - a
-        counts = np.zeros(P, dtype=np.int64)
+        count = np.zeros(P, dtype=np.int64)
         prefix = np.zeros(P, dtype=np.int64)
         for p in nb.prange(P):
             base = pos[p] * T
-            L = _count_prefix(keys_sorted, base, T, c[p] - delta[p] * n_max)
+            L = _count_prefix(keys_sorted, base, T, loose[p] - delta[p] * n_max)
             prefix[p] = L
             k = 0
-            if L > width // 8:
+            if 4 * L > 3 * T and room[p] - delta[p] * n_max <= np.float64(keys_sorted[base + T - 1]):
+                k = width                      # every trial of the window (whatever its draws)
+                prefix[p] = -1
+            elif L > width // 8:
                 for t in range(a, b):
-                    if np.float64(keys_trial[base + t]) + delta[p] * np.float64(n32[t]) >= c[p]:
+                    if _keep(np.float64(keys_trial[base + t]), delta[p] * np.float64(n32[t]), room[p], loose[p],
+                             normal[p], vkey[p], nkeys, trial0 + t):
                         k += 1
             else:
                 for j in range(L):
                     t = order[base + j]
-                    if t >= a and t < b and \
-                            np.float64(keys_sorted[base + j]) + delta[p] * np.float64(n32[t]) >= c[p]:
+                    if t >= a and t < b and _keep(np.float64(keys_sorted[base + j]), delta[p] * np.float64(n32[t]),
+                                                  room[p], loose[p], normal[p], vkey[p], nkeys, trial0 + t):
                         k += 1
-            counts[p] = k
-        ptr = np.zeros(P + 1, dtype=np.int64)
+            count[p] = k
+        off = np.full(P, -1, dtype=np.int64)
+        n = 0
         for p in range(P):
-            ptr[p + 1] = ptr[p] + counts[p]
-        cand = np.empty(ptr[P], dtype=np.int64)
+            if prefix[p] >= 0:
+                off[p] = n
+                n += count[p]
+        cand = np.empty(n, dtype=np.int32)
         for p in nb.prange(P):
+            if off[p] < 0:
+                continue
             base = pos[p] * T
             L = prefix[p]
-            k = ptr[p]
+            k = off[p]
             if L > width // 8:
                 for t in range(a, b):
-                    if np.float64(keys_trial[base + t]) + delta[p] * np.float64(n32[t]) >= c[p]:
+                    if _keep(np.float64(keys_trial[base + t]), delta[p] * np.float64(n32[t]), room[p], loose[p],
+                             normal[p], vkey[p], nkeys, trial0 + t):
                         cand[k] = t - a
                         k += 1
             else:
                 for j in range(L):
                     t = order[base + j]
-                    if t >= a and t < b and \
-                            np.float64(keys_sorted[base + j]) + delta[p] * np.float64(n32[t]) >= c[p]:
+                    if t >= a and t < b and _keep(np.float64(keys_sorted[base + j]), delta[p] * np.float64(n32[t]),
+                                                  room[p], loose[p], normal[p], vkey[p], nkeys, trial0 + t):
                         cand[k] = t - a
                         k += 1
-                cand[ptr[p]:k] = np.sort(cand[ptr[p]:k])
-        return ptr, cand
+                cand[off[p]:k] = np.sort(cand[off[p]:k])
+        return count, off, cand
+
+    @nb.njit(cache=True, parallel=True)
+    def _failing_nb(count, off, cand, pair_ptr, hits):
+        P = count.shape[0]
+        n = np.zeros(P, dtype=np.int64)
+        for p in nb.prange(P):
+            k = 0
+            for j in range(pair_ptr[p], pair_ptr[p + 1]):
+                if hits[j]:
+                    k += 1
+            n[p] = k
+        ptr = np.zeros(P + 1, dtype=np.int64)
+        for p in range(P):
+            ptr[p + 1] = ptr[p] + n[p]
+        out = np.empty(ptr[P], dtype=np.int64)
+        for p in nb.prange(P):
+            k = ptr[p]
+            for j in range(count[p]):
+                if hits[pair_ptr[p] + j]:
+                    out[k] = cand[off[p] + j] if off[p] >= 0 else j
+                    k += 1
+        return n, out
 
     def _select(*args):
         return _select_nb(*args)

@@ -43,7 +43,7 @@ class LevelResult:
     iterations: int
     converged: bool
     stop_reason: str
-    in_sample_rank: float         # preservation of the final band on stream A (ranked on it)
+    in_sample_rank: float         # preservation of the final shell on stream A (ranked on it)
     in_sample_stop: float         # preservation of the final band on stream B (the stopping estimate)
     validation: Certification | None
     certification_rounds: int
@@ -244,7 +244,7 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, levels: list[floa
             rounds += 1
             validation = certify_band(rounds, level)
         results.append(LevelResult(level, occupied & ~S, shell_idx.copy(), iteration - level_start, converged,
-                                   stop_reason, scorer.in_sample_rank(), scorer.preservation, validation, rounds))
+                                   stop_reason, scorer.in_sample_rank(shell_idx), scorer.preservation, validation, rounds))
         scorer.level_done()
         level_start = iteration
         if not converged:

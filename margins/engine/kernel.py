@@ -499,6 +499,22 @@ if nb is not None:
                 res[t] = (inside if th[t] == 0.0 else (1 if lower < th[t] else 0))
 
     @_jit
+    def _emit(res, tr, n, mode, start, job, out, job_count, union):
+        """Results of one block: per pair (mode 0), a count for the job (1), the union per trial (2)."""
+        if mode == 0:
+            for t in range(n):
+                out[start + t] = res[t] != 0
+        elif mode == 1:
+            k = 0
+            for t in range(n):
+                k += res[t]
+            job_count[job] = k
+        else:
+            for t in range(n):
+                if res[t] != 0:
+                    union[tr[t]] = 1     # blocks of one trial may race: they all write 1
+
+    @_jit
     def _point_part(e0, e1, e2, base, xs, ys, zs, Li, p, fam, colkey, colkey2, n):
         """Add the per-point terms of voxel p to e for the n hash bases, column by column."""
         d = fam.shape[0]
@@ -541,8 +557,8 @@ if nb is not None:
 
     @nb.njit(cache=True, parallel=True)
     def _damage_numba(idx, vkey, Gi, thetaT, Li, fam, colkey, colkey2, trial0, thresh, cells, sd,
-                      spacing, extrude, cand, job_p, job_c0, job_n, block, all_zero, shortcut, bnn_v,
-                      normn_v, out):
+                      spacing, extrude, cand, cand_off, pair_ptr, job_p, job_k, job_n, block, all_zero,
+                      shortcut, bnn_v, normn_v, mode, out, job_count, union):
         m = thetaT.shape[0]
         d = fam.shape[0]
         n0, n1, n2 = sd.shape
@@ -582,6 +598,7 @@ if nb is not None:
             ys = np.empty(block)
             zs = np.empty(block)
             res = np.empty(block, dtype=np.int64)
+            res2 = np.empty(block, dtype=np.int64)
             jl = np.empty((3, max(m, 1)), dtype=np.int64)
             gl = np.empty((3, max(m, 1)))
             last_p = -1
@@ -590,8 +607,10 @@ if nb is not None:
             normn = 0.0
             for job in range(grp * jobs // ngroups, (grp + 1) * jobs // ngroups):
                 p = job_p[job]
-                start = job_c0[job]
+                first = job_k[job] * block                  # this block's first pair of voxel p
+                start = pair_ptr[p] + first                 # its index among all pairs
                 n = job_n[job]
+                listed = cand_off[p] >= 0
                 vk = vkey[p]
                 p0, p1, p2 = idx[p, 0], idx[p, 1], idx[p, 2]
                 if p != last_p:
@@ -617,8 +636,9 @@ if nb is not None:
                     bnn = bnn_v[p]          # the per-point part's bounds (mm), culling.point_parts
                     normn = normn_v[p]
                     last_p = p
-                u0 = cand[start]
-                if cand[start + n - 1] - u0 == n - 1:      # consecutive trials (dense or unculled)
+                lo = cand_off[p] + first
+                u0 = cand[lo] if listed else first
+                if not listed or cand[lo + n - 1] - u0 == n - 1:     # consecutive trials
                     for t in range(n):
                         tr[t] = u0 + t
                         thr[t] = thresh[u0 + t]
@@ -627,7 +647,7 @@ if nb is not None:
                     _shared_axis_run(e2, thetaT, jl, gl, 2, c2, u0, n)
                 else:
                     for t in range(n):
-                        u = cand[start + t]
+                        u = cand[lo + t]
                         tr[t] = u
                         thr[t] = thresh[u]
                     _shared_axis(e0, thetaT, jl, gl, 0, c0, tr, n)
@@ -636,13 +656,12 @@ if nb is not None:
                 if d == 0:
                     _hits(e0, e1, e2, thr, res, n, p0, p1, p2, hi0, hi1, hi2, h0, h1, h2, x0lo, x0hi,
                           x1lo, x1hi, x2lo, x2hi, s0, s1, cel, sdf, all_zero)
-                    for t in range(n):
-                        out[start + t] = res[t] != 0
+                    _emit(res, tr, n, mode, start, job, out, job_count, union)
                     continue
                 for t in range(n):
                     base[t] = _mix(vk + np.uint64(trial0 + tr[t]) * _M1)
                 na = n                       # pairs that need the full per-point part
-                if shortcut != 0:
+                if shortcut != 0 and bnn >= 0.0:
                     # exact early decisions: the hit test's distance at the shared-displaced
                     # point, +- the largest the per-point part can move it in this pair
                     if n_normal > 0:
@@ -683,8 +702,6 @@ if nb is not None:
                         if res[t] == 2:
                             amb[na] = t
                             na += 1
-                        else:
-                            out[start + t] = res[t] == 1
                     for k in range(na):
                         t = amb[k]
                         f0[k] = e0[t]
@@ -693,16 +710,15 @@ if nb is not None:
                         b2[k] = base[t]
                         rad[k] = thr[t]
                     _point_part(f0, f1, f2, b2, xs, ys, zs, Li, p, fam, colkey, colkey2, na)
-                    _hits(f0, f1, f2, rad, res, na, p0, p1, p2, hi0, hi1, hi2, h0, h1, h2, x0lo, x0hi,
+                    _hits(f0, f1, f2, rad, res2, na, p0, p1, p2, hi0, hi1, hi2, h0, h1, h2, x0lo, x0hi,
                           x1lo, x1hi, x2lo, x2hi, s0, s1, cel, sdf, all_zero)
                     for k in range(na):
-                        out[start + amb[k]] = res[k] != 0
+                        res[amb[k]] = res2[k]
                 else:
                     _point_part(e0, e1, e2, base, xs, ys, zs, Li, p, fam, colkey, colkey2, n)
                     _hits(e0, e1, e2, thr, res, n, p0, p1, p2, hi0, hi1, hi2, h0, h1, h2, x0lo, x0hi,
                           x1lo, x1hi, x2lo, x2hi, s0, s1, cel, sdf, all_zero)
-                    for t in range(n):
-                        out[start + t] = res[t] != 0
+                _emit(res, tr, n, mode, start, job, out, job_count, union)
 
     @nb.njit(cache=True)
     def _point_draws_numba(vkey, trials, fam, colkey, colkey2, out):
@@ -745,23 +761,25 @@ def _second_keys(colkey):
     return np.array([_second_key(k) for k in colkey], dtype=np.uint64)
 
 
-def damage_kernel(idx, vids, Gi, theta, Li, fam, colkey, skey, trial0, thresh, cells, sd, spacing,
-                  extrude, cand_ptr, cand, out, kernel: str | None = None, bounds=None):
-    """out[j] = True when the j-th candidate pair damages the structure.
+PAIRS, COUNTS, UNION = 0, 1, 2     # what damage_kernel returns
 
-    The pairs of voxel p are its candidate trials cand[cand_ptr[p]:cand_ptr[p + 1]] (indices into
-    theta / thresh; trial number trial0 + cand for the per-point draws). idx (P,3) crop index of
-    the voxels; vids (P,) grid-wide voxel ids (uint64); Gi (P,3,m) shared sensitivity in index units;
-    theta (T,m); Li (P,3,d) per-point scales in index units; fam, colkey (d,) family codes and column
-    keys; thresh (T,) burr radius + boundary shift per trial; cells (crop) uint8, 1 on the
-    structure's cells; sd (crop) signed distance at the cell centres (margins.engine.cells); out
-    (len(cand),) boolean. `kernel` overrides MARGIN_KERNEL ('numba' or 'numpy'). `bounds` =
-    (bounded, normal) per voxel from `culling.point_parts` (mm) lets the numba kernel decide pairs
-    early where the per-point part cannot change the answer (exact); None evaluates every pair."""
-    if len(cand) == 0:
-        return
-    if not (out.flags.c_contiguous and out.dtype == np.bool_ and len(out) == len(cand)):
-        raise ValueError("out must be a C-contiguous boolean array, one entry per candidate")
+
+def damage_kernel(idx, vids, Gi, theta, Li, fam, colkey, skey, trial0, thresh, cells, sd, spacing,
+                  extrude, cands, mode: int = PAIRS, kernel: str | None = None, bounds=None):
+    """Damage of the candidate pairs `cands` (margins.engine.culling.Candidates).
+
+    mode PAIRS: a boolean per pair (voxel by voxel, trials ascending); COUNTS: failing trials per
+    voxel (int64); UNION: per trial of the window, whether some voxel fails (bool).
+    idx (P,3) crop index of the voxels; vids (P,) grid-wide voxel ids (uint64); Gi (P,3,m) shared
+    sensitivity in index units; theta (T,m); Li (P,3,d) per-point scales in index units; fam, colkey
+    (d,) family codes and column keys; thresh (T,) burr radius + boundary shift per trial (trial
+    number trial0 + t for the per-point draws); cells (crop) uint8, 1 on the structure's cells; sd
+    (crop) signed distance at the cell centres (margins.engine.cells). `kernel` overrides
+    MARGIN_KERNEL ('numba' or 'numpy'). `bounds` = (bounded, normal) per voxel from
+    `culling.point_parts` (mm) lets the numba kernel decide pairs early where the per-point part
+    cannot change the answer (exact; a voxel whose bounded part is negative is evaluated in full);
+    None evaluates every pair in full."""
+    P, T = len(idx), len(theta)
     idx = np.ascontiguousarray(idx, dtype=np.float64)
     vkey = voxel_keys(vids, skey)
     Gi = np.ascontiguousarray(Gi, dtype=np.float64)
@@ -774,24 +792,47 @@ def damage_kernel(idx, vids, Gi, theta, Li, fam, colkey, skey, trial0, thresh, c
     sd = np.ascontiguousarray(sd, dtype=np.float64)
     spacing = np.ascontiguousarray(spacing, dtype=np.float64)
     extrude = np.ascontiguousarray(extrude, dtype=np.bool_)
-    cand_ptr = np.ascontiguousarray(cand_ptr, dtype=np.int64)
-    cand = np.ascontiguousarray(cand, dtype=np.int64)
+    npairs = cands.pairs
     if (kernel or backend()) == "numpy":
-        _damage_numpy(idx, vkey, Gi, theta, Li, fam, colkey, int(trial0), thresh, cells, sd, spacing,
-                      extrude, cand_ptr, cand, out)
-        return
-    counts = np.diff(cand_ptr)
-    nblk = (counts + BLOCK - 1) // BLOCK
-    job_p = np.repeat(np.arange(len(counts), dtype=np.int64), nblk)
-    k = np.arange(len(job_p), dtype=np.int64) - np.repeat(np.cumsum(nblk) - nblk, nblk)   # block in voxel
-    job_c0 = np.repeat(cand_ptr[:-1], nblk) + k * BLOCK
-    job_n = np.minimum(BLOCK, np.repeat(cand_ptr[1:], nblk) - job_c0)
-    P = len(idx)
+        trials = cands.trials()
+        pairs = np.zeros(npairs, dtype=np.bool_)
+        if npairs:
+            _damage_numpy(idx, vkey, Gi, theta, Li, fam, colkey, int(trial0), thresh, cells, sd, spacing,
+                          extrude, cands.pair_ptr, trials, pairs)
+        return _reduce(pairs, trials, cands, mode, T)
+    nblk = (cands.count + BLOCK - 1) // BLOCK
+    job_p = np.repeat(np.arange(P, dtype=np.int64), nblk)
+    job_k = np.arange(len(job_p), dtype=np.int64) - np.repeat(np.cumsum(nblk) - nblk, nblk)
+    job_n = np.minimum(BLOCK, np.repeat(cands.count, nblk) - job_k * BLOCK)
+    out = np.zeros(npairs if mode == PAIRS else 0, dtype=np.bool_)
+    job_count = np.zeros(len(job_p) if mode == COUNTS else 0, dtype=np.int64)
+    union = np.zeros(T if mode == UNION else 0, dtype=np.uint8)
     bnn, normn = bounds if bounds is not None else (np.zeros(P), np.zeros(P))
-    _damage_numba(idx, vkey, Gi, np.ascontiguousarray(theta.T), Li, fam, colkey, _second_keys(colkey),
-                  np.int64(trial0), thresh, cells, sd, spacing, extrude, cand, job_p, job_c0, job_n,
-                  np.int64(BLOCK), np.int64(bool(np.all(thresh == 0.0))), np.int64(bounds is not None),
-                  np.ascontiguousarray(bnn, dtype=np.float64), np.ascontiguousarray(normn, dtype=np.float64), out)
+    if len(job_p):
+        _damage_numba(idx, vkey, Gi, np.ascontiguousarray(theta.T), Li, fam, colkey, _second_keys(colkey),
+                      np.int64(trial0), thresh, cells, sd, spacing, extrude,
+                      np.ascontiguousarray(cands.cand, dtype=np.int32), np.ascontiguousarray(cands.off),
+                      cands.pair_ptr, job_p, job_k, job_n, np.int64(BLOCK),
+                      np.int64(bool(np.all(thresh == 0.0))), np.int64(bounds is not None),
+                      np.ascontiguousarray(bnn, dtype=np.float64), np.ascontiguousarray(normn, dtype=np.float64),
+                      np.int64(mode), out, job_count, union)
+    if mode == PAIRS:
+        return out
+    if mode == COUNTS:
+        return np.bincount(job_p, weights=job_count, minlength=P).astype(np.int64)
+    return union.astype(bool)
+
+
+def _reduce(pairs, trials, cands, mode, T):
+    """The numpy kernel's per-pair booleans as the requested output."""
+    if mode == PAIRS:
+        return pairs
+    if mode == COUNTS:
+        c = np.concatenate([[0], np.cumsum(pairs, dtype=np.int64)])
+        return c[cands.pair_ptr[1:]] - c[cands.pair_ptr[:-1]]
+    union = np.zeros(T, dtype=bool)
+    union[trials[pairs]] = True
+    return union
 
 
 def point_draws(vids, trials, fam, colkey, skey, kernel: str | None = None) -> np.ndarray:
@@ -807,5 +848,5 @@ def point_draws(vids, trials, fam, colkey, skey, kernel: str | None = None) -> n
     return out
 
 
-__all__ = ["damage_kernel", "point_draws", "backend", "voxel_keys", "BLOCK", "ENV", "NORMAL",
+__all__ = ["damage_kernel", "point_draws", "backend", "voxel_keys", "BLOCK", "ENV", "PAIRS", "COUNTS", "UNION", "NORMAL",
            "UNIFORM", "SIGN", "SPHERE"]

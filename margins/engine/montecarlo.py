@@ -174,9 +174,10 @@ class MonteCarloScorer(BandScorer):
         n = self.nB
         return 1.0 - self.store.failures_before(n) / n, n        # as FailStore.estimate
 
-    def in_sample_rank(self) -> float:
-        """A's preservation over the drillable band, on the trials that ranked it (optimistic)."""
-        return 1.0 - float(np.count_nonzero(self.tm.union_failures(self.drillable(), self.sA))) / self.sA.n_trials
+    def in_sample_rank(self, shell: np.ndarray) -> float:
+        """A's preservation of the final shell, on the trials that ranked it (optimistic by
+        construction: a diagnostic, decides nothing)."""
+        return 1.0 - float(np.count_nonzero(self.tm.union_failures(shell, self.sA))) / self.sA.n_trials
 
     def _passes(self, level: float, n_valid: int) -> bool:
         if self.preservation < level:

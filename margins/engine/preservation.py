@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 
-def _ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+def ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     """Concatenation of arange(s, s + n) for every (s, n)."""
     lengths = np.asarray(lengths, dtype=np.int64)
     total = int(lengths.sum())
@@ -89,7 +89,7 @@ class FailStore:
         """Every recorded failing trial of these slots (all windows), concatenated."""
         if len(slots) == 0:
             return np.zeros(0, dtype=np.int32)
-        return self.entries[_ranges(self.start[slots].ravel(), self.length[slots].ravel())]
+        return self.entries[ranges(self.start[slots].ravel(), self.length[slots].ravel())]
 
     def drop(self, flat: np.ndarray) -> None:
         """Drop voxels (they joined the margin): their trials leave the union."""
@@ -109,7 +109,7 @@ class FailStore:
     def _compact(self) -> None:
         live = np.flatnonzero(self.alive[:self.n_slots])
         lengths = self.length[live]
-        entries = self.entries[_ranges(self.start[live].ravel(), lengths.ravel())]
+        entries = self.entries[ranges(self.start[live].ravel(), lengths.ravel())]
         starts = (np.cumsum(lengths.ravel()) - lengths.ravel()).reshape(lengths.shape)
         self.start[live] = starts
         self.entries = np.zeros(max(len(entries), 1 << 16), dtype=np.int32)

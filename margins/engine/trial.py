@@ -16,7 +16,7 @@ import numpy as np
 
 from . import cells, culling
 from .errormodel import ErrorModel, Stream
-from .kernel import damage_kernel
+from .kernel import COUNTS, PAIRS, UNION, damage_kernel, voxel_keys
 
 CHUNK_VOXELS = 8192          # voxels per linear form and candidate selection
 CHUNK_PAIRS = 16_000_000     # candidate pairs per kernel call (~150 MB of scratch)
@@ -54,49 +54,52 @@ class TrialModel:
         """Drop the culling tables of a stream that will not be evaluated again."""
         self._bounds.pop((stream.name, stream.round, stream.n_trials, stream.key), None)
 
-    def _pairs(self, crop_idx: np.ndarray, stream: Stream, window):
-        """Yield (first voxel, cand_ptr, cand, hits) per chunk: candidate trials relative to the
-        window's start and whether each damages the structure."""
+    def _run(self, crop_idx: np.ndarray, stream: Stream, window, mode: int):
+        """Yield (first voxel, candidates, result) per chunk of voxels: the kernel's result in
+        `mode` (margins.engine.kernel: PAIRS, COUNTS or UNION) for the window's trials."""
         a, b = window if window is not None else (0, stream.n_trials)
         crop_idx = np.asarray(crop_idx, dtype=np.int64).reshape(-1, 3)
         theta, thresh = stream.theta[a:b], stream.thresh[a:b]
         for v0 in range(0, len(crop_idx), CHUNK_VOXELS):
             rows = crop_idx[v0:v0 + CHUNK_VOXELS]
             G, L = self.model.linear_form(self.crop.grid.index_to_physical(rows))
-            if self.cull:
-                ptr, cand = culling.candidates(self.bound(stream), rows, G, L, self.model.fam,
-                                               self.sd[tuple(rows.T)], (a, b))
-            else:
-                ptr, cand = culling.all_trials(len(rows), (a, b))
-            self.culled += len(rows) * (b - a) - len(cand)
-            Gi, Li = np.ascontiguousarray(self.minv @ G), np.ascontiguousarray(self.minv @ L)
-            bnn, normn, _ = culling.point_parts(L, self.model.fam)
-            hits = np.zeros(len(cand), dtype=np.bool_)
             vids = self.voxel_ids(rows)
-            # kernel calls of at most CHUNK_PAIRS pairs, whole voxels each
+            if self.cull:
+                cands = culling.candidates(self.bound(stream), rows, G, L, self.model.fam, self.model.colkey,
+                                           voxel_keys(vids, np.uint64(stream.key)), stream.trial0,
+                                           self.sd[tuple(rows.T)], (a, b))
+            else:
+                cands = culling.all_trials(len(rows), (a, b))
+            self.culled += len(rows) * (b - a) - cands.pairs
+            self.evaluations += cands.pairs
+            Gi, Li = np.ascontiguousarray(self.minv @ G), np.ascontiguousarray(self.minv @ L)
+            bnn, normn, n_normal = culling.point_parts(L, self.model.fam)
+            # early decisions only where they can decide: not next to the structure, where most
+            # pairs need the full per-point part anyway (a choice of speed; every answer is exact)
+            far = self.sd[tuple(rows.T)] > bnn + 2.5 * np.sqrt(n_normal) * normn
+            bnn = np.where(far, bnn, -1.0)
+            parts = []
             p0 = 0
-            while p0 < len(rows):
-                p1 = int(np.searchsorted(ptr, ptr[p0] + CHUNK_PAIRS, side="right")) - 1
+            while p0 < len(rows):      # kernel calls of at most CHUNK_PAIRS pairs, whole voxels each
+                p1 = int(np.searchsorted(cands.pair_ptr, cands.pair_ptr[p0] + CHUNK_PAIRS, side="right")) - 1
                 p1 = min(len(rows), max(p1, p0 + 1))
-                lo, hi = ptr[p0], ptr[p1]
-                if hi > lo:
-                    damage_kernel(rows[p0:p1].astype(np.float64), vids[p0:p1], Gi[p0:p1], theta, Li[p0:p1],
-                                  self.model.fam, self.model.colkey, np.uint64(stream.key), stream.trial0 + a,
-                                  thresh, self.cells, self.sd, self.spacing, self.crop.extrude,
-                                  ptr[p0:p1 + 1] - lo, cand[lo:hi], hits[lo:hi],
-                                  bounds=(bnn[p0:p1], normn[p0:p1]) if self.cull else None)
+                parts.append(damage_kernel(rows[p0:p1].astype(np.float64), vids[p0:p1], Gi[p0:p1], theta,
+                                           Li[p0:p1], self.model.fam, self.model.colkey, np.uint64(stream.key),
+                                           stream.trial0 + a, thresh, self.cells, self.sd, self.spacing,
+                                           self.crop.extrude, cands.subset(p0, p1), mode,
+                                           bounds=(bnn[p0:p1], normn[p0:p1]) if self.cull else None))
                 p0 = p1
-            self.evaluations += len(cand)
-            yield v0, ptr, cand, hits
+            if mode == UNION:
+                yield v0, cands, np.logical_or.reduce(parts) if parts else np.zeros(b - a, bool)
+            else:
+                yield v0, cands, np.concatenate(parts) if parts else np.zeros(0)
 
     def counts(self, crop_idx: np.ndarray, stream: Stream, window=None) -> np.ndarray:
         """Failing trials of each voxel in the window (int64, one per voxel): the risk."""
         crop_idx = np.asarray(crop_idx).reshape(-1, 3)
         out = np.zeros(len(crop_idx), dtype=np.int64)
-        for v0, ptr, cand, hits in self._pairs(crop_idx, stream, window):
-            n = len(ptr) - 1
-            owner = np.repeat(np.arange(n), np.diff(ptr))
-            out[v0:v0 + n] = np.bincount(owner[hits], minlength=n)
+        for v0, _, c in self._run(crop_idx, stream, window, COUNTS):
+            out[v0:v0 + len(c)] = c
         return out
 
     def failing(self, crop_idx: np.ndarray, stream: Stream, window=None) -> tuple[np.ndarray, np.ndarray]:
@@ -106,11 +109,10 @@ class TrialModel:
         crop_idx = np.asarray(crop_idx).reshape(-1, 3)
         counts = np.zeros(len(crop_idx), dtype=np.int64)
         parts = []
-        for v0, ptr, cand, hits in self._pairs(crop_idx, stream, window):
-            n = len(ptr) - 1
-            owner = np.repeat(np.arange(n), np.diff(ptr))
-            counts[v0:v0 + n] = np.bincount(owner[hits], minlength=n)
-            parts.append((cand[hits] + a).astype(np.int32))
+        for v0, cands, hits in self._run(crop_idx, stream, window, PAIRS):
+            n, trials = cands.failing(hits.astype(bool))
+            counts[v0:v0 + len(n)] = n
+            parts.append((trials + a).astype(np.int32))
         ptr = np.zeros(len(crop_idx) + 1, dtype=np.int64)
         np.cumsum(counts, out=ptr[1:])
         return ptr, (np.concatenate(parts) if parts else np.zeros(0, np.int32))
@@ -120,6 +122,6 @@ class TrialModel:
         is kept)."""
         a, b = window if window is not None else (0, stream.n_trials)
         failed = np.zeros(b - a, dtype=bool)
-        for _, _, cand, hits in self._pairs(crop_idx, stream, window):
-            failed[cand[hits]] = True
+        for _, _, u in self._run(crop_idx, stream, window, UNION):
+            failed |= u
         return failed

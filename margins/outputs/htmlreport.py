@@ -14,7 +14,7 @@ structure:
   (`margins.viewers`);
 * a histogram of the margin thickness at the final shell (the report's thickness figures);
 * the convergence curve: the stopping stream's preservation per iteration, the rank stream's
-  over the final band, the wanted preservation, and each certification's independent estimate
+  over the final shell, the wanted preservation, and each certification's independent estimate
   and lower bound (logit axis, so 0.99 and 0.999 are far apart);
 * the error at the structure's centre: principal standard deviations per source and in total,
   the total's 1-sigma ellipse projected onto the three view planes, and the principal axes as text.
@@ -223,9 +223,9 @@ def convergence_figure(sp, trials: int) -> bytes:
     ax.plot(it, [clip(h["preservation_stop"]) for h in hist], "-o", ms=2.5, color="black",
             label="analytic preservation (decides)" if analytic
             else "stop stream (decides; far from the target, on its first trials)")
-    if not analytic:     # the rank stream's figure is taken once, over the final band
+    if not analytic:     # the rank stream's figure is taken once, over the final shell
         ax.axhline(clip(r.in_sample_rank), color="grey", ls="--", lw=1,
-                   label="rank stream, final band (ranked on it: optimistic)")
+                   label="rank stream, final shell (ranked on it: optimistic)")
     levels = r.levels
     for n, p in enumerate(levels):
         ax.axhline(p, color="tab:green", lw=1.2, ls="-" if p == levels[-1] else ":",
