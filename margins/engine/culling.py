@@ -235,28 +235,80 @@ if nb is not None:
                 right = mid
         return left
 
-    from .kernel import _M1, _S12, _INV52, _mix
+    from .kernel import _INV52, _M1, _MANT, _S12, _S52, _bits, _float, _mix
+
+    _ONE_BITS = np.uint64(1023 << 52)
+    _LN2 = math.log(2.0)
+    SEL_BLOCK = 256
 
     @nb.njit(cache=True, inline="always")
-    def _keep(key, dn, room, loose, normal, vk, nkeys, tnum):
-        """Can the pair reach the structure? key + delta n bounds the shared part, `room` is what it
-        and the normal columns must cover; the normals' radius is this pair's own."""
-        g = room - (key + dn)
-        if g <= 0.0:
-            return True
-        if nkeys.shape[0] == 0 or key + dn < loose:
-            return False
-        base = _mix(vk + np.uint64(tnum) * _M1)
-        lg = 0.0
-        prod = 1.0
-        for c in range(nkeys.shape[0]):
-            prod *= (np.float64(_mix(base ^ nkeys[c]) >> _S12) + 0.5) * _INV52
-            if c % 16 == 15:                 # 16 factors >= 2^-848: no underflow
-                lg += math.log(prod)
-                prod = 1.0
-        lg += math.log(prod)
-        r = normal * math.sqrt(max(-2.0 * lg, 0.0)) * (1.0 + 1e-9) + 1e-12
-        return r >= g
+    def _neg_log_up(u):
+        """An upper bound of -ln u (u in (0, 1]): with u = m 2^E, m in [1, 2), -ln u = -E ln 2 - ln m
+        and ln m >= (m - 1) ln 2 on [1, 2] (the chord of a concave function): within 0.087."""
+        b = _bits(u)
+        E = np.float64(np.int64(b >> _S52) - 1023)
+        m = _float((b & _MANT) | _ONE_BITS)
+        return -(E + (m - 1.0)) * _LN2
+
+    @nb.njit(cache=True, inline="always")
+    def _keep_block(key, dn, tnum, n, room, loose, normal, vk, nkeys, keep, r2):
+        """keep[t] = 1 when pair t may reach the structure: key + dn bounds its shared part, `room`
+        is what that and the normal columns must cover, and the normals' radius is bounded from
+        this pair's own hashes (r2 >= -2 ln prod u_c >= |z|^2). Vectorisable: no early exits."""
+        nn = nkeys.shape[0]
+        for t in range(n):
+            r2[t] = 0.0
+        for c in range(nn):
+            kc = nkeys[c]
+            for t in range(n):
+                base = _mix(vk + np.uint64(tnum[t]) * _M1)
+                u = (np.float64(_mix(base ^ kc) >> _S12) + 0.5) * _INV52
+                r2[t] += 2.0 * _neg_log_up(u)
+        for t in range(n):
+            s = key[t] + dn[t]
+            g = room - s
+            reach = (normal * normal) * r2[t] * (1.0 + 1e-9) + 1e-24
+            keep[t] = 1 if (g <= 0.0 or (nn > 0 and s >= loose and reach >= g * g)) else 0
+
+    @nb.njit(cache=True)
+    def _voxel_candidates(p, pos, room, loose, normal, delta, keys_sorted, order, keys_trial, n32, n_max, T,
+                          a, b, vkey, nkeys, trial0, L, dest, key, dn, tnum, keep, r2):
+        """Candidates of voxel p, written into dest (None: only counted); their number."""
+        base = pos[p] * T
+        width = b - a
+        k = 0
+        if L > width // 8:                   # scan the window in trial order
+            for t0 in range(a, b, SEL_BLOCK):
+                n = min(SEL_BLOCK, b - t0)
+                for t in range(n):
+                    key[t] = np.float64(keys_trial[base + t0 + t])
+                    dn[t] = delta[p] * np.float64(n32[t0 + t])
+                    tnum[t] = trial0 + t0 + t
+                _keep_block(key, dn, tnum, n, room[p], loose[p], normal[p], vkey[p], nkeys, keep, r2)
+                for t in range(n):
+                    if keep[t] != 0:
+                        if dest.shape[0] > 0:
+                            dest[k] = t0 + t - a
+                        k += 1
+        else:                                # the prefix of the sorted keys
+            for j0 in range(0, L, SEL_BLOCK):
+                n = 0
+                for j in range(j0, min(L, j0 + SEL_BLOCK)):
+                    t = order[base + j]
+                    if t >= a and t < b:
+                        key[n] = np.float64(keys_sorted[base + j])
+                        dn[n] = delta[p] * np.float64(n32[t])
+                        tnum[n] = trial0 + t
+                        n += 1
+                _keep_block(key, dn, tnum, n, room[p], loose[p], normal[p], vkey[p], nkeys, keep, r2)
+                for t in range(n):
+                    if keep[t] != 0:
+                        if dest.shape[0] > 0:
+                            dest[k] = tnum[t] - trial0 - a
+                        k += 1
+            if dest.shape[0] > 0:
+                dest[:k] = np.sort(dest[:k])
+        return k
 
     @nb.njit(cache=True, parallel=True)
     def _select_nb(pos, room, loose, normal, delta, keys_sorted, order, keys_trial, n32, n_max, T, a, b,
@@ -265,26 +317,23 @@ if nb is not None:
         width = b - a
         count = np.zeros(P, dtype=np.int64)
         prefix = np.zeros(P, dtype=np.int64)
+        none = np.zeros(0, dtype=np.int32)
         for p in nb.prange(P):
+            key = np.empty(SEL_BLOCK)
+            dn = np.empty(SEL_BLOCK)
+            tnum = np.empty(SEL_BLOCK, dtype=np.int64)
+            keep = np.empty(SEL_BLOCK, dtype=np.int64)
+            r2 = np.empty(SEL_BLOCK)
             base = pos[p] * T
             L = _count_prefix(keys_sorted, base, T, loose[p] - delta[p] * n_max)
-            prefix[p] = L
-            k = 0
             if 4 * L > 3 * T and room[p] - delta[p] * n_max <= np.float64(keys_sorted[base + T - 1]):
-                k = width                      # every trial of the window (whatever its draws)
+                count[p] = width               # every trial of the window (whatever its draws)
                 prefix[p] = -1
-            elif L > width // 8:
-                for t in range(a, b):
-                    if _keep(np.float64(keys_trial[base + t]), delta[p] * np.float64(n32[t]), room[p], loose[p],
-                             normal[p], vkey[p], nkeys, trial0 + t):
-                        k += 1
             else:
-                for j in range(L):
-                    t = order[base + j]
-                    if t >= a and t < b and _keep(np.float64(keys_sorted[base + j]), delta[p] * np.float64(n32[t]),
-                                                  room[p], loose[p], normal[p], vkey[p], nkeys, trial0 + t):
-                        k += 1
-            count[p] = k
+                prefix[p] = L
+                count[p] = _voxel_candidates(p, pos, room, loose, normal, delta, keys_sorted, order,
+                                             keys_trial, n32, n_max, T, a, b, vkey, nkeys, trial0, L, none,
+                                             key, dn, tnum, keep, r2)
         off = np.full(P, -1, dtype=np.int64)
         n = 0
         for p in range(P):
@@ -293,25 +342,16 @@ if nb is not None:
                 n += count[p]
         cand = np.empty(n, dtype=np.int32)
         for p in nb.prange(P):
-            if off[p] < 0:
+            if off[p] < 0 or count[p] == 0:
                 continue
-            base = pos[p] * T
-            L = prefix[p]
-            k = off[p]
-            if L > width // 8:
-                for t in range(a, b):
-                    if _keep(np.float64(keys_trial[base + t]), delta[p] * np.float64(n32[t]), room[p], loose[p],
-                             normal[p], vkey[p], nkeys, trial0 + t):
-                        cand[k] = t - a
-                        k += 1
-            else:
-                for j in range(L):
-                    t = order[base + j]
-                    if t >= a and t < b and _keep(np.float64(keys_sorted[base + j]), delta[p] * np.float64(n32[t]),
-                                                  room[p], loose[p], normal[p], vkey[p], nkeys, trial0 + t):
-                        cand[k] = t - a
-                        k += 1
-                cand[off[p]:k] = np.sort(cand[off[p]:k])
+            key = np.empty(SEL_BLOCK)
+            dn = np.empty(SEL_BLOCK)
+            tnum = np.empty(SEL_BLOCK, dtype=np.int64)
+            keep = np.empty(SEL_BLOCK, dtype=np.int64)
+            r2 = np.empty(SEL_BLOCK)
+            _voxel_candidates(p, pos, room, loose, normal, delta, keys_sorted, order, keys_trial, n32, n_max,
+                              T, a, b, vkey, nkeys, trial0, prefix[p], cand[off[p]:off[p] + count[p]],
+                              key, dn, tnum, keep, r2)
         return count, off, cand
 
     @nb.njit(cache=True, parallel=True)
