@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import resource
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -14,7 +17,16 @@ ROOT = Path(__file__).resolve().parent.parent
 SAMPLE = ROOT / "sample_cases" / "temporal_bone" / "case.yaml"
 GAUSSIAN = ROOT / "configs" / "gaussian_setup.yaml"
 PRESET = ROOT / "configs" / "bone_attached_mastoidectomy.yaml"
-CASES = ("sphere", "temporal_bone_gaussian", "temporal_bone_preset", "temporal_bone_preset_analytic")
+CASES = ("sphere", "temporal_bone_gaussian", "temporal_bone_preset", "temporal_bone_preset_analytic",
+         "temporal_bone_fine", "temporal_bone_fine_preset", "temporal_bone_fine_analytic")
+FINE = ("temporal_bone_fine", "temporal_bone_fine_preset", "temporal_bone_fine_analytic")
+# The fine phantom (0.1 mm, the sinus with a dura sheet) is built once by make_phantom.py into this
+# folder (about 4 minutes, 65 MB; not committed) and rebuilt when the generator changes.
+FINE_CACHE = Path(os.environ.get("MARGIN_BENCH_CACHE", Path.home() / ".cache" / "margin-benchmarks"))
+FINE_BUDGET = {"sources": [     # the plain budget of issue 15's real-bone measurement
+    {"type": "gaussian", "name": "setup (shared)", "sigma_mm": [0.12, 0.12, 0.2], "coupling": "shared"},
+    {"type": "gaussian", "name": "deflection (per point)", "sigma_mm": 0.05, "coupling": "per_point"},
+]}
 
 SPHERE_BUDGET = {"sources": [
     {"type": "gaussian", "name": "setup (shared)", "sigma_mm": [0.15, 0.15, 0.22], "coupling": "shared"},
@@ -70,20 +82,56 @@ def build_case(name: str, folder: Path) -> tuple[Path | None, str]:
             data.setdefault("simulation", {})["method"] = "analytic"
             return _write_yaml(folder / "case.yaml", data), f"sample temporal bone, {errors.name}, analytic"
         return _write_yaml(folder / "case.yaml", data), f"sample temporal bone, {errors.name}"
+    if name in FINE:
+        images = fine_phantom()
+        data = yaml.safe_load(SAMPLE.read_text())
+        data["name"] = name.replace("_", "-")
+        for key in ("image", "labels"):
+            data[key] = str(images / f"{key if key == 'labels' else 'ct'}.nii.gz")
+        data["errors"] = str(PRESET) if name == "temporal_bone_fine_preset" else FINE_BUDGET
+        if name.endswith("_analytic"):
+            data.setdefault("simulation", {})["method"] = "analytic"
+        return _write_yaml(folder / "case.yaml", data), "temporal bone at 0.1 mm, sinus + dura"
     raise ValueError(f"unknown case {name!r} (cases: {', '.join(CASES)})")
 
 
+def fine_phantom() -> Path:
+    """The 0.1 mm phantom's folder, built by make_phantom.py when missing or out of date."""
+    import hashlib
+    generator = SAMPLE.parent / "make_phantom.py"
+    tag = hashlib.sha256(generator.read_bytes()).hexdigest()[:12]
+    folder = FINE_CACHE / f"fine-0.1-{tag}"
+    if not (folder / "labels.nii.gz").is_file():
+        folder.mkdir(parents=True, exist_ok=True)
+        subprocess.run([sys.executable, str(generator), "--spacing", "0.1", "--dura", "--out", str(folder)],
+                       check=True, capture_output=True)
+    return folder
+
+
 def warm_up() -> None:
-    """Load (or compile) the numba kernels so no case pays for it."""
+    """Load (or compile) the numba kernels so no case pays for it: a tiny plan of every path."""
     import numpy as np
 
-    from margins.engine import kernel
-    fam = np.array([0, 1, 2, 3, 3, 3])
-    out = np.zeros((1, 1), dtype=bool)
-    kernel.damage_kernel(np.ones((1, 3)), np.zeros(1, np.uint64), np.zeros((1, 3, 1)), np.zeros((1, 1)),
-                         np.zeros((1, 3, 6)), fam, np.arange(6, dtype=np.uint64), 1, 0, np.zeros(1),
-                         np.zeros((3, 3, 3)), np.ones(3), np.zeros((3, 2), bool), out)
-    kernel.point_draws(np.zeros(1, np.uint64), np.arange(1), fam, np.arange(6, dtype=np.uint64), 1)
+    from margins.core.geometry import Grid
+    from margins.engine.errormodel import ErrorModel
+    from margins.engine.region import make_crop
+    from margins.engine.trial import TrialModel
+    from errormodels.base import SourceContext
+    from errormodels.generic import Gaussian, GaussianConfig, Uniform, UniformConfig
+    grid = Grid((12, 12, 12), (0.2, 0.2, 0.2), (0.0, 0.0, 0.0), (1, 0, 0, 0, 1, 0, 0, 0, 1))
+    mask = np.zeros(grid.size, bool)
+    mask[5:7, 5:7, 5:7] = True
+    ctx = SourceContext(grid)
+    sources = [Gaussian(GaussianConfig(type="gaussian", sigma_mm=0.1, coupling="shared"), ctx),
+               Gaussian(GaussianConfig(type="gaussian", sigma_mm=0.05, coupling="per_point"), ctx),
+               Uniform(UniformConfig(type="uniform", half_width_mm=0.05, coupling="per_point"), ctx)]
+    for burr in (0.0, 0.1):
+        model = ErrorModel(sources, seed=0, burr_radius=burr)
+        crop = make_crop(mask, grid, 1.0)
+        tm = TrialModel(model, crop, mask[crop.slices], grid)
+        rows = np.argwhere(~mask[crop.slices])[:50]
+        stream = model.stream("rank", 200)
+        tm.counts(rows, stream), tm.failing(rows, stream), tm.union_failures(rows, stream)
 
 
 def run_case(name: str, trials: int | None) -> dict:
@@ -123,12 +171,13 @@ def run_case(name: str, trials: int | None) -> dict:
             "margin_voxels": int(r.margin.sum()), "margin_mm3": round(float(r.margin.sum()) * voxel_mm3, 3),
             "iterations": int(r.iterations), "certified": bool(r.certified),
             "lower_bound": None if v is None else round(float(v.lower_bound), 6),
-            "evaluations": int(r.evaluations),
+            "evaluations": int(r.evaluations), "culled": int(r.culled),
             "timings": {k: round(float(s), 3) for k, s in r.timings.items()}})
     seconds = {k: round(ph.seconds.get(k, 0.0), 3) for k in PHASES}
     mc = ph.seconds["hits"] + ph.seconds["fail_sets"]
     return {"case": name, "note": note, "trials": case.settings.trials, "total_s": round(total, 3),
             "phases_s": seconds, "evaluations": ph.evaluations, "kernel_calls": ph.kernel_calls,
+            "culled": int(sum(p.result.culled for p in plan.structures)),
             "kernel_evals_per_s": ph.evaluations / ph.seconds["hits"] if ph.seconds["hits"] else None,
             "hits_and_sets_evals_per_s": ph.evaluations / mc if mc else None,
             "pipeline_evals_per_s": ph.evaluations / total,

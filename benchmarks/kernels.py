@@ -1,4 +1,5 @@
-"""The damage kernel alone, and the scaling of failing-trial sets with voxels and trials."""
+"""The damage kernel alone (every pair, no culling), and the scaling of failing-trial sets (with
+culling, as the engine runs) with voxels and trials."""
 
 from __future__ import annotations
 
@@ -28,10 +29,12 @@ def kernel_problem(fams, P=10000, T=3200, m=3, seed=0):
     import numpy as np
 
     from margins.engine import streams
+    from margins.engine.cells import signed_distance
     rng = np.random.default_rng(seed)
     n = 64
     r = np.sqrt(((np.indices((n, n, n)) - 31.5) ** 2).sum(0))
-    sdf = np.ascontiguousarray((r - 12.0) * 0.3)
+    structure = r <= 12.0
+    sd = signed_distance(structure, (0.3, 0.3, 0.3))
     idx = np.argwhere(np.abs(r - 14.0) < 1.0)[:P].astype(float)
     P = len(idx)
     Gi = np.zeros((P, 3, m))
@@ -47,24 +50,25 @@ def kernel_problem(fams, P=10000, T=3200, m=3, seed=0):
     return dict(idx=idx, vids=(np.arange(P) * 7 + 3).astype(np.uint64), Gi=Gi,
                 theta=rng.standard_normal((T, m)), Li=Li, fam=np.array(fams, dtype=np.int64),
                 colkey=np.array([streams.column_key(0, 0, c) for c in range(d)], dtype=np.uint64),
-                skey=np.uint64(streams.stream_key(0, "rank")), trial0=0, thresh=np.zeros(T), sdf=sdf,
-                spacing=np.full(3, 0.3), extrude=np.zeros((3, 2), dtype=bool))
+                skey=np.uint64(streams.stream_key(0, "rank")), trial0=0, thresh=np.zeros(T),
+                cells=structure.astype(np.uint8), sd=sd, spacing=np.full(3, 0.3),
+                extrude=np.zeros((3, 2), dtype=bool))
 
 
 def time_kernel(pr, kernel: str, repeat: int) -> tuple[float, float]:
-    import numpy as np
 
-    from margins.engine.kernel import damage_kernel
-    out = np.zeros((len(pr["idx"]), len(pr["theta"])), dtype=bool)
+    from margins.engine.culling import all_trials
+    from margins.engine.kernel import PAIRS, damage_kernel
+    cands = all_trials(len(pr["idx"]), (0, len(pr["theta"])))
     args = [pr[k] for k in ("idx", "vids", "Gi", "theta", "Li", "fam", "colkey", "skey", "trial0",
-                            "thresh", "sdf", "spacing", "extrude")]
-    damage_kernel(*args, out, kernel=kernel)
+                            "thresh", "cells", "sd", "spacing", "extrude")]
+    out = damage_kernel(*args, cands, PAIRS, kernel=kernel)
     best = float("inf")
     for _ in range(repeat):
         t = time.perf_counter()
-        damage_kernel(*args, out, kernel=kernel)
+        damage_kernel(*args, cands, PAIRS, kernel=kernel)
         best = min(best, time.perf_counter() - t)
-    return out.size / best, float(out.mean())
+    return cands.pairs / best, float(out.mean())
 
 
 def run_kernel(repeat: int, quick: bool) -> dict:
@@ -85,7 +89,7 @@ def run_scaling(repeat: int, quick: bool) -> dict:
 
     from margins.case.model import load_case
     from margins.engine.plan import error_model
-    from margins.engine.region import make_crop, signed_distance
+    from margins.engine.region import make_crop
     from margins.engine.trial import TrialModel
     warm_up()
     with tempfile.TemporaryDirectory(prefix="margin-bench-") as tmp:
@@ -96,8 +100,8 @@ def run_scaling(repeat: int, quick: bool) -> dict:
     probe = case.grid.index_to_physical(np.argwhere(mask)[::50])
     crop = make_crop(mask, case.grid, model.reach_mm(probe) + 2 * max(case.grid.spacing))
     S = np.ascontiguousarray(mask[crop.slices])
-    sdf = signed_distance(S, case.grid.spacing)
-    tm = TrialModel(model, crop, sdf, case.grid)
+    tm = TrialModel(model, crop, S, case.grid)
+    sdf = tm.sd
     band = np.argwhere((sdf > 0) & (sdf < 3.0))
     band = band[np.argsort(sdf[tuple(band.T)], kind="stable")]      # nearest the structure first
 
@@ -107,13 +111,13 @@ def run_scaling(repeat: int, quick: bool) -> dict:
         best = float("inf")
         for _ in range(repeat):
             t = time.perf_counter()
-            sets = tm.fail_sets(rows, stream)
+            tm.failing(rows, stream)
             best = min(best, time.perf_counter() - t)
         tracemalloc.start()
-        sets = tm.fail_sets(rows, stream)
+        ptr, _ = tm.failing(rows, stream)
         traced = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
-        failing = sum(s.count for s in sets)
+        failing = int(ptr[-1])
         return {"voxels": len(rows), "trials": T, "seconds": round(best, 4),
                 "evals_per_s": len(rows) * T / best, "traced_peak_mb": round(traced / 2 ** 20, 1),
                 "rss_mb": round(rss_mb(), 1), "failing_pairs": int(failing)}

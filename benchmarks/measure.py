@@ -12,7 +12,7 @@ from collections import defaultdict
 from contextlib import contextmanager
 from pathlib import Path
 
-PHASES = ("load", "sdf", "sampling", "hits", "fail_sets", "growth", "certification", "maps",
+PHASES = ("load", "sdf", "sampling", "culling", "hits", "fail_sets", "growth", "certification", "maps",
           "writing")
 
 
@@ -82,8 +82,8 @@ class Phases:
         @functools.wraps(fn)
         def timed(*args, **kwargs):
             if count:
-                out = kwargs["out"] if "out" in kwargs else args[13]
-                self.evaluations += int(out.size)
+                cands = kwargs["cands"] if "cands" in kwargs else args[14]
+                self.evaluations += int(cands.pairs)
                 self.kernel_calls += 1
             with self.phase(name):
                 return fn(*args, **kwargs)
@@ -101,17 +101,20 @@ class Phases:
         self._undo.append((owner, attr, original))
 
     def install(self):
-        from margins.engine import errormodel, growth, plan, trial
+        from margins.engine import cells, culling, errormodel, growth, montecarlo, plan, preservation, trial
         self.patch(growth, "make_crop", "sdf")
-        self.patch(growth, "signed_distance", "sdf")
+        self.patch(cells, "signed_distance", "sdf")
         self.patch(growth, "structure_reach", "sdf")
         self.patch(errormodel.ErrorModel, "reach_mm", "sdf")
         self.patch(errormodel.ErrorModel, "stream", "sampling")
         self.patch(errormodel.ErrorModel, "linear_form", "sampling")
         self.patch(errormodel, "point_draws", "sampling")
+        self.patch(culling, "candidates", "culling")
         self.patch(trial, "damage_kernel", "hits", count=True)
-        self.patch(trial.FailSet, "from_row", "fail_sets", classmethod_=True)
-        self.patch(growth, "certify", "certification")
+        self.patch(culling.Candidates, "failing", "fail_sets")
+        self.patch(preservation.FailStore, "add", "fail_sets")
+        self.patch(preservation.FailStore, "drop", "fail_sets")
+        self.patch(montecarlo, "certify", "certification")
         self.patch(plan, "grow", "growth")
         self.patch(plan, "run_plan", "maps")
 

@@ -5,6 +5,7 @@ the margins themselves (a faster but different answer shows).
     python benchmarks/run.py --quick        # fewer trials, one run each (a smoke test)
     python -m benchmarks --cases sphere --json out.json
     python -m benchmarks --only kernel      # just the kernel's evaluations per second
+    python -m benchmarks --only cases --cases temporal_bone_fine --repeat 1   # the 0.1 mm phantom
 
 Sections
 --------
@@ -21,7 +22,7 @@ Sections
 * ``kernel``: `margins.engine.kernel.damage_kernel` alone on a synthetic crop (10 000 voxels x 3 200
   trials), shared-only, shared + per-point Gaussian 3-D + uniform 3-D, and with a sphere family,
   for the numba kernel and the numpy fallback.
-* ``scaling``: failing-trial sets of a shell (`TrialModel.fail_sets`) with the voxels doubled at
+* ``scaling``: failing-trial sets of a shell (`TrialModel.failing`) with the voxels doubled at
   fixed trials and the trials doubled at fixed voxels (up to 10^5 trials), with time, evaluations
   per second and the peak of traced (numpy) memory.
 
@@ -30,6 +31,11 @@ Cases: ``sphere`` (a 3 mm sphere, shared Gaussian + per-point Gaussian + per-poi
 ``temporal_bone_preset`` (the same with configs/bone_attached_mastoidectomy.yaml; skipped with a
 note when that file does not exist) and ``temporal_bone_preset_analytic`` (that case with
 ``simulation.method: analytic``: covariance propagation, then the Monte Carlo certification).
+On request (``--cases``), the same anatomy at 0.1 mm with the sinus extended by a dura sheet
+(`make_phantom.py --spacing 0.1 --dura`, built once into ~/.cache/margin-benchmarks or
+$MARGIN_BENCH_CACHE): ``temporal_bone_fine`` (shared Gaussian [0.12, 0.12, 0.2] mm + per-point
+0.05 mm), ``temporal_bone_fine_preset`` (the bone-attached preset), ``temporal_bone_fine_analytic``.
+The phase ``culling`` is the candidate selection; ``culled`` counts pairs never evaluated.
 """
 
 from __future__ import annotations
@@ -44,7 +50,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:          # `python benchmarks/run.py` from any folder
     sys.path.insert(0, str(ROOT))
 
-from benchmarks.cases import CASES, run_case  # noqa: E402
+from benchmarks.cases import CASES, FINE, run_case  # noqa: E402
 from benchmarks.kernels import run_kernel, run_scaling  # noqa: E402
 from benchmarks.measure import PHASES, machine  # noqa: E402
 
@@ -84,7 +90,7 @@ def table(result: dict) -> str:
     lines.append(f"machine: {m['nproc']} CPUs ({m['cpu']}), {m['memory_gb']} GB, numba {m['numba']} "
                  f"({m['numba_threads']} threads), kernel {m['kernel']}, load average {m['load_average']}")
     if result.get("cases"):
-        head = ["case", "trials"] + [p[:8] for p in PHASES] + ["total", "cores", "evals", "kernel/s",
+        head = ["case", "trials"] + [p[:8] for p in PHASES] + ["total", "cores", "evals", "culled", "kernel/s",
                                                              "hits+sets/s", "pipe/s", "RSS MB"]
         rows = []
         for c in result["cases"]:
@@ -93,7 +99,7 @@ def table(result: dict) -> str:
                 continue
             rows.append([c["case"], str(c["trials"])] + [f"{c['phases_s'][p]:.2f}" for p in PHASES]
                         + [f"{c['total_s']:.2f}", f"{c['cores_used']:.2f}", f"{c['evaluations']:.3g}",
-                           _fmt_rate(c["kernel_evals_per_s"]),
+                           f"{c.get('culled', 0):.3g}", _fmt_rate(c["kernel_evals_per_s"]),
                            _fmt_rate(c["hits_and_sets_evals_per_s"]), _fmt_rate(c["pipeline_evals_per_s"]),
                            f"{c['peak_rss_mb']:.0f}"])
         lines.append("")
@@ -122,7 +128,7 @@ def table(result: dict) -> str:
         s = result["scaling"]
         for key, label in (("voxels_doubling", "shell voxels doubled"), ("trials_doubling", "trials doubled")):
             lines.append("")
-            lines.append(f"scaling, {label} (TrialModel.fail_sets, sphere case):")
+            lines.append(f"scaling, {label} (TrialModel.failing, culled, sphere case):")
             lines.extend(_grid(["voxels", "trials", "seconds", "evals/s", "traced peak MB", "RSS MB"],
                                [[str(r["voxels"]), str(r["trials"]), f"{r['seconds']:.3f}",
                                  _fmt_rate(r["evals_per_s"]), f"{r['traced_peak_mb']:.1f}",
@@ -143,7 +149,8 @@ def _grid(head, rows) -> list[str]:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--cases", default=",".join(CASES), help="comma-separated cases (%(default)s)")
+    ap.add_argument("--cases", default=",".join(c for c in CASES if c not in FINE),
+                    help="comma-separated cases (%(default)s; also: " + ", ".join(FINE) + ", at 0.1 mm)")
     ap.add_argument("--only", choices=("cases", "kernel", "scaling"), action="append",
                     help="run only these sections (repeatable); default all")
     ap.add_argument("--repeat", type=int, default=3, help="runs per case, the best is reported")

@@ -20,9 +20,9 @@ def _tables(result: dict) -> None:
     for s in structures:
         t = Table(title=f"{escape(s)}: margin per error budget (dominant here: "
                         f"{escape(result['dominant_per_structure'][s])})",
-                  caption="max thick: largest margin thickness, mm; 95 % LB: certification lower bound")
+                  caption="max thick: largest margin thickness, mm; LB: certification lower bound")
         t.add_column("budget", no_wrap=True)
-        for col in ("margin mm³", "Δ mm³", "max thick", "ok", "95 % LB"):
+        for col in ("margin mm³", "Δ mm³", "max thick", "ok", "LB"):
             t.add_column(col, justify="right", no_wrap=True)
         for r in ranked_rows(result, s):
             t.add_row(escape(r["variant"]), f"{r['margin_volume_mm3']:.2f}", f"{r['change_mm3']:+.2f}",

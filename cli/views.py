@@ -33,7 +33,7 @@ def progress(console: Console, quiet: bool):
 def summary(console: Console, report: dict, out: Path) -> None:
     t = Table(title=f"margin plan: {escape(report['case'])}")
     t.add_column("structure", no_wrap=True)
-    for col in ("wanted", "certified est.", "95 % bound", "ok", "margin mm³", "thickness mm min/med/max",
+    for col in ("wanted", "certified est.", "lower bound", "ok", "margin mm³", "thickness mm min/med/max",
                 "target vox removed"):
         t.add_column(col, justify="right")
     for s in report["structures"]:

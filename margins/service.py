@@ -1,6 +1,7 @@
 """The plan service: one case file in, its outputs written, the result back.
 
     prepare:   load and validate the case -> check the output folder -> memory guard
+               -> the sources' linearisation at the structures (warn > 2 %, refuse > 10 %)
     plan_case: prepare (unless given a prepared case) -> run the engine -> write the outputs
 
 Everything that can refuse a case happens in `prepare`, before any long work; `margin plan`,
@@ -12,7 +13,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from margins.case.model import Case, load_case
-from margins.engine import memory
+from margins.engine import linearity, memory
 from margins.engine.plan import PlanResult, error_model, run_plan
 from margins.outputs.folder import check_output_folder
 from margins.outputs.write import write_outputs
@@ -24,7 +25,9 @@ def prepare(path: Path, output: Path | None = None, overrides: dict | None = Non
     plan needs. Raises InputError (nothing written); returns the loaded case."""
     case = load_case(path, output=output, overrides=overrides)
     check_output_folder(case.output, case.inputs, force, str(path))
-    memory.guard(case, error_model(case), str(path))
+    model = error_model(case)
+    memory.guard(case, model, str(path))
+    case.notes.extend(linearity.check_case(case, model, str(path)))
     return case
 
 

@@ -2,18 +2,8 @@
 
 from __future__ import annotations
 
-import numpy as np
-
-from margins.engine.errorstats import source_stats
+from margins.engine.errorstats import source_stats, structure_points
 from margins.engine.plan import error_model
-
-
-def structure_points(mask: np.ndarray, grid, n: int = 16, seed: int = 0) -> np.ndarray:
-    """The centre of a structure and up to n - 1 of its voxels (fixed choice), physical mm."""
-    idx = np.argwhere(mask)
-    pick = np.random.default_rng(seed).choice(len(idx), size=min(n - 1, len(idx)), replace=False)
-    pts = np.vstack([idx.mean(0, keepdims=True), idx[np.sort(pick)].astype(float)])
-    return grid.index_to_physical(pts)
 
 
 def case_error_table(case, n_trials: int = 4000) -> list[dict]:

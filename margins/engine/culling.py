@@ -251,18 +251,20 @@ if nb is not None:
         return -(E + (m - 1.0)) * _LN2
 
     @nb.njit(cache=True, inline="always")
-    def _keep_block(key, dn, tnum, n, room, loose, normal, vk, nkeys, keep, r2):
+    def _keep_block(key, dn, tnum, n, room, loose, normal, vk, nkeys, keep, r2, base):
         """keep[t] = 1 when pair t may reach the structure: key + dn bounds its shared part, `room`
         is what that and the normal columns must cover, and the normals' radius is bounded from
         this pair's own hashes (r2 >= -2 ln prod u_c >= |z|^2). Vectorisable: no early exits."""
         nn = nkeys.shape[0]
         for t in range(n):
             r2[t] = 0.0
+        if nn > 0:
+            for t in range(n):
+                base[t] = _mix(vk + np.uint64(tnum[t]) * _M1)
         for c in range(nn):
             kc = nkeys[c]
             for t in range(n):
-                base = _mix(vk + np.uint64(tnum[t]) * _M1)
-                u = (np.float64(_mix(base ^ kc) >> _S12) + 0.5) * _INV52
+                u = (np.float64(_mix(base[t] ^ kc) >> _S12) + 0.5) * _INV52
                 r2[t] += 2.0 * _neg_log_up(u)
         for t in range(n):
             s = key[t] + dn[t]
@@ -272,7 +274,7 @@ if nb is not None:
 
     @nb.njit(cache=True)
     def _voxel_candidates(p, pos, room, loose, normal, delta, keys_sorted, order, keys_trial, n32, n_max, T,
-                          a, b, vkey, nkeys, trial0, L, dest, key, dn, tnum, keep, r2):
+                          a, b, vkey, nkeys, trial0, L, dest, key, dn, tnum, keep, r2, hb):
         """Candidates of voxel p, written into dest (None: only counted); their number."""
         base = pos[p] * T
         width = b - a
@@ -284,7 +286,7 @@ if nb is not None:
                     key[t] = np.float64(keys_trial[base + t0 + t])
                     dn[t] = delta[p] * np.float64(n32[t0 + t])
                     tnum[t] = trial0 + t0 + t
-                _keep_block(key, dn, tnum, n, room[p], loose[p], normal[p], vkey[p], nkeys, keep, r2)
+                _keep_block(key, dn, tnum, n, room[p], loose[p], normal[p], vkey[p], nkeys, keep, r2, hb)
                 for t in range(n):
                     if keep[t] != 0:
                         if dest.shape[0] > 0:
@@ -300,7 +302,7 @@ if nb is not None:
                         dn[n] = delta[p] * np.float64(n32[t])
                         tnum[n] = trial0 + t
                         n += 1
-                _keep_block(key, dn, tnum, n, room[p], loose[p], normal[p], vkey[p], nkeys, keep, r2)
+                _keep_block(key, dn, tnum, n, room[p], loose[p], normal[p], vkey[p], nkeys, keep, r2, hb)
                 for t in range(n):
                     if keep[t] != 0:
                         if dest.shape[0] > 0:
@@ -324,6 +326,7 @@ if nb is not None:
             tnum = np.empty(SEL_BLOCK, dtype=np.int64)
             keep = np.empty(SEL_BLOCK, dtype=np.int64)
             r2 = np.empty(SEL_BLOCK)
+            hb = np.empty(SEL_BLOCK, dtype=np.uint64)
             base = pos[p] * T
             L = _count_prefix(keys_sorted, base, T, loose[p] - delta[p] * n_max)
             if 4 * L > 3 * T and room[p] - delta[p] * n_max <= np.float64(keys_sorted[base + T - 1]):
@@ -333,7 +336,7 @@ if nb is not None:
                 prefix[p] = L
                 count[p] = _voxel_candidates(p, pos, room, loose, normal, delta, keys_sorted, order,
                                              keys_trial, n32, n_max, T, a, b, vkey, nkeys, trial0, L, none,
-                                             key, dn, tnum, keep, r2)
+                                             key, dn, tnum, keep, r2, hb)
         off = np.full(P, -1, dtype=np.int64)
         n = 0
         for p in range(P):
@@ -349,9 +352,10 @@ if nb is not None:
             tnum = np.empty(SEL_BLOCK, dtype=np.int64)
             keep = np.empty(SEL_BLOCK, dtype=np.int64)
             r2 = np.empty(SEL_BLOCK)
+            hb = np.empty(SEL_BLOCK, dtype=np.uint64)
             _voxel_candidates(p, pos, room, loose, normal, delta, keys_sorted, order, keys_trial, n32, n_max,
                               T, a, b, vkey, nkeys, trial0, prefix[p], cand[off[p]:off[p] + count[p]],
-                              key, dn, tnum, keep, r2)
+                              key, dn, tnum, keep, r2, hb)
         return count, off, cand
 
     @nb.njit(cache=True, parallel=True)

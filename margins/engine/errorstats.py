@@ -40,3 +40,11 @@ def source_stats(model: ErrorModel, grid, points: np.ndarray, n_trials: int = 40
     e = model.displacements(points, model.stream("pilot", n_trials), vids)
     rows.append({"name": "total", "type": "total", "coupling": "-", **displacement_stats(e)})
     return rows
+
+
+def structure_points(mask: np.ndarray, grid, n: int = 16, seed: int = 0) -> np.ndarray:
+    """The centre of a structure and up to n - 1 of its voxels (fixed choice), physical mm."""
+    idx = np.argwhere(mask)
+    pick = np.random.default_rng(seed).choice(len(idx), size=min(n - 1, len(idx)), replace=False)
+    pts = np.vstack([idx.mean(0, keepdims=True), idx[np.sort(pick)].astype(float)])
+    return grid.index_to_physical(pts)

@@ -480,23 +480,32 @@ if nb is not None:
     @_jit
     def _hits(x0, x1, x2, th, res, n, p0, p1, p2, hi0, hi1, hi2, h0, h1, h2, x0lo, x0hi, x1lo, x1hi,
               x2lo, x2hi, s0, s1, cel, sdf, all_zero):
-        """The hit test of n tips p + x: res[t] = 1 for damage (see the module docstring)."""
+        """The hit test of n tips p + x: res[t] = 1 for damage (see the module docstring). Selects
+        only (no branch in the loops), so they vectorise."""
+        if all_zero != 0:
+            for t in range(n):
+                q0, d0, f0 = _cell(p0 + x0[t], hi0, h0, x0lo, x0hi)
+                q1, d1, f1 = _cell(p1 + x1[t], hi1, h1, x1lo, x1hi)
+                q2, d2, f2 = _cell(p2 + x2[t], hi2, h2, x2lo, x2hi)
+                q = np.int64(q0) * s0 + np.int64(q1) * s1 + np.int64(q2)
+                # in a labelled cell (beyond a crop face the structure does not touch: in none)
+                within = np.int64(d0 == f0) & np.int64(d1 == f1) & np.int64(d2 == f2)
+                res[t] = np.int64(cel[q]) & within
+            return
         for t in range(n):
             q0, d0, f0 = _cell(p0 + x0[t], hi0, h0, x0lo, x0hi)
             q1, d1, f1 = _cell(p1 + x1[t], hi1, h1, x1lo, x1hi)
             q2, d2, f2 = _cell(p2 + x2[t], hi2, h2, x2lo, x2hi)
             q = np.int64(q0) * s0 + np.int64(q1) * s1 + np.int64(q2)
-            # in a labelled cell (beyond a crop face the structure does not touch: in none)
-            within = d0 == f0 and d1 == f1 and d2 == f2
-            inside = np.int64(cel[q]) if within else np.int64(0)
-            if all_zero != 0:
-                res[t] = inside
-            else:
-                lower = sdf[q] - math.sqrt((d0 * d0 + d1 * d1) + d2 * d2)
-                if lower > 0.0 and not within:      # beyond the box: Pythagoras (the box is convex)
-                    o0, o1, o2 = f0 - d0, f1 - d1, f2 - d2
-                    lower = math.sqrt(lower * lower + ((o0 * o0 + o1 * o1) + o2 * o2))
-                res[t] = (inside if th[t] == 0.0 else (1 if lower < th[t] else 0))
+            within = np.int64(d0 == f0) & np.int64(d1 == f1) & np.int64(d2 == f2)
+            inside = np.int64(cel[q]) & within
+            lower = sdf[q] - math.sqrt((d0 * d0 + d1 * d1) + d2 * d2)
+            # beyond the box (convex, holding the structure): Pythagoras on the projection
+            o0, o1, o2 = f0 - d0, f1 - d1, f2 - d2
+            far = math.sqrt(lower * lower + ((o0 * o0 + o1 * o1) + o2 * o2))
+            lower = far if (lower > 0.0 and within == 0) else lower
+            below = np.int64(lower < th[t])
+            res[t] = inside if th[t] == 0.0 else below
 
     @_jit
     def _emit(res, tr, n, mode, start, job, out, job_count, union):

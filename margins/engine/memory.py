@@ -2,10 +2,11 @@
 guard that refuses what cannot fit.
 
 The estimate is deliberately on the high side: the images and masks already loaded, and per
-structure (planned one after another) its crop's arrays, the failing-trial sets of every voxel
-within error reach of the structure stored as dense bitsets on both decision streams, the
-per-stream draws, and the kernel's scratch. The limit is the memory available now
-(`MemAvailable`), or `MARGIN_MEMORY_LIMIT_GB` when set.
+structure (planned one after another) its crop's arrays, the bookkeeping of every voxel of the
+drillable band within the error reach (each kept on the stopping stream), the failing trials of
+the first shell on the stopping stream's first prefix, the culling tables of every tile the band
+touches on the three streams, the per-stream draws and the kernel's scratch; then the full-grid
+outputs. The limit is the memory available now (`MemAvailable`), or `MARGIN_MEMORY_LIMIT_GB`.
 """
 
 from __future__ import annotations
@@ -19,12 +20,18 @@ from margins.case.model import Case
 from margins.core.binomial import trials_to_certify
 from margins.core.exceptions import InputError
 
+from . import cells, culling
 from .growth import structure_reach
+from .montecarlo import MonteCarloScorer
 from .region import make_crop
 from .shell import structure_element
-from .trial import CHUNK_PAIRS
+from .trial import CHUNK_PAIRS, CHUNK_VOXELS
 
-CROP_BYTES_PER_VOXEL = 64   # sdf (8), masks (4 x 1), EDT temporaries and nearest indices (~50)
+# sd (8), cells + occupied + band + shell + region (5), risk (8), fail-store slot (8), the
+# distance transforms of the cell distance and of the thickness map with its indices (~45)
+CROP_BYTES_PER_VOXEL = 80
+KEPT_BYTES_PER_VOXEL = 96      # a kept voxel's slot: index, flag, start and length per window
+TABLE_BYTES_PER_TRIAL = 12     # culling tables: two float32 keys and an int32 trial per tile
 
 
 def available_bytes() -> int:
@@ -54,13 +61,19 @@ def estimate(case: Case, model) -> dict:
         crop = make_crop(s.mask, case.grid, reach)
         n_crop = int(np.prod(crop.shape))
         sub = s.mask[crop.slices]
-        steps = int(np.ceil(reach / min(case.grid.spacing)))
-        near = ndimage.binary_dilation(sub, iterations=max(1, steps)) & ~sub
+        band = cells.box_distance(sub, crop.grid.spacing) < reach
+        band &= ~sub
+        first = ndimage.binary_dilation(sub, structure=structure_element(st.connectivity)) & ~sub
+        tile = np.maximum(1, np.round(culling.TILE_MM / np.asarray(crop.grid.spacing))).astype(int)
+        tiles = len(np.unique(np.ravel_multi_index((np.argwhere(band) // tile).T,
+                                                   tuple(-(-np.asarray(crop.shape) // tile))))) if band.any() else 0
         n_valid = st.validation_count(s.strictest)
-        fail_sets = int(near.sum()) * 2 * (st.trials // 8 + 64)
+        kept = int(band.sum()) * KEPT_BYTES_PER_VOXEL
+        prefix = int(first.sum()) * min(st.trials, MonteCarloScorer.FIRST_PREFIX) * 4
+        tables = tiles * TABLE_BYTES_PER_TRIAL * (2 * st.trials + n_valid)
         draws = (2 * st.trials + n_valid) * (m + 2) * 8
-        scratch = CHUNK_PAIRS + CHUNK_PAIRS // max(1, st.trials) * 3 * (m + 32) * 8 * 2
-        per_structure[s.name] = n_crop * CROP_BYTES_PER_VOXEL + fail_sets + draws + scratch
+        scratch = CHUNK_PAIRS * 9 + CHUNK_VOXELS * max(st.trials, n_valid) * 4 + CHUNK_VOXELS * 3 * (m + 32) * 8 * 2
+        per_structure[s.name] = n_crop * CROP_BYTES_PER_VOXEL + kept + prefix + tables + draws + scratch
     outputs = case.grid.n_voxels * (len(case.structures) * 5 + 6)
     peak = base + max(per_structure.values()) + outputs
     return {"bytes": int(peak), "per_structure": per_structure, "available": available_bytes()}

@@ -18,7 +18,7 @@ from . import cells, culling
 from .errormodel import ErrorModel, Stream
 from .kernel import COUNTS, PAIRS, UNION, damage_kernel, voxel_keys
 
-CHUNK_VOXELS = 8192          # voxels per linear form and candidate selection
+CHUNK_VOXELS = 2048          # voxels per linear form and candidate selection (lists <= 4 x 2048 x T bytes)
 CHUNK_PAIRS = 16_000_000     # candidate pairs per kernel call (~150 MB of scratch)
 
 

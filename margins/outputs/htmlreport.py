@@ -247,7 +247,7 @@ def convergence_figure(sp, trials: int) -> bytes:
         e, lb = (float(np.clip(x, veps, 1 - veps)) for x in (c["estimate"], c["lower_bound"]))
         ax.plot([i, i], [lb, e], color="tab:blue", lw=1.5)
         ax.plot(i, e, "D", color="tab:blue", ms=5, label="independent estimate" if n == 0 else None)
-        ax.plot(i, lb, "v", color="tab:red", ms=6, label="95 % lower bound" if n == 0 else None)
+        ax.plot(i, lb, "v", color="tab:red", ms=6, label="lower bound (round r at 1 - alpha/2^r)" if n == 0 else None)
     lows = [clip(h["preservation_stop"]) for h in hist] + list(levels)
     ax.set_yscale("logit")
     y0, y1 = max(eps, min(lows) * 0.9), 1 - min(eps, (1 - levels[-1]) / 5)
@@ -348,7 +348,7 @@ def _f(v, fmt="{:.5f}"):
 
 def summary_table(report: dict, plan) -> str:
     e = html.escape
-    rows = ["<table><tr><th>structure</th><th>wanted</th><th>certified estimate</th><th>95 % lower bound</th>"
+    rows = ["<table><tr><th>structure</th><th>wanted</th><th>certified estimate</th><th>lower bound</th>"
             "<th>certified</th><th>margin mm³</th><th>thickness min / median / max mm</th>"
             "<th>target removed mm³</th><th>iterations</th></tr>"]
     by_name = {p.structure.name: p for p in plan.structures}
@@ -425,7 +425,7 @@ def render_html(plan, report: dict) -> str:
         parts.append(f"<section id='structure-{e(s.name)}'><h2>{_swatch(viewers.structure_colour(s.index))}"
                      f"{e(s.name)}</h2>")
         parts.append(f"<p>wanted {s.strictest}; independent estimate {_f(v.get('estimate'))} "
-                     f"(95 % lower bound {_f(v.get('lower_bound'))}, n = {v.get('trials', '-')}); "
+                     f"(lower bound {_f(v.get('lower_bound'))} at {_f(v.get('confidence'), '{:.4g}')}, n = {v.get('trials', '-')}); "
                      f"{'certified' if rs['certified'] else '<span class=no>not certified</span>'}; "
                      f"stopped: {e(rs['stop_reason'])} after {rs['iterations']} iterations; margin "
                      f"{rs['margin_voxels']} voxels ({rs['margin_volume_mm3']:.2f} mm³).</p>")
@@ -441,7 +441,8 @@ def render_html(plan, report: dict) -> str:
             parts.append(error_axes_table(p.error_sources))
         parts.append("</section>")
     parts.append("<p class='note'>Independent estimates come from trials no decision has seen; a structure "
-                 "is certified when the one-sided 95 % Clopper-Pearson lower bound reaches the wanted "
+                 "is certified when the one-sided Clopper-Pearson lower bound (round r at 1 - alpha/2^r, so the "
+                 f"plan holds at {100 * report['settings']['confidence']:g} %) reaches the wanted "
                  "preservation.</p></body></html>")
     return "\n".join(parts) + "\n"
 

@@ -125,7 +125,7 @@ def markdown(rep: dict) -> str:
     lines = [f"# Margin plan: {rep['case']}", "",
              f"margin {rep['version']}, seed {rep['seed']}, {rep['trials']} trials per decision stream. "
              f"Every structure reached its preservation: **{'yes' if rep['all_reached'] else 'NO'}**.", "",
-             "| structure | wanted | in-sample | independent (95 % lower bound) | certified | margin mm³ "
+             "| structure | wanted | in-sample | independent (lower bound) | certified | margin mm³ "
              "| thickness min / median / max mm | target removed mm³ | iterations |",
              "|---|---|---|---|---|---|---|---|---|"]
     for s in rep["structures"]:
@@ -154,6 +154,9 @@ def markdown(rep: dict) -> str:
         lines += ["", "## Notes", ""] + [f"- {n}" for n in rep["notes"]]
     lines += ["", "## Inputs", ""] + [f"- {k}: `{v['path']}` sha256 `{v['sha256'][:16]}…`"
                                        for k, v in rep["inputs"].items()]
-    lines += ["", "Independent estimates come from trials no decision has seen; a structure is certified "
-                  "when the one-sided 95 % Clopper-Pearson lower bound reaches the wanted preservation.", ""]
+    c = rep["settings"]["confidence"]
+    lines += ["", "Independent estimates come from trials no decision has seen, over every drillable voxel "
+                  "within the error reach; a structure is certified when the one-sided Clopper-Pearson lower "
+                  f"bound reaches the wanted preservation. Round r is at confidence 1 - {1 - c:g}/2^r, so every "
+                  f"certified figure holds at {100 * c:g} % however many rounds it took.", ""]
     return "\n".join(lines)
