@@ -138,7 +138,9 @@ class SharedBound:
         return self._sorted[:n], self._order[:n], self._trial[:n]
 
     def anchor_G(self, pos: np.ndarray) -> np.ndarray:
-        return np.stack([self._G[int(i)] for i in pos]) if len(pos) else np.zeros((0, 3, len(self.w)))
+        if len(self._G) != len(getattr(self, "_G_arr", ())):
+            self._G_arr = np.stack(self._G) if self._G else np.zeros((0, 3, len(self.w)))
+        return self._G_arr[np.asarray(pos, dtype=np.int64)]
 
 
 class Candidates:

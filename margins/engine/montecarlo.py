@@ -132,9 +132,7 @@ class MonteCarloScorer(BandScorer):
         flat = flat[self.store.slot[flat] == -1]
         if len(flat) == 0:
             return
-        rows = self._rows(flat)
-        for w in range(self.w):
-            ptr, trials = self.tm.failing(rows, self.sB, self.windows[w])
+        for w, (ptr, trials) in enumerate(self.tm.failing_windows(self._rows(flat), self.sB, self.windows[:self.w])):
             self.store.add(flat, w, ptr, trials)
 
     def enter(self, rows: np.ndarray, flat: np.ndarray) -> None:
