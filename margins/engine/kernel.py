@@ -114,9 +114,6 @@ _HALFPI = 1.5707963267948966
 
 # Candidate trials per block of the numba kernel (its scratch is ~16 x block numbers, in L1).
 BLOCK = 512
-# Shared parameters above which scattered candidates gather whole theta rows (contiguous, one
-# or two cache lines each) instead of one number per parameter.
-WIDE = 8
 # Slack (mm) of the kernel's early decisions: far above the rounding of crop positions (~1e-13).
 _EPS = 1e-9
 ENV = "MARGIN_KERNEL"
@@ -568,7 +565,7 @@ if nb is not None:
                 c += 3
 
     @nb.njit(cache=True, parallel=True)
-    def _damage_numba(idx, vkey, Gi, thetaT, thetaR, Li, fam, colkey, colkey2, trial0, thresh, cells, sd,
+    def _damage_numba(idx, vkey, Gi, thetaT, Li, fam, colkey, colkey2, trial0, thresh, cells, sd,
                       spacing, extrude, cand, cand_off, pair_ptr, job_p, job_k, job_n, block, all_zero,
                       shortcut, bnn_v, normn_v, mode, out, job_count, union):
         m = thetaT.shape[0]
@@ -613,7 +610,6 @@ if nb is not None:
             res2 = np.empty(block, dtype=np.int64)
             jl = np.empty((3, max(m, 1)), dtype=np.int64)
             gl = np.empty((3, max(m, 1)))
-            blk = np.empty((m if m > WIDE else 0, block))     # gathered theta rows of a block
             last_p = -1
             c0 = c1 = c2 = 0
             bnn = 0.0
@@ -663,18 +659,9 @@ if nb is not None:
                         u = cand[lo + t]
                         tr[t] = u
                         thr[t] = thresh[u]
-                    if m > WIDE:          # many parameters: one contiguous row per trial, then runs
-                        for t in range(n):
-                            u = tr[t]
-                            for j in range(m):
-                                blk[j, t] = thetaR[u, j]
-                        _shared_axis_run(e0, blk, jl, gl, 0, c0, 0, n)
-                        _shared_axis_run(e1, blk, jl, gl, 1, c1, 0, n)
-                        _shared_axis_run(e2, blk, jl, gl, 2, c2, 0, n)
-                    else:
-                        _shared_axis(e0, thetaT, jl, gl, 0, c0, tr, n)
-                        _shared_axis(e1, thetaT, jl, gl, 1, c1, tr, n)
-                        _shared_axis(e2, thetaT, jl, gl, 2, c2, tr, n)
+                    _shared_axis(e0, thetaT, jl, gl, 0, c0, tr, n)
+                    _shared_axis(e1, thetaT, jl, gl, 1, c1, tr, n)
+                    _shared_axis(e2, thetaT, jl, gl, 2, c2, tr, n)
                 if d == 0:
                     _hits(e0, e1, e2, thr, res, n, p0, p1, p2, hi0, hi1, hi2, h0, h1, h2, x0lo, x0hi,
                           x1lo, x1hi, x2lo, x2hi, s0, s1, cel, sdf, all_zero)
@@ -831,7 +818,7 @@ def damage_kernel(idx, vids, Gi, theta, Li, fam, colkey, skey, trial0, thresh, c
     union = np.zeros(T if mode == UNION else 0, dtype=np.uint8)
     bnn, normn = bounds if bounds is not None else (np.zeros(P), np.zeros(P))
     if len(job_p):
-        _damage_numba(idx, vkey, Gi, np.ascontiguousarray(theta.T), theta, Li, fam, colkey, _second_keys(colkey),
+        _damage_numba(idx, vkey, Gi, np.ascontiguousarray(theta.T), Li, fam, colkey, _second_keys(colkey),
                       np.int64(trial0), thresh, cells, sd, spacing, extrude,
                       np.ascontiguousarray(cands.cand, dtype=np.int32), np.ascontiguousarray(cands.off),
                       cands.pair_ptr, job_p, job_k, job_n, np.int64(BLOCK),
