@@ -26,16 +26,25 @@ def plan(case: Path = CASE,
          force: bool = typer.Option(False, "--force", help="Replace a non-empty output folder."),
          quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or summary."),
          method: Optional[str] = typer.Option(None, "--method", help="monte_carlo (default) or analytic "
-                                                                     "(simulation.method).")):
-    """Plan the margins of a case, write outputs and print a summary."""
+                                                                     "(simulation.method)."),
+         jobs: int = typer.Option(1, "--jobs", "-j", min=1, help="Structures grown side by side in worker "
+                                                                 "processes (1: in this process)."),
+         scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Grow the structures on Dask: "
+                                                 "a scheduler address (tcp://host:8786) or local:N.")):
+    """Plan the margins of a case, write outputs and print a summary.
+
+    Structures grow independently: --jobs or --scheduler spread them over processes or a Dask
+    cluster with the very same result."""
+    from margins.engine.distribute import parse_scheduler
     from margins.service import plan_case, prepare
     with guarded():
+        parse_scheduler(scheduler)                      # a bad local:N is refused before any work
         c = prepare(case, output, {"trials": trials, "seed": seed, "method": method}, force)
         for note in c.notes:
             if not quiet:
                 err.print(f"note: {escape(note)}")
         with views.progress(out, quiet) as tick:
-            report = plan_case(c, progress=tick).report
+            report = plan_case(c, progress=tick, workers=jobs, scheduler=scheduler).report
         if not quiet:
             views.summary(out, report, c.output)
     raise typer.Exit(0 if report["all_reached"] else 3)

@@ -38,14 +38,15 @@ def check_case(path: Path) -> tuple[Case, dict, dict]:
 
 
 def plan_case(case: Case | Path | str, output: Path | None = None, overrides: dict | None = None,
-              force: bool = False, progress=None) -> PlanResult:
+              force: bool = False, progress=None, workers: int = 1, scheduler: str | None = None) -> PlanResult:
     """Plan a case and write its outputs into its output folder: a case file's path (prepared
     here, with `output`, `overrides` and `force`), or a case that `prepare` returned (already
     checked; the other arguments are then ignored). The result carries the report
     (`result.report`). `progress(name, iteration,
-    preservation, level)` is called every growth iteration."""
+    preservation, level)` is called every growth iteration. `workers` > 1 or `scheduler`
+    ('local:N', a Dask address) grow the structures side by side (margins.engine.distribute)."""
     if not isinstance(case, Case):
         case = prepare(Path(case), output, overrides, force)
-    result = run_plan(case, progress=progress)
+    result = run_plan(case, progress=progress, workers=workers, scheduler=scheduler)
     write_outputs(result, case.output)
     return result

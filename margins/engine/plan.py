@@ -1,6 +1,7 @@
 """Plan a whole case: one margin per structure, then the combined maps and the trimmed target.
 
-Structures are grown one after another on their own crops (`grow`). The full-grid arrays of the
+Structures are grown on their own crops (`grow`), one after another or side by side
+(margins.engine.distribute). The full-grid arrays of the
 outputs (each margin and thickness map on the CT grid, the combined label map, the trimmed target)
 and the error statistics are derived on first use, so a study that only reads the figures
 (`margin sensitivity`) pays nothing for them.
@@ -17,9 +18,10 @@ import numpy as np
 from margins.case.model import Case, Structure
 from margins.case.settings import Settings
 
+from .distribute import grow_all
 from .errormodel import ErrorModel
 from .errorstats import source_stats
-from .growth import StructureResult, grow, thickness
+from .growth import StructureResult, thickness
 
 
 def error_model(case: Case, keep: list[int] | None = None, settings: Settings | None = None) -> ErrorModel:
@@ -133,13 +135,15 @@ class PlanResult:
 
 
 def run_plan(case: Case, progress=None, model: ErrorModel | None = None,
-             settings: Settings | None = None) -> PlanResult:
+             settings: Settings | None = None, workers: int = 1, scheduler: str | None = None) -> PlanResult:
     """Grow every structure's margin. `model` and `settings` default to the case's (a study passes
-    a variant of the budget or of the settings)."""
+    a variant of the budget or of the settings). `workers` > 1 grows structures side by side in a
+    pool of processes, `scheduler` ('local:N' or a Dask address) on Dask (margins.engine.distribute);
+    the result is the same wherever a structure grew."""
     t0 = time.perf_counter()
     settings = settings or case.settings
     model = model or error_model(case, settings=settings)
-    plans = [StructurePlan(s, grow(s.name, s.mask, case.grid, model, s.levels, settings, case.target, progress),
-                           case.grid, model)
-             for s in case.structures]
+    jobs = [(s.name, s.mask, case.grid, model, s.levels, settings, case.target) for s in case.structures]
+    grown = grow_all(jobs, workers, scheduler, progress, work=[float(s.voxels) for s in case.structures])
+    plans = [StructurePlan(s, r, case.grid, model) for s, r in zip(case.structures, grown)]
     return PlanResult(case, settings, plans, time.perf_counter() - t0)
