@@ -115,7 +115,7 @@ class Phases:
         self.patch(preservation.FailStore, "add", "fail_sets")
         self.patch(preservation.FailStore, "drop", "fail_sets")
         self.patch(montecarlo, "certify", "certification")
-        self.patch(plan, "grow", "growth")
+        self.patch(growth, "grow", "growth")     # looked up by distribute.grow_all at each call
         self.patch(plan, "run_plan", "maps")
 
     def uninstall(self):

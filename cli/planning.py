@@ -39,7 +39,8 @@ def plan(case: Path = CASE,
     from margins.service import plan_case, prepare
     with guarded():
         parse_scheduler(scheduler)                      # a bad local:N is refused before any work
-        c = prepare(case, output, {"trials": trials, "seed": seed, "method": method}, force)
+        c = prepare(case, output, {"trials": trials, "seed": seed, "method": method}, force,
+                    1 if scheduler else jobs)
         for note in c.notes:
             if not quiet:
                 err.print(f"note: {escape(note)}")

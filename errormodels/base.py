@@ -91,6 +91,9 @@ class ErrorSource:
 
     # --- shared part ----------------------------------------------------------------------
     shared_dim: int = 0
+    # True where G(p) and L(p) cost real work per point (an inverse kinematics, a chain of
+    # transforms): the engine then keeps each voxel's form instead of recomputing it per stream.
+    costly_form: bool = False
     has_point_terms: bool = False
     has_boundary_shift: bool = False
 

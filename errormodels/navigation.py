@@ -115,6 +115,7 @@ def principal_axes(displacements: np.ndarray, return_axes: bool = False):
 @register
 class NavigationChain(ErrorSource):
     type_name = "navigation_chain"
+    costly_form = True
     Config = NavigationConfig
 
     def __init__(self, config: NavigationConfig, context):

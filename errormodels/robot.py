@@ -84,6 +84,7 @@ def _vec3(v) -> np.ndarray:
 @register
 class Robot(ErrorSource):
     type_name = "robot"
+    costly_form = True
     Config = RobotConfig
 
     def __init__(self, config: RobotConfig, context):

@@ -19,14 +19,16 @@ from margins.outputs.folder import check_output_folder
 from margins.outputs.write import write_outputs
 
 
-def prepare(path: Path, output: Path | None = None, overrides: dict | None = None, force: bool = False) -> Case:
+def prepare(path: Path, output: Path | None = None, overrides: dict | None = None, force: bool = False,
+            workers: int = 1) -> Case:
     """Load and check a case for planning: its inputs, its settings with `overrides` (e.g.
     {'trials': 5000}), the output folder (`force` replaces a non-empty one) and the memory the
-    plan needs. Raises InputError (nothing written); returns the loaded case."""
+    plan needs (with `workers` structures growing at once). Raises InputError (nothing written);
+    returns the loaded case."""
     case = load_case(path, output=output, overrides=overrides)
     check_output_folder(case.output, case.inputs, force, str(path))
     model = error_model(case)
-    memory.guard(case, model, str(path))
+    memory.guard(case, model, str(path), workers)
     case.notes.extend(linearity.check_case(case, model, str(path)))
     return case
 
@@ -46,7 +48,7 @@ def plan_case(case: Case | Path | str, output: Path | None = None, overrides: di
     preservation, level)` is called every growth iteration. `workers` > 1 or `scheduler`
     ('local:N', a Dask address) grow the structures side by side (margins.engine.distribute)."""
     if not isinstance(case, Case):
-        case = prepare(Path(case), output, overrides, force)
+        case = prepare(Path(case), output, overrides, force, workers)
     result = run_plan(case, progress=progress, workers=workers, scheduler=scheduler)
     write_outputs(result, case.output)
     return result

@@ -30,10 +30,11 @@ OBLIQUE = tuple(np.linalg.qr(np.array([[0.9, -0.3, 0.2], [0.4, 0.8, -0.1], [-0.1
 
 
 def both(model, crop, S, grid, rows, stream, window=None):
-    """failing / counts / union of culled and unculled trial models."""
+    """failing / counts / union of culled and unculled trial models (the unculled one computes
+    every linear form afresh; the culled one keeps them where the budget's form is costly)."""
     out = []
     for cull in (True, False):
-        tm = TrialModel(model, crop, S, grid, cull=cull)
+        tm = TrialModel(model, crop, S, grid, cull=cull, form_cache_bytes=None if cull else 0)
         out.append((tm.failing(rows, stream, window), tm.counts(rows, stream, window),
                     tm.union_failures(rows, stream, window), tm))
     return out
@@ -78,6 +79,31 @@ def test_culled_fail_sets_equal_unculled_bit_for_bit(budget):
     assert_same(culled, plain)
     assert 0 < len(culled[0][1]) < 0.5 * len(rows) * 1500          # some, not most, pairs fail
     assert_same(*both(model, crop, S, grid, rows[::3], stream, (517, 1400)))   # a window of trials
+
+
+def test_kept_linear_forms_change_no_answer():
+    """The robot's forms kept for part of the voxels (a small cap), the voxels asked in another
+    order and batch: the same failing trials as forms computed afresh every time."""
+    grid = synth.cube_grid((24, 24, 24), (0.25, 0.25, 0.25))
+    mask = synth.sphere(grid, 1.0)
+    cfg = synth.preset_source("robot")
+    cfg.pop("force_from_density", None)
+    model = ErrorModel([Robot(RobotConfig(**cfg), SourceContext(grid)), synth.gaussian(0.05, "per_point", grid)],
+                       seed=2)
+    assert model.costly_form
+    crop = make_crop(mask, grid, 1.5)
+    S = mask[crop.slices]
+    rows = np.argwhere(~S & (cells.signed_distance(S, crop.grid.spacing) < 1.2))
+    stream = model.stream("stop", 800)
+    fresh = TrialModel(model, crop, S, grid, form_cache_bytes=0)
+    kept = TrialModel(model, crop, S, grid, form_cache_bytes=300 * (24 * (model.shared_dim + len(model.fam)) + 4))
+    assert kept.form.on and kept.form.cap == 300 < len(rows)
+    want = fresh.failing(rows, stream)
+    kept.counts(rows[::-2], stream)                      # fills the cache with other batches
+    assert kept.form.n == 300
+    got = kept.failing(rows, stream)
+    assert np.array_equal(want[0], got[0]) and np.array_equal(want[1], got[1]) and len(want[1]) > 0
+    assert np.array_equal(fresh.counts(rows[5:], stream), kept.counts(rows[5:], stream))
 
 
 def test_culled_equals_unculled_on_the_sample_with_the_preset():

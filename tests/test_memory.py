@@ -43,6 +43,16 @@ print(status('VmHWM:') - before)
     assert r.returncode == 0, r.stderr
     assert int(r.stdout.strip().splitlines()[-1]) < a["bytes"]
 
+
+def test_structures_growing_at_once_add_their_shares(tmp_path):
+    case = load_case(ck.write_case(tmp_path, structures=[
+        {"name": "nerve", "label": ck.SPHERE_LABEL, "preservation": 0.9},
+        {"name": "block", "label": ck.TARGET_LABEL, "preservation": 0.9}], target=False))
+    one, two = (memory.estimate(case, error_model(case), workers=w) for w in (1, 2))
+    shares = sorted(one["per_structure"].values())
+    assert two["bytes"] - one["bytes"] == shares[0] + memory.WORKER_BYTES + 2 * 2 * case.grid.n_voxels
+    assert memory.estimate(case, error_model(case), workers=8)["bytes"] == two["bytes"]   # two structures
+
 def test_plan_refuses_when_memory_is_short(tmp_path, monkeypatch):
     case = ck.write_case(tmp_path)
     monkeypatch.setenv("MARGIN_MEMORY_LIMIT_GB", "0.001")

@@ -70,6 +70,15 @@ class ErrorModel:
         return Stream(name, round_, n_trials, np.ascontiguousarray(theta), self.burr + shift,
                       streams.stream_key(self.seed, name, round_))
 
+    @property
+    def shared_dim(self) -> int:
+        return sum(s.shared_dim for s in self.sources)
+
+    @property
+    def costly_form(self) -> bool:
+        """Some source's linear form costs real work per point (errormodels.base.ErrorSource)."""
+        return any(s.costly_form for s in self.sources)
+
     def shared_form(self, points: np.ndarray) -> np.ndarray:
         """G (P,3,m) in physical mm: the shared sensitivity of every source, concatenated."""
         gs = [s.shared_sensitivity(points) for s in self.sources if s.shared_dim]

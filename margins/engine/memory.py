@@ -25,13 +25,14 @@ from .growth import structure_reach
 from .montecarlo import MonteCarloScorer
 from .region import make_crop
 from .shell import structure_element
-from .trial import CHUNK_PAIRS, CHUNK_VOXELS
+from .trial import CHUNK_PAIRS, CHUNK_VOXELS, FORM_CACHE_BYTES
 
 # sd (8), cells + occupied + band + shell + region (5), risk (8), fail-store slot (8), the
 # distance transforms of the cell distance and of the thickness map with its indices (~45)
 CROP_BYTES_PER_VOXEL = 80
 KEPT_BYTES_PER_VOXEL = 96      # a kept voxel's slot: index, flag, start and length per window
 TABLE_BYTES_PER_TRIAL = 12     # culling tables: two float32 keys and an int32 trial per tile
+WORKER_BYTES = 350 * 2 ** 20   # a worker process's interpreter, libraries and loaded kernels
 
 
 def available_bytes() -> int:
@@ -48,8 +49,9 @@ def available_bytes() -> int:
     return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
 
 
-def estimate(case: Case, model) -> dict:
-    """Estimated peak bytes of the plan, with the largest structure's share."""
+def estimate(case: Case, model, workers: int = 1) -> dict:
+    """Estimated peak bytes of the plan, with each structure's share. With `workers` > 1 the
+    largest structures grow at once, each in its own process."""
     st = case.settings
     base = case.image.nbytes + sum(s.mask.nbytes for s in case.structures) * 2
     if case.target is not None:
@@ -73,21 +75,27 @@ def estimate(case: Case, model) -> dict:
         tables = tiles * TABLE_BYTES_PER_TRIAL * (2 * st.trials + n_valid)
         draws = (2 * st.trials + n_valid) * (m + 2) * 8
         scratch = CHUNK_PAIRS * 9 + CHUNK_VOXELS * max(st.trials, n_valid) * 4 + CHUNK_VOXELS * 3 * (m + 32) * 8 * 2
-        per_structure[s.name] = n_crop * CROP_BYTES_PER_VOXEL + kept + prefix + tables + draws + scratch
+        forms = (min(FORM_CACHE_BYTES, int(band.sum()) * (24 * (m + len(model.fam)) + 4)) + 4 * n_crop
+                 if model.costly_form else 0)            # trial.FormCache
+        per_structure[s.name] = n_crop * CROP_BYTES_PER_VOXEL + kept + prefix + tables + draws + scratch + forms
     outputs = case.grid.n_voxels * (len(case.structures) * 5 + 6)
-    peak = base + max(per_structure.values()) + outputs
+    at_once = sorted(per_structure.values(), reverse=True)[:max(1, workers)]
+    # a worker holds its structure's mask, the target and its result besides its share
+    extra = (len(at_once) - 1) * WORKER_BYTES + (len(at_once) > 1) * len(at_once) * 2 * case.grid.n_voxels
+    peak = base + sum(at_once) + outputs + extra
     return {"bytes": int(peak), "per_structure": per_structure, "available": available_bytes()}
 
 
-def guard(case: Case, model, source: str) -> dict:
+def guard(case: Case, model, source: str, workers: int = 1) -> dict:
     """Raise InputError with a hint when the estimated peak exceeds 90 % of what is available."""
-    est = estimate(case, model)
+    est = estimate(case, model, workers)
     if est["bytes"] > 0.9 * est["available"]:
         worst = max(est["per_structure"], key=est["per_structure"].get)
         raise InputError(source, f"the plan needs about {est['bytes'] / 2**30:.2f} GB of memory but "
                                  f"{est['available'] / 2**30:.2f} GB are available (largest: structure "
                                  f"'{worst}'); use fewer trials (--trials), fewer validation_trials, "
-                                 "crop the images to the region of surgery, or `region: target`",
+                                 "crop the images to the region of surgery, or `region: target`"
+                                 + (", or fewer --jobs" if workers > 1 else ""),
                          "simulation.trials")
     return est
 

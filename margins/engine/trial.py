@@ -20,12 +20,59 @@ from .kernel import COUNTS, PAIRS, UNION, damage_kernel, voxel_keys
 
 CHUNK_VOXELS = 2048          # voxels per linear form and candidate selection (lists <= 4 x 2048 x T bytes)
 CHUNK_PAIRS = 16_000_000     # candidate pairs per kernel call (~150 MB of scratch)
+FORM_CACHE_BYTES = 1 << 30   # per structure: voxels' linear forms kept for a costly budget
+
+
+class FormCache:
+    """Each crop voxel's linear form (G, L) in mm, computed once for a budget whose form is
+    costly (the robot's inverse kinematics per point): a voxel is evaluated on stream A, on B's
+    growing prefix and on every certification round, with the same form. Up to `cap_bytes`;
+    beyond, forms are computed each time. A point's form does not depend on the other points
+    of its batch, so the answer is the same with or without the cache (tests/test_culling.py)."""
+
+    def __init__(self, model: ErrorModel, crop_grid, shape, cap_bytes: int = FORM_CACHE_BYTES):
+        self.model, self.grid = model, crop_grid
+        self.m, self.d = model.shared_dim, len(model.fam)
+        self.on = model.costly_form and cap_bytes > 0
+        self.slot = np.full(int(np.prod(shape)) if self.on else 0, -1, dtype=np.int32)
+        self.cap = cap_bytes // (24 * (self.m + self.d) + 4) if self.on else 0
+        self.G = np.empty((0, 3, self.m))
+        self.L = np.empty((0, 3, self.d))
+        self.n = 0
+
+    def __call__(self, rows: np.ndarray, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if not self.on:
+            return self.model.linear_form(self.grid.index_to_physical(rows))
+        slot = self.slot[flat]
+        miss = np.flatnonzero(slot < 0)
+        G = np.empty((len(rows), 3, self.m))
+        L = np.empty((len(rows), 3, self.d))
+        hit = slot >= 0
+        G[hit], L[hit] = self.G[slot[hit]], self.L[slot[hit]]
+        if len(miss):
+            Gm, Lm = self.model.linear_form(self.grid.index_to_physical(rows[miss]))
+            G[miss], L[miss] = Gm, Lm
+            room = min(len(miss), self.cap - self.n)
+            if room > 0:
+                self._store(flat[miss[:room]], Gm[:room], Lm[:room])
+        return G, L
+
+    def _store(self, flat: np.ndarray, G: np.ndarray, L: np.ndarray) -> None:
+        need = self.n + len(flat)
+        if need > len(self.G):                      # grow by doubling, up to the cap
+            size = min(self.cap, max(need, 2 * len(self.G), 1024))
+            self.G = np.concatenate([self.G[:self.n], np.empty((size - self.n, 3, self.m))])
+            self.L = np.concatenate([self.L[:self.n], np.empty((size - self.n, 3, self.d))])
+        self.G[self.n:need], self.L[self.n:need] = G, L
+        self.slot[flat] = np.arange(self.n, need, dtype=np.int32)
+        self.n = need
 
 
 class TrialModel:
     """The error model bound to one structure's crop: failing trials of voxels, per stream."""
 
-    def __init__(self, model: ErrorModel, crop, structure: np.ndarray, image_grid, cull: bool = True):
+    def __init__(self, model: ErrorModel, crop, structure: np.ndarray, image_grid, cull: bool = True,
+                 form_cache_bytes: int | None = None):
         self.model = model
         self.crop = crop
         self.grid = image_grid
@@ -39,6 +86,8 @@ class TrialModel:
         self.evaluations = 0          # candidate pairs run through the kernel
         self.culled = 0               # pairs left out as provably safe
         self._bounds: dict = {}
+        self.form = FormCache(model, crop.grid, structure.shape,
+                              FORM_CACHE_BYTES if form_cache_bytes is None else form_cache_bytes)
 
     def voxel_ids(self, crop_idx: np.ndarray) -> np.ndarray:
         return self.grid.linear_ids(np.asarray(crop_idx) + self.crop.lo)
@@ -61,7 +110,7 @@ class TrialModel:
         crop_idx = np.asarray(crop_idx, dtype=np.int64).reshape(-1, 3)
         for v0 in range(0, len(crop_idx), CHUNK_VOXELS):
             rows = crop_idx[v0:v0 + CHUNK_VOXELS]
-            G, L = self.model.linear_form(self.crop.grid.index_to_physical(rows))
+            G, L = self.form(rows, np.ravel_multi_index(tuple(rows.T), self.sd.shape))
             vids = self.voxel_ids(rows)
             Gi, Li = np.ascontiguousarray(self.minv @ G), np.ascontiguousarray(self.minv @ L)
             bnn, normn, n_normal = culling.point_parts(L, self.model.fam)
