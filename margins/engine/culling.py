@@ -277,7 +277,7 @@ if nb is not None:
     @nb.njit(cache=True)
     def _voxel_candidates(p, pos, room, loose, normal, delta, keys_sorted, order, keys_trial, n32, n_max, T,
                           a, b, vkey, nkeys, trial0, L, dest, key, dn, tnum, keep, r2, hb):
-        """Candidates of voxel p, written into dest (None: only counted); their number."""
+        """Candidates of voxel p written into dest (room for the most it can have); their number."""
         base = pos[p] * T
         width = b - a
         k = 0
@@ -291,8 +291,7 @@ if nb is not None:
                 _keep_block(key, dn, tnum, n, room[p], loose[p], normal[p], vkey[p], nkeys, keep, r2, hb)
                 for t in range(n):
                     if keep[t] != 0:
-                        if dest.shape[0] > 0:
-                            dest[k] = t0 + t - a
+                        dest[k] = t0 + t - a
                         k += 1
         else:                                # the prefix of the sorted keys
             for j0 in range(0, L, SEL_BLOCK):
@@ -307,28 +306,22 @@ if nb is not None:
                 _keep_block(key, dn, tnum, n, room[p], loose[p], normal[p], vkey[p], nkeys, keep, r2, hb)
                 for t in range(n):
                     if keep[t] != 0:
-                        if dest.shape[0] > 0:
-                            dest[k] = tnum[t] - trial0 - a
+                        dest[k] = tnum[t] - trial0 - a
                         k += 1
-            if dest.shape[0] > 0:
-                dest[:k] = np.sort(dest[:k])
+            dest[:k] = np.sort(dest[:k])
         return k
 
     @nb.njit(cache=True, parallel=True)
     def _select_nb(pos, room, loose, normal, delta, keys_sorted, order, keys_trial, n32, n_max, T, a, b,
                    vkey, nkeys, trial0):
+        """One pass over each voxel's pairs: candidates written at an upper bound of their number
+        (the window, or the sorted prefix), then packed."""
         P = pos.shape[0]
         width = b - a
         count = np.zeros(P, dtype=np.int64)
         prefix = np.zeros(P, dtype=np.int64)
-        none = np.zeros(0, dtype=np.int32)
+        room_ub = np.zeros(P, dtype=np.int64)
         for p in nb.prange(P):
-            key = np.empty(SEL_BLOCK)
-            dn = np.empty(SEL_BLOCK)
-            tnum = np.empty(SEL_BLOCK, dtype=np.int64)
-            keep = np.empty(SEL_BLOCK, dtype=np.int64)
-            r2 = np.empty(SEL_BLOCK)
-            hb = np.empty(SEL_BLOCK, dtype=np.uint64)
             base = pos[p] * T
             L = _count_prefix(keys_sorted, base, T, loose[p] - delta[p] * n_max)
             if 4 * L > 3 * T and room[p] - delta[p] * n_max <= np.float64(keys_sorted[base + T - 1]):
@@ -336,9 +329,23 @@ if nb is not None:
                 prefix[p] = -1
             else:
                 prefix[p] = L
-                count[p] = _voxel_candidates(p, pos, room, loose, normal, delta, keys_sorted, order,
-                                             keys_trial, n32, n_max, T, a, b, vkey, nkeys, trial0, L, none,
-                                             key, dn, tnum, keep, r2, hb)
+                room_ub[p] = width if L > width // 8 else min(L, width)
+        start = np.zeros(P + 1, dtype=np.int64)
+        for p in range(P):
+            start[p + 1] = start[p] + room_ub[p]
+        tmp = np.empty(start[P], dtype=np.int32)
+        for p in nb.prange(P):
+            if room_ub[p] == 0:
+                continue
+            key = np.empty(SEL_BLOCK)
+            dn = np.empty(SEL_BLOCK)
+            tnum = np.empty(SEL_BLOCK, dtype=np.int64)
+            keep = np.empty(SEL_BLOCK, dtype=np.int64)
+            r2 = np.empty(SEL_BLOCK)
+            hb = np.empty(SEL_BLOCK, dtype=np.uint64)
+            count[p] = _voxel_candidates(p, pos, room, loose, normal, delta, keys_sorted, order, keys_trial,
+                                         n32, n_max, T, a, b, vkey, nkeys, trial0, prefix[p],
+                                         tmp[start[p]:start[p + 1]], key, dn, tnum, keep, r2, hb)
         off = np.full(P, -1, dtype=np.int64)
         n = 0
         for p in range(P):
@@ -347,17 +354,9 @@ if nb is not None:
                 n += count[p]
         cand = np.empty(n, dtype=np.int32)
         for p in nb.prange(P):
-            if off[p] < 0 or count[p] == 0:
-                continue
-            key = np.empty(SEL_BLOCK)
-            dn = np.empty(SEL_BLOCK)
-            tnum = np.empty(SEL_BLOCK, dtype=np.int64)
-            keep = np.empty(SEL_BLOCK, dtype=np.int64)
-            r2 = np.empty(SEL_BLOCK)
-            hb = np.empty(SEL_BLOCK, dtype=np.uint64)
-            _voxel_candidates(p, pos, room, loose, normal, delta, keys_sorted, order, keys_trial, n32, n_max,
-                              T, a, b, vkey, nkeys, trial0, prefix[p], cand[off[p]:off[p] + count[p]],
-                              key, dn, tnum, keep, r2, hb)
+            if off[p] >= 0:
+                for j in range(count[p]):
+                    cand[off[p] + j] = tmp[start[p] + j]
         return count, off, cand
 
     @nb.njit(cache=True, parallel=True)
