@@ -41,6 +41,10 @@ from margins.engine.plan import run_plan
 
 runner = CliRunner()
 MAIN = "from cli.app import main; main()"
+# As started from a terminal, where Ctrl-C reaches the process: a test run started as a
+# background job of a non-interactive shell (CI scripts, `cmd &`) inherits SIGINT ignored, and
+# Python keeps an ignored SIGINT ignored in the child (POSIX), so the plan could not be interrupted.
+MAIN_AT_TERMINAL = "import signal; signal.signal(signal.SIGINT, signal.default_int_handler); " + MAIN
 IDENTITY = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
 IMAGES_TWO = {"margin_nerve.nii.gz", "thickness_nerve.nii.gz", "margin_sinus.nii.gz",
               "thickness_sinus.nii.gz", "margins.nii.gz", "target_trimmed.nii.gz",
@@ -118,7 +122,7 @@ def write_big_case(folder: Path, n: int = 60) -> Path:
 def start_plan(case: Path, out: Path) -> tuple[subprocess.Popen, list]:
     """Start `margin plan` with rich's live progress forced on (so stdout shows the iterations)."""
     env = dict(os.environ, TTY_INTERACTIVE="1", TTY_COMPATIBLE="1", COLUMNS="120")
-    proc = subprocess.Popen([sys.executable, "-c", MAIN, "plan", str(case), "-o", str(out)],
+    proc = subprocess.Popen([sys.executable, "-c", MAIN_AT_TERMINAL, "plan", str(case), "-o", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
     buf: list = [b""]
 
