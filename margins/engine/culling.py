@@ -320,7 +320,7 @@ if nb is not None:
         width = b - a
         count = np.zeros(P, dtype=np.int64)
         prefix = np.zeros(P, dtype=np.int64)
-        room_ub = np.zeros(P, dtype=np.int64)
+        most = np.zeros(P, dtype=np.int64)          # at most this many candidates per voxel
         for p in nb.prange(P):
             base = pos[p] * T
             L = _count_prefix(keys_sorted, base, T, loose[p] - delta[p] * n_max)
@@ -329,13 +329,13 @@ if nb is not None:
                 prefix[p] = -1
             else:
                 prefix[p] = L
-                room_ub[p] = width if L > width // 8 else min(L, width)
+                most[p] = width if L > width // 8 else min(L, width)
         start = np.zeros(P + 1, dtype=np.int64)
         for p in range(P):
-            start[p + 1] = start[p] + room_ub[p]
+            start[p + 1] = start[p] + most[p]
         tmp = np.empty(start[P], dtype=np.int32)
         for p in nb.prange(P):
-            if room_ub[p] == 0:
+            if most[p] == 0:
                 continue
             key = np.empty(SEL_BLOCK)
             dn = np.empty(SEL_BLOCK)

@@ -56,7 +56,7 @@ def estimate(case: Case, model, workers: int = 1) -> dict:
     base = case.image.nbytes + sum(s.mask.nbytes for s in case.structures) * 2
     if case.target is not None:
         base += case.target.nbytes * 3
-    m = sum(s.shared_dim for s in model.sources)
+    m = model.shared_dim
     per_structure = {}
     for s in case.structures:
         reach = structure_reach(s.mask, case.grid, model, st)

@@ -144,6 +144,8 @@ def run_plan(case: Case, progress=None, model: ErrorModel | None = None,
     settings = settings or case.settings
     model = model or error_model(case, settings=settings)
     jobs = [(s.name, s.mask, case.grid, model, s.levels, settings, case.target) for s in case.structures]
-    grown = grow_all(jobs, workers, scheduler, progress, work=[float(s.voxels) for s in case.structures])
+    apart = workers > 1 or scheduler is not None        # only then does the order of submission matter
+    grown = grow_all(jobs, workers, scheduler, progress,
+                     work=[float(s.voxels) for s in case.structures] if apart else None)
     plans = [StructurePlan(s, r, case.grid, model) for s, r in zip(case.structures, grown)]
     return PlanResult(case, settings, plans, time.perf_counter() - t0)
