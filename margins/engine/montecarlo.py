@@ -91,6 +91,15 @@ class BandScorer:
     def evaluations(self) -> int:
         return self.tm.evaluations
 
+    def passes(self, preservation: float, level: float, n_valid: int) -> bool:
+        """The consult rule: `preservation` reaches the level and, with certification on, an
+        independent sample of C's size (`n_valid`) at that rate would certify at the next round's
+        confidence."""
+        if preservation < level:
+            return False
+        c = round_confidence(self.settings.confidence, self.rounds + 1)
+        return not self.settings.certify or lower_bound(round(preservation * n_valid), n_valid, c) >= level
+
 
 class MonteCarloScorer(BandScorer):
     """Risk and preservation from Monte Carlo trials: rank on stream A, decide on stream B.
@@ -177,18 +186,11 @@ class MonteCarloScorer(BandScorer):
         construction: a diagnostic, decides nothing)."""
         return 1.0 - float(np.count_nonzero(self.tm.union_failures(shell, self.sA))) / self.sA.n_trials
 
-    def _passes(self, level: float, n_valid: int) -> bool:
-        if self.preservation < level:
-            return False
-        c = round_confidence(self.settings.confidence, self.rounds + 1)
-        return (not self.settings.certify
-                or lower_bound(round(self.preservation * n_valid), n_valid, c) >= level)
-
     def ready(self, level: float, n_valid: int) -> bool:
         """Consult C when B over the band reaches the level and a sample of C's size at B's rate
         would certify. Both tests increase with B, so failing them at an upper bound of B (the
         shell alone, a prefix of the trials) decides for all of B."""
-        while self._passes(level, n_valid):
+        while self.passes(self.preservation, level, n_valid):
             if not self.band_kept:
                 self.include_band()
             elif self.w < len(self.windows):
