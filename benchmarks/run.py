@@ -22,6 +22,9 @@ Sections
 * ``kernel``: `margins.engine.kernel.damage_kernel` alone on a synthetic crop (10 000 voxels x 3 200
   trials), shared-only, shared + per-point Gaussian 3-D + uniform 3-D, and with a sphere family,
   for the numba kernel and the numpy fallback.
+* ``versus``: `margin plan` as a user runs it (whole process) on issue 15's small sphere (1 mm,
+  0.1 mm voxels, 10 000 trials), with the numba kernels and with the numpy fallback
+  (MARGIN_KERNEL=numpy), side by side (benchmarks/versus.py).
 * ``scaling``: failing-trial sets of a shell (`TrialModel.failing`) with the voxels doubled at
   fixed trials and the trials doubled at fixed voxels (up to 10^5 trials), with time, evaluations
   per second and the peak of traced (numpy) memory.
@@ -151,7 +154,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.split("\n\n")[0])
     ap.add_argument("--cases", default=",".join(c for c in CASES if c not in FINE),
                     help="comma-separated cases (%(default)s; also: " + ", ".join(FINE) + ", at 0.1 mm)")
-    ap.add_argument("--only", choices=("cases", "kernel", "scaling"), action="append",
+    ap.add_argument("--only", choices=("cases", "kernel", "scaling", "versus"), action="append",
                     help="run only these sections (repeatable); default all")
     ap.add_argument("--repeat", type=int, default=3, help="runs per case, the best is reported")
     ap.add_argument("--trials", type=int, default=None, help="override the cases' trial count")
@@ -185,6 +188,11 @@ def main(argv=None) -> int:
         result["kernel"] = _spawn("kernel", args, args.repeat)
     if "scaling" in sections:
         result["scaling"] = _spawn("scaling", args, args.repeat)
+    if "versus" in sections:
+        from benchmarks.versus import run_versus
+        result["versus"] = run_versus()
+        print(f"  versus: numba {result['versus']['runs'][0]['wall_s']} s, numpy "
+              f"{result['versus']['runs'][1]['wall_s']} s wall: {result['versus']['speedup_wall']}x", file=sys.stderr)
     text = json.dumps(result, indent=1)
     if args.json:
         args.json.write_text(text)

@@ -18,7 +18,7 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
                   help="Statistically safe margins around vital anatomy for image-guided robotic surgery.")
 
 for command in (planning.plan, planning.check, planning.errors, characterise.tre, characterise.scanner,
-                characterise.phantom, sensitivity.sensitivity, studies.batch, studies.sweep):
+                characterise.phantom, characterise.fiducials, sensitivity.sensitivity, studies.batch, studies.sweep):
     app.command()(command)
 
 

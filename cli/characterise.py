@@ -1,5 +1,5 @@
-"""`margin tre`, `margin scanner` and `margin phantom`: parse, call margins.characterise, print
-(rich tables, or JSON with --json)."""
+"""`margin tre`, `margin scanner`, `margin phantom` and `margin fiducials`: parse, call
+margins.characterise, print (rich tables, or JSON with --json)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from rich.table import Table
 
 from margins.core.exceptions import InputError
 
-from .console import fail, guarded, out
+from .console import guarded, out
 
 
 def _num(v: float, digits: int = 4) -> str:
@@ -21,9 +21,9 @@ def _num(v: float, digits: int = 4) -> str:
 
 
 def tre(
-    fiducials: Path = typer.Argument(..., help="CSV of fiducial positions (x,y,z mm[, name])."),
+    fiducials: Path = typer.Argument(..., help="Fiducial positions: CSV (x,y,z mm[, name]) or 3D Slicer markups (.mrk.json, .fcsv)."),
     fle_rms: float = typer.Option(..., "--fle-rms", min=0.0, help="RMS fiducial localisation error, mm (isotropic)."),
-    targets: Path = typer.Option(..., "--targets", help="CSV of target points (x,y,z mm[, name])."),
+    targets: Path = typer.Option(..., "--targets", help="Target points: CSV (x,y,z mm[, name]) or 3D Slicer markups (.mrk.json, .fcsv)."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
     simulate: int = typer.Option(0, "--simulate", min=0, help="Also simulate N rigid registrations (Monte Carlo)."),
     seed: int = typer.Option(0, "--seed", help="Random seed of --simulate."),
@@ -57,17 +57,17 @@ def tre(
 
 
 def scanner(
-    phantom: Path = typer.Argument(..., help="CSV of the phantom's known sphere centres."),
-    scans: List[Path] = typer.Argument(..., help="CSVs of the localised centres, one per scan, same row order."),
+    phantom: Path = typer.Argument(..., help="The phantom's known sphere centres: CSV or 3D Slicer markups."),
+    scans: List[Path] = typer.Argument(..., help="The localised centres, one point file per scan (CSV or markups), same order."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of tables."),
     budget_out: Optional[Path] = typer.Option(None, "--budget-out", help="Write an image_distortion budget snippet (YAML)."),
 ):
     """Scanner geometric fidelity from phantom scans (Dillon et al. 2016, appendix A)."""
     from margins.characterise.scanner import scanner_report, write_budget_snippet
-    from margins.core.points import read_points_csv
+    from margins.core.points import read_points
     with guarded():
-        _, x = read_points_csv(phantom)
-        ys = [read_points_csv(p)[1] for p in scans]
+        _, x = read_points(phantom)
+        ys = [read_points(p)[1] for p in scans]
         rep = scanner_report(x, ys, [str(p) for p in scans], str(phantom))
         if budget_out is not None:
             write_budget_snippet(rep, phantom, scans, budget_out)
@@ -93,14 +93,52 @@ def scanner(
 
 
 def phantom(
-    csv_out: Path = typer.Argument(..., metavar="OUT", help="CSV to write (name,x,y,z)."),
+    csv_out: Path = typer.Argument(..., metavar="OUT", help="File to write: .csv (name,x,y,z) or .mrk.json (a 3D Slicer point list)."),
 ):
     """Write the sphere layout of Dillon et al.'s phantom (4 x 4 x 4 spheres, centred)."""
     from margins.characterise.scanner import phantom_points
-    from margins.core.points import write_points_csv
+    from margins.core.points import write_points
     names, pts = phantom_points()
-    try:
-        write_points_csv(csv_out, pts, names)
-    except OSError as exc:
-        fail(InputError(csv_out, f"cannot write: {exc.strerror or exc}"))
+    with guarded():
+        try:
+            write_points(csv_out, pts, names)
+        except OSError as exc:
+            raise InputError(csv_out, f"cannot write: {exc.strerror or exc}") from None
     typer.echo(f"{len(pts)} phantom points written to {csv_out}")
+
+
+def fiducials(
+    labels: Path = typer.Argument(..., help="Label map (NIfTI, NRRD, ... or a DICOM series folder)."),
+    label: int = typer.Option(..., "--label", help="Label value of the fiducials: each connected piece is one."),
+    count: Optional[int] = typer.Option(None, "--count", min=1, help="Refuse unless exactly this many are found."),
+    min_voxels: int = typer.Option(1, "--min-voxels", min=1, help="Refuse a piece smaller than this (a speck)."),
+    output: Optional[Path] = typer.Option(None, "--output", "-o", help="Write the centroids: .mrk.json (a 3D "
+                                                                        "Slicer point list) or .csv."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+):
+    """Fiducial centroids (mm, LPS) from a label of a label map, each connected piece one fiducial."""
+    from margins.characterise.fiducials import label_centroids
+    from margins.core.points import write_points
+    from margins.io.images import read_image
+    with guarded():
+        array, grid = read_image(labels, "label map", str(labels))
+        names, pts, sizes = label_centroids(array, grid, label, str(labels), count, min_voxels)
+        if output is not None:
+            try:
+                write_points(output, pts, names)
+            except OSError as exc:
+                raise InputError(output, f"cannot write: {exc.strerror or exc}") from None
+    doc = {"labels": str(labels), "label": label, "fiducials": [
+        {"name": n, "point_mm": p.tolist(), "voxels": s} for n, p, s in zip(names, pts, sizes)],
+        "output": None if output is None else str(output)}
+    if as_json:
+        typer.echo(json.dumps(doc, indent=2))
+        return
+    t = Table(title=f"{len(names)} fiducial(s), label {label} of {labels}")
+    for col in ("name", "x mm", "y mm", "z mm", "voxels"):
+        t.add_column(col, justify="left" if col == "name" else "right")
+    for n, p, s in zip(names, pts, sizes):
+        t.add_row(n, *(f"{v:.3f}" for v in p), str(s))
+    out.print(t)
+    if output is not None:
+        out.print(f"written: {output}")

@@ -34,7 +34,7 @@ import numpy as np
 from pydantic import field_validator, model_validator
 
 from margins.core.exceptions import InputError
-from margins.core.points import read_points_csv
+from margins.core.points import read_points
 from margins.core.pointreg import check_fiducials, psd_factor, registration_errors, tre_covariance
 
 from .base import ErrorSource, PointTerm, SourceConfig, register
@@ -63,10 +63,10 @@ def check_matrix(value, key: str, *, symmetric: bool = False, nonneg: bool = Fal
 
 
 def resolve_points(value, base_dir: Path) -> tuple[np.ndarray, str | None]:
-    """Points given inline, or a CSV path relative to the budget's folder: (array, csv path or None)."""
+    """Points given inline, or a point file (CSV, 3D Slicer .mrk.json or .fcsv) relative to the budget's folder: (array, its path or None)."""
     if isinstance(value, str):
         path = Path(base_dir) / value
-        return read_points_csv(path)[1], str(path)
+        return read_points(path)[1], str(path)
     return np.asarray(value, dtype=float), None
 
 

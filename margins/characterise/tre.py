@@ -12,16 +12,16 @@ import numpy as np
 from margins.case.schema import load_yaml
 from margins.core import pointreg
 from margins.core.exceptions import InputError
-from margins.core.points import read_points_csv
+from margins.core.points import read_points
 from margins.io.images import grid_of, read_sitk, write_image
 
 
 def tre_report(fid_path: Path, fle_rms: float, targets_path: Path, simulate: int = 0,
                seed: int = 0) -> dict:
     """The JSON document of `margin tre`: predicted (and, with `simulate`, simulated) RMS TRE."""
-    _, fid = read_points_csv(fid_path)
+    _, fid = read_points(fid_path)
     fid = pointreg.check_fiducials(fid, str(fid_path))
-    names, tg = read_points_csv(targets_path)
+    names, tg = read_points(targets_path)
     pred = pointreg.predict_tre_rms(fid, fle_rms, tg)
     sim = (pointreg.simulate_tre_rms(fid, fle_rms, tg, simulate, np.random.default_rng(seed))
            if simulate else [None] * len(tg))
@@ -45,7 +45,7 @@ def tre_field(grid, fiducials: np.ndarray, fle_rms: float, chunk: int = 1 << 20)
     return out.reshape(grid.size)
 
 
-def write_tre_map(case_path: Path, fiducials_csv: Path, fle_rms: float, output: Path) -> Path:
+def write_tre_map(case_path: Path, fiducials_path: Path, fle_rms: float, output: Path) -> Path:
     """Write the map on the CT grid of `case_path` (only its `image` is read), atomically."""
     case_path = Path(case_path)
     data = load_yaml(case_path, "case file")
@@ -54,8 +54,8 @@ def write_tre_map(case_path: Path, fiducials_csv: Path, fle_rms: float, output: 
     image = Path(data["image"])
     image = image if image.is_absolute() else case_path.parent / image
     grid = grid_of(read_sitk(image, "CT image", f"{case_path}: image"))
-    _, fid = read_points_csv(fiducials_csv)
-    fid = pointreg.check_fiducials(fid, str(fiducials_csv))
+    _, fid = read_points(fiducials_path)
+    fid = pointreg.check_fiducials(fid, str(fiducials_path))
     output = Path(output)
     tmp = output.with_name(f".{output.name}.tmp-{os.getpid()}.nii.gz")
     try:

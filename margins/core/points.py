@@ -1,4 +1,5 @@
-"""Point files: named 3-D points (mm, the CT's physical frame) read and written as CSV.
+"""Point files: named 3-D points (mm, the CT's physical frame, LPS) read and written as CSV or as
+3D Slicer markups (`.mrk.json`, `.fcsv`; margins.core.markups), chosen by the file's suffix.
 
 A CSV has a header row with columns x, y, z and optionally name (case-insensitive); every problem
 is an `InputError` naming the file and, for a bad row, its line.
@@ -13,6 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from .exceptions import InputError
+from .markups import read_fcsv, read_mrk_json, read_text, write_mrk_json
+
+SUFFIXES = (".csv", ".mrk.json", ".fcsv")
 
 
 def read_points_csv(path) -> tuple[list[str], np.ndarray]:
@@ -22,12 +26,7 @@ def read_points_csv(path) -> tuple[list[str], np.ndarray]:
     named by their row number ("1", "2", ...). Every problem is an InputError naming the file and,
     for a bad row, its line."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise InputError(path, "file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(path, f"cannot read: {exc}") from None
+    text = read_text(path)
     rows = [(i, row) for i, row in enumerate(csv.reader(text.splitlines()), start=1)
             if any(cell.strip() for cell in row)]
     if not rows:
@@ -72,3 +71,27 @@ def write_points_csv(path, points, names=None) -> None:
         w.writerow(["name", "x", "y", "z"])
         for name, p in zip(names, points):
             w.writerow([name] + [repr(float(v)) for v in p])
+
+
+def _kind(path: Path) -> str:
+    name = path.name.lower()
+    for suffix in SUFFIXES:
+        if name.endswith(suffix):
+            return suffix
+    raise InputError(path, f"unknown point file type: expected {', '.join(SUFFIXES)}")
+
+
+def read_points(path) -> tuple[list[str], np.ndarray]:
+    """Names and (N, 3) LPS points (mm) of a point file: CSV (`read_points_csv`), 3D Slicer
+    markups `.mrk.json` or `.fcsv` (RAS files converted)."""
+    path = Path(path)
+    return {".csv": read_points_csv, ".mrk.json": read_mrk_json, ".fcsv": read_fcsv}[_kind(path)](path)
+
+
+def write_points(path, points, names=None) -> None:
+    """Write points as CSV or as a 3D Slicer `.mrk.json` point list, by the file's suffix."""
+    path = Path(path)
+    kind = _kind(path)
+    if kind == ".fcsv":
+        raise InputError(path, "points are written as .csv or .mrk.json (Slicer reads both)")
+    (write_points_csv if kind == ".csv" else write_mrk_json)(path, points, names)
