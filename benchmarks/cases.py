@@ -74,9 +74,7 @@ def build_case(name: str, folder: Path) -> tuple[Path | None, str]:
         errors = GAUSSIAN if name == "temporal_bone_gaussian" else PRESET
         if not errors.exists():
             return None, f"{errors.relative_to(ROOT)} does not exist yet: case skipped"
-        data = yaml.safe_load(SAMPLE.read_text())
-        for key in ("image", "labels"):
-            data[key] = str((SAMPLE.parent / data[key]).resolve())
+        data = _sample_case()
         data["errors"] = str(errors)
         if name.endswith("_analytic"):
             data.setdefault("simulation", {})["method"] = "analytic"
@@ -84,7 +82,7 @@ def build_case(name: str, folder: Path) -> tuple[Path | None, str]:
         return _write_yaml(folder / "case.yaml", data), f"sample temporal bone, {errors.name}"
     if name in FINE:
         images = fine_phantom()
-        data = yaml.safe_load(SAMPLE.read_text())
+        data = _sample_case()
         data["name"] = name.replace("_", "-")
         for key in ("image", "labels"):
             data[key] = str(images / f"{key if key == 'labels' else 'ct'}.nii.gz")
@@ -93,6 +91,17 @@ def build_case(name: str, folder: Path) -> tuple[Path | None, str]:
             data.setdefault("simulation", {})["method"] = "analytic"
         return _write_yaml(folder / "case.yaml", data), "temporal bone at 0.1 mm, sinus + dura"
     raise ValueError(f"unknown case {name!r} (cases: {', '.join(CASES)})")
+
+
+def _sample_case() -> dict:
+    """The sample case file's contents with its paths made absolute (the case is written elsewhere)."""
+    import yaml
+    data = yaml.safe_load(SAMPLE.read_text())
+    for key in ("image", "labels"):
+        data[key] = str((SAMPLE.parent / data[key]).resolve())
+    if isinstance(data.get("placement", {}).get("fiducials"), str):
+        data["placement"]["fiducials"] = str((SAMPLE.parent / data["placement"]["fiducials"]).resolve())
+    return data
 
 
 def fine_phantom() -> Path:

@@ -117,7 +117,7 @@ def fiducials(
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
 ):
     """Fiducial centroids (mm, LPS) from a label of a label map, each connected piece one fiducial."""
-    from margins.characterise.fiducials import label_centroids
+    from margins.core.fiducials import label_centroids
     from margins.core.points import write_points
     from margins.io.images import read_image
     with guarded():

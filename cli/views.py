@@ -59,7 +59,7 @@ def summary(console: Console, report: dict, out: Path) -> None:
                          f"slicer.util.loadLabelVolume(r'{out / 'margins.nii.gz'}')\""), soft_wrap=True)
 
 
-def check_summary(console: Console, case, work: dict, mem: dict) -> None:
+def check_summary(console: Console, case, work: dict, mem: dict, place: dict | None) -> None:
     g = case.grid
     console.print(f"[bold]case[/] {case.name} ({case.path})")
     console.print(f"[bold]CT grid[/] {g.describe()}")
@@ -83,6 +83,22 @@ def check_summary(console: Console, case, work: dict, mem: dict) -> None:
     for row in case.budget.describe():
         b.add_row(row["name"], row["type"], row["coupling"], row["detail"])
     console.print(b)
+    if place is not None:
+        c = ", ".join(f"{v:.2f}" for v in place["centroid_mm"])
+        console.print(f"[bold]placement[/] {place['fiducials']} fiducials ({place['source']}), centroid {c} mm"
+                      + (f", FLE {place['fle_rms_mm']:.3f} mm RMS" if place["fle_rms_mm"] is not None else ""))
+        p = Table(title="structures against the fiducials")
+        for col in ("structure", "distance from centroid mm", "predicted TRE rms mm", "inside hull"):
+            p.add_column(col, justify="left" if col == "structure" else "right")
+        for r in place["structures"]:
+            p.add_row(r["structure"], f"{r['distance_mm']:.1f}",
+                      "-" if r["tre_rms_mm"] is None else f"{r['tre_rms_mm']:.3f}", "yes" if r["inside_hull"] else "no")
+        console.print(p)
+        for r in place["structures"]:
+            if not r["inside_hull"]:
+                console.print(f"[yellow]warning[/]: {r['structure']} lies outside the fiducials' convex hull"
+                              + ("" if place["hull"] else " (the fiducials enclose no volume)")
+                              + ": registration error grows with the distance from the fiducials")
     st = case.settings
     per_layer = sum(w["evaluations_per_layer"] for w in work.values())
     console.print(f"[bold]work[/] {st.trials} trials per stream, seed {st.seed}; about {per_layer:.3g} "

@@ -12,17 +12,17 @@
 # cavity border; Dillon et al., J Med Devices 2015); `margin errors CASE.yaml` prints the figures
 # and tests/test_presets.py checks them.
 #
-# Frames: image space = the CT's physical frame (LPS, mm); the mastoid targets lie around the
-# image origin within a 40 mm cube (as in sample_cases/temporal_bone); a right ear, so the skull's
-# outward normal there is -x.
+# Frames: image space = the CT's physical frame (LPS, mm). The fiducials are the case's
+# (`placement.fiducials`: sample_cases/temporal_bone/fiducials.mrk.json for the sample). The robot
+# base pose and the positioning frame's nodes below are still image coordinates of the sample's
+# anatomy (the mastoid targets around the image origin within a 40 mm cube; a right ear, so the
+# skull's outward normal there is -x): moving them into the placement is the rest of issue 16.
 sources:
   - type: registration
     name: registration
-    fiducials:                           # four titanium fiducial screws in the cortex around the
-      - [-18.0, -32.0, 26.0]             # ear (anterosuperior, posterosuperior, posteroinferior,
-      - [-21.0, 30.0, 30.0]              # anteroinferior), ~60 mm apart so the mastoid lies near
-      - [-17.0, 34.0, -27.0]             # their centroid, where TRE is smallest
-      - [-23.0, -28.0, -31.0]
+                                         # fiducials: the case's placement.fiducials (four
+                                         # titanium screws in the cortex around the ear, ~60 mm
+                                         # apart so the mastoid lies near their centroid)
     fle_rms_mm: 0.35                     # RMS fiducial localisation error: automatic localisation
                                          # of the screw heads in a clinical CT with 0.3-0.4 mm
                                          # voxels plus their localisation by the robot's probe
@@ -39,11 +39,7 @@ sources:
       - [0.0003, 0.00015, 0.00015]
       - [0.00015, 0.0003, 0.00015]
       - [0.00015, 0.00015, 0.0004]       # z (table feed) a little worse
-    fiducials:                           # points are taken relative to the fiducial centroid
-      - [-18.0, -32.0, 26.0]
-      - [-21.0, 30.0, 30.0]
-      - [-17.0, 34.0, -27.0]
-      - [-23.0, -28.0, -31.0]
+                                         # about the centroid of the case's placement.fiducials
   # The robot (D 3.3-3.4): joints, errors, compliance with virtual joints, tip force, and the
   # positioning frame with its bone screws. Joint units mm (prismatic) / deg (revolute); stiffness
   # N/mm for prismatic motion, N mm/rad for rotations (real and virtual joints).

@@ -54,11 +54,14 @@ class PointTerm:
 
 @dataclass
 class SourceContext:
-    """What a source may know of the case: the CT grid, its voxels (HU) and the budget's folder."""
+    """What a source may know of the case: the CT grid, its voxels (HU), the budget's folder and
+    the case's placement (its fiducials, LPS mm, and where they came from)."""
 
     grid: Any  # margins.core.geometry.Grid
     image: np.ndarray | None = None
     base_dir: Path = field(default_factory=Path.cwd)
+    fiducials: np.ndarray | None = None
+    fiducials_from: str | None = None
 
 
 class SourceConfig(BaseModel):

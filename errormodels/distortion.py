@@ -19,8 +19,8 @@ Budget block:
       scanner: scanner.json            # written by `margin scanner --json` (relative to the budget),
       # characteristic_A: [[..], [..], [..]]  # or inline (rectified) / A_mean (unknown)
       # A_std: [[..], [..], [..]]
-      fiducials: fiducials.csv         # the registration fiducials (CSV or inline), or
-      # centre_mm: [x, y, z]           #   their centroid
+      fiducials: fiducials.csv         # the registration fiducials (a point file or inline), or
+      # centre_mm: [x, y, z]           #   their centroid; with neither, the case's placement.fiducials
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ from pydantic import field_validator, model_validator
 from margins.core.exceptions import InputError
 
 from .base import ErrorSource, SourceConfig, register
-from .registration import Mat3, Vec3, affine_sensitivity, affine_theta, check_matrix, resolve_points
+from .registration import Mat3, Vec3, affine_sensitivity, affine_theta, check_matrix, source_fiducials
 
 _MEAN_KEY = {"unknown": "A_mean", "rectified": "characteristic_A"}
 
@@ -83,9 +83,10 @@ class DistortionConfig(SourceConfig):
 
     @model_validator(mode="after")
     def _keys(self):
-        if (self.fiducials is None) == (self.centre_mm is None):
-            raise ValueError("give exactly one of fiducials (the registration fiducials) or centre_mm "
-                             "(their centroid): distortion acts about that centre")
+        if self.fiducials is not None and self.centre_mm is not None:
+            raise ValueError("give one of fiducials (the registration fiducials) or centre_mm "
+                             "(their centroid), not both: distortion acts about that centre (with "
+                             "neither, the case's placement.fiducials)")
         mean_key = _MEAN_KEY[self.mode]
         other = _MEAN_KEY["unknown" if self.mode == "rectified" else "rectified"]
         if getattr(self, other) is not None:
@@ -141,9 +142,9 @@ class ImageDistortion(ErrorSource):
         if config.centre_mm is not None:
             self.centre = np.asarray(config.centre_mm, dtype=float)
         else:
-            pts, csv_path = resolve_points(config.fiducials, context.base_dir)
+            pts, csv_path, from_case = source_fiducials(config.fiducials, context)
             self.centre = pts.mean(axis=0)
-            if csv_path is not None:
+            if csv_path is not None and not from_case:
                 self.input_files.append(Path(csv_path))
         self.A_inv = np.linalg.inv(self.A_mean)
 

@@ -70,6 +70,23 @@ def resolve_points(value, base_dir: Path) -> tuple[np.ndarray, str | None]:
     return np.asarray(value, dtype=float), None
 
 
+def source_fiducials(value, context) -> tuple[np.ndarray, str | None, bool]:
+    """(points, their file or None, whether they are the case's) for a source's `fiducials:`:
+    its own (inline or a point file), else the case's placement.fiducials. Both at once is
+    refused: a preset holds no patient coordinates, and two fiducial sets for one system are a
+    mistake, not a choice."""
+    case = getattr(context, "fiducials", None)
+    if value is not None and case is not None:
+        raise ValueError(f"fiducials are given twice: here and in the case's placement.fiducials "
+                         f"({context.fiducials_from}); keep the case's")
+    if value is None:
+        if case is None:
+            raise ValueError("no fiducials: give them in the case file's placement.fiducials (or here)")
+        return np.asarray(case, dtype=float), context.fiducials_from, True
+    pts, path = resolve_points(value, context.base_dir)
+    return pts, path, False
+
+
 def affine_sensitivity(points: np.ndarray, centre: np.ndarray) -> np.ndarray:
     """G(p) = [p~1 I, p~2 I, p~3 I, I] (P, 3, 12) with p~ = p - centre: G theta = M p~ + u for
     theta = [vec(M) by columns, u]."""
@@ -91,7 +108,7 @@ def affine_theta(m: np.ndarray, u: np.ndarray) -> np.ndarray:
 
 class RegistrationConfig(SourceConfig):
     type: Literal["registration"]
-    fiducials: Union[str, list[Vec3]]
+    fiducials: Optional[Union[str, list[Vec3]]] = None     # None: the case's placement.fiducials
     fle_rms_mm: Optional[float] = None
     fle_sigma_mm: Optional[Union[float, Vec3]] = None
     fle_covariance: Optional[list[Mat3]] = None
@@ -100,6 +117,8 @@ class RegistrationConfig(SourceConfig):
     @field_validator("fiducials")
     @classmethod
     def _fiducials(cls, v):
+        if v is None:
+            return v
         if isinstance(v, str):
             if not v.strip():
                 raise ValueError("fiducials: give a CSV path or a list of [x, y, z]")
@@ -142,7 +161,7 @@ class RegistrationConfig(SourceConfig):
         if len(given) != 1:
             raise ValueError("give exactly one of fle_rms_mm, fle_sigma_mm, fle_covariance"
                              + (f" (got {', '.join(given)})" if given else ""))
-        if self.fle_covariance is not None and not isinstance(self.fiducials, str) \
+        if self.fle_covariance is not None and isinstance(self.fiducials, list) \
                 and len(self.fle_covariance) != len(self.fiducials):
             raise ValueError(f"fle_covariance has {len(self.fle_covariance)} matrices, "
                              f"fiducials has {len(self.fiducials)} points: give one per fiducial")
@@ -161,10 +180,11 @@ class Registration(ErrorSource):
 
     def __init__(self, config: RegistrationConfig, context):
         super().__init__(config, context)
-        pts, csv_path = resolve_points(config.fiducials, context.base_dir)
+        pts, csv_path, from_case = source_fiducials(config.fiducials, context)
         if csv_path is not None:
             pts = check_fiducials(pts, csv_path)
-            self.input_files.append(Path(csv_path))
+            if not from_case:
+                self.input_files.append(Path(csv_path))
         self.fiducials = pts
         self.centre = pts.mean(axis=0)
         n = len(pts)

@@ -13,6 +13,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from margins.case.model import Case, load_case
+from margins.case.placement import placement_report
 from margins.engine import linearity, memory
 from margins.engine.plan import PlanResult, error_model, run_plan
 from margins.outputs.folder import check_output_folder
@@ -33,10 +34,11 @@ def prepare(path: Path, output: Path | None = None, overrides: dict | None = Non
     return case
 
 
-def check_case(path: Path) -> tuple[Case, dict, dict]:
-    """`margin check`: the loaded case, its work figures and its memory estimate; simulates nothing."""
+def check_case(path: Path) -> tuple[Case, dict, dict, dict | None]:
+    """`margin check`: the loaded case, its work figures, its memory estimate and its placement
+    (fiducials against the structures); simulates nothing."""
     case = load_case(path)
-    return case, memory.work_estimate(case), memory.estimate(case, error_model(case))
+    return case, memory.work_estimate(case), memory.estimate(case, error_model(case)), placement_report(case)
 
 
 def plan_case(case: Case | Path | str, output: Path | None = None, overrides: dict | None = None,

@@ -9,6 +9,7 @@ from errormodels.base import SourceContext
 from margins.case.budget import load_budget
 from margins.engine.errorstats import source_stats
 from margins.core.pointreg import predict_tre_rms
+from margins.core.points import read_points
 from margins.engine.errormodel import ErrorModel
 
 from . import synth
@@ -19,8 +20,13 @@ GRID = synth.cube_grid(160, 0.25)
 MASTOID = np.array([[x, y, z] for x in (-12.0, -8.0, -4.0) for y in (-8.0, 0.0, 8.0) for z in (-8.0, 0.0, 8.0)])
 
 
+# the sample case's placement (presets hold no patient coordinates)
+FIDUCIALS = read_points(Path(__file__).resolve().parents[1] / "sample_cases" / "temporal_bone" / "fiducials.mrk.json")[1]
+
+
 def budget(name):
-    return load_budget(name, CONFIGS / "case.yaml", SourceContext(grid=GRID))
+    return load_budget(name, CONFIGS / "case.yaml", SourceContext(grid=GRID, fiducials=FIDUCIALS,
+                                                                   fiducials_from="fiducials.mrk.json"))
 
 
 def stats(b, points, n=6000):
@@ -39,7 +45,7 @@ def test_bone_attached_preset_has_every_model_source():
     assert [s.type_name for s in b.sources] == ["registration", "image_distortion", "robot"]
     rows = stats(b, MASTOID, 4000)
     reg = rows[0]
-    fid = np.asarray(b.raw["sources"][0]["fiducials"], float)
+    fid = FIDUCIALS
     predicted = np.sqrt(np.mean(predict_tre_rms(fid, b.raw["sources"][0]["fle_rms_mm"], MASTOID) ** 2))
     assert reg["rms_mm"] == pytest.approx(predicted, rel=0.04)
     robot = rows[2]

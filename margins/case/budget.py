@@ -53,7 +53,8 @@ def load_budget(spec, case_file: Path, context: SourceContext) -> Budget:
     if not isinstance(items, list) or not items:
         raise InputError(source, "a non-empty list of error sources is needed", pre + "sources")
     types = errormodels.source_types()
-    ctx = SourceContext(grid=context.grid, image=context.image, base_dir=base)
+    ctx = SourceContext(grid=context.grid, image=context.image, base_dir=base, fiducials=context.fiducials,
+                        fiducials_from=context.fiducials_from)
     sources = []
     for i, item in enumerate(items):
         where = f"{pre}sources[{i}]"

@@ -20,6 +20,7 @@ from margins.core.geometry import Grid, reorient_to
 from margins.io.images import read_image
 
 from .budget import Budget, load_budget
+from .placement import placement_fiducials
 from .schema import load_yaml, validate
 from .settings import Settings
 from .spec import CaseSpec
@@ -58,6 +59,7 @@ class Case:
     output: Path
     notes: list[str] = field(default_factory=list)
     inputs: dict = field(default_factory=dict)    # role -> resolved path
+    fiducials: np.ndarray | None = None           # placement.fiducials (LPS mm), if the case gives them
 
 
 def _resolve(base: Path, value: str) -> Path:
@@ -144,7 +146,9 @@ def load_case(path: Path, output: Path | None = None, overrides: dict | None = N
 
     target = mask_of(spec.target, "target", "target") if spec.target is not None else None
 
-    budget = load_budget(spec.errors, path, SourceContext(grid=ct_grid, image=ct, base_dir=base))
+    fiducials, fiducials_from = placement_fiducials(spec.placement, base, labels, ct_grid, src, inputs)
+    budget = load_budget(spec.errors, path, SourceContext(grid=ct_grid, image=ct, base_dir=base, fiducials=fiducials,
+                                                          fiducials_from=fiducials_from))
     if isinstance(spec.errors, str):
         inputs["errors"] = Path(budget.source_file)
     for i, source in enumerate(budget.sources):
@@ -166,4 +170,5 @@ def load_case(path: Path, output: Path | None = None, overrides: dict | None = N
     name = spec.name or path.stem
     out = output if output is not None else (_resolve(base, spec.output) if spec.output
                                              else base / "out" / name)
-    return Case(path, spec, name, ct_grid, ct, structures, target, budget, settings, Path(out), notes, inputs)
+    return Case(path, spec, name, ct_grid, ct, structures, target, budget, settings, Path(out), notes, inputs,
+                fiducials)

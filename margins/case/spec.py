@@ -75,12 +75,30 @@ class TargetSpec(VoxelSet):
     """The bone volume planned for removal."""
 
 
+Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+
+
+class LabelFiducials(_Strict):
+    """Fiducials segmented in the label map: each connected piece of `label` is one fiducial."""
+
+    label: int = Field(ge=1)
+    count: int | None = Field(default=None, ge=3)
+    min_voxels: int = Field(default=1, ge=1)
+
+
+class PlacementSpec(_Strict):
+    """Where the system sits on this patient (README, "Placement"); the budget's sources read it."""
+
+    fiducials: Union[str, LabelFiducials, list[Vec3]] | None = None
+
+
 class CaseSpec(_Strict):
     name: str | None = None
     image: str
     labels: str | None = None
     structures: list[StructureSpec] = Field(min_length=1)
     target: TargetSpec | None = None
+    placement: PlacementSpec | None = None
     errors: Union[str, dict]
     simulation: Settings = Field(default_factory=Settings)
     output: str | None = None

@@ -16,6 +16,8 @@ structures:
     preservation: 0.95
 target:
   label: 1
+placement:
+  fiducials: fiducials.mrk.json    # the registration's fiducial screws (a 3D Slicer point list, LPS)
 errors: ../../configs/bone_attached_mastoidectomy.yaml
 simulation:
   trials: 20000

@@ -1,7 +1,7 @@
 """Deterministic example inputs for `margin tre` and `margin scanner` (README worked examples).
 
-* fiducials.csv / targets.csv: the four bone-implanted fiducials of
-  configs/bone_attached_mastoidectomy.yaml and three targets (the mastoid, the facial nerve's
+* fiducials.csv / targets.csv: the four bone-implanted fiducials of the sample temporal bone
+  (sample_cases/temporal_bone/fiducials.mrk.json) and three targets (the mastoid, the facial nerve's
   second genu, and a point far away on the other side of the head).
 * phantom.csv: the seed's 4 x 4 x 4 sphere phantom; scan1-3.csv: three simulated CT scans of it by a
   scanner that stretches by A (below), each in a random pose, with 0.15 mm localisation noise.

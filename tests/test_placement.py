@@ -1,0 +1,105 @@
+"""The case's placement: fiducials given by the case (a point file, inline, or a label's pieces)
+instead of the budget, with the same plan whichever way; refusals; `margin check`'s report."""
+
+import json
+
+import nibabel as nib
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from cli.app import app
+from margins.core.markups import write_mrk_json
+from margins.core.pointreg import predict_tre_rms
+
+from . import casekit as ck
+
+runner = CliRunner()
+BEADS = [(2, 2, 2), (4, 20, 19), (20, 21, 3), (21, 3, 20)]   # label-9 beads, in scipy's (index) order
+
+
+def physical(idx):
+    M = np.reshape(ck.DIRECTION, (3, 3)) * np.asarray(ck.SPACING)
+    return np.asarray(ck.ORIGIN) + np.asarray(idx, dtype=float) @ M.T
+
+
+FID = physical(BEADS)
+
+
+def budget(fiducials=None):
+    reg = {"type": "registration", "name": "reg", "fle_rms_mm": 0.3}
+    if fiducials is not None:
+        reg["fiducials"] = fiducials
+    return {"sources": [reg, {"type": "gaussian", "name": "play", "sigma_mm": 0.05, "coupling": "per_point"}]}
+
+
+def with_beads(folder):
+    lab = ck.label_array()
+    for c in BEADS:
+        lab[c[0] - 1:c[0] + 2, c[1] - 1:c[1] + 2, c[2] - 1:c[2] + 2] = 9
+    ck.write_image(folder / "labels.nii.gz", lab)
+
+
+def plan(folder, **kw):
+    case = ck.write_case(folder, **kw)
+    with_beads(folder)
+    r = runner.invoke(app, ["plan", str(case), "--quiet"])
+    assert r.exit_code == 0, r.output
+    out = next((folder / "out").iterdir())
+    return (np.asanyarray(nib.load(str(out / "margins.nii.gz")).dataobj),
+            json.loads((out / "report.json").read_text())["structures"][0]["validation"])
+
+
+def test_the_same_plan_from_the_budget_or_the_case(tmp_path):
+    ref = plan(tmp_path / "budget", budget=budget(FID.tolist()))
+    write_mrk_json(tmp_path / "fid.mrk.json", FID)
+    variants = {
+        "inline": {"placement": {"fiducials": FID.tolist()}},
+        "markups": {"placement": {"fiducials": str(tmp_path / "fid.mrk.json")}},
+        "label": {"placement": {"fiducials": {"label": 9, "count": 4, "min_voxels": 20}}},
+    }
+    for name, extra in variants.items():
+        got = plan(tmp_path / name, budget=budget(), extra=extra)
+        assert np.array_equal(got[0], ref[0]) and got[1] == ref[1], name
+    assert ref[0].any()
+
+
+@pytest.mark.parametrize("budget_fid, extra, words", [
+    (FID.tolist(), {"placement": {"fiducials": FID.tolist()}},
+     "sources[0]: fiducials are given twice: here and in the case's placement.fiducials"),
+    (None, {}, "sources[0]: no fiducials: give them in the case file's placement.fiducials (or here)"),
+    (None, {"placement": {"fiducials": {"label": 7}}}, "placement.fiducials: label 7: label 7 does not occur"),
+    (None, {"placement": {"fiducials": {"label": 9, "count": 5}}},
+     "label 9: 4 connected component(s), 5 fiducials expected"),
+    (None, {"placement": {"fiducials": "missing.mrk.json"}}, "missing.mrk.json: file not found"),
+    (None, {"placement": {"fiducials": FID[:2].tolist()}}, "placement.fiducials"),
+    (None, {"placement": {"fiduciels": FID.tolist()}}, "placement.fiduciels"),
+])
+def test_placement_refusals_name_the_field(tmp_path, budget_fid, extra, words):
+    case = ck.write_case(tmp_path, budget=budget(budget_fid), extra=extra)
+    with_beads(tmp_path)
+    r = runner.invoke(app, ["plan", str(case)])
+    assert r.exit_code == 1 and words in r.stderr, r.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_check_reports_the_placement(tmp_path):
+    case = ck.write_case(tmp_path, budget=budget(), extra={"placement": {"fiducials": {"label": 9, "count": 4}}})
+    with_beads(tmp_path)
+    r = runner.invoke(app, ["check", str(case)], env={"COLUMNS": "200"})
+    assert r.exit_code == 0, r.output
+    centre = FID.mean(0)
+    assert "placement 4 fiducials (the case's placement.fiducials), centroid " + \
+        ", ".join(f"{v:.2f}" for v in centre) + " mm, FLE 0.300 mm RMS" in r.stdout
+    sphere = physical(ck.CENTRE)
+    tre = predict_tre_rms(FID, 0.3, sphere[None])[0]
+    lines = r.stdout.splitlines()
+    at = next(i for i, line in enumerate(lines) if "structures against the fiducials" in line)
+    row = next(line for line in lines[at:] if "nerve" in line)
+    assert f"{np.linalg.norm(sphere - centre):.1f}" in row and f"{tre:.3f}" in row and "yes" in row
+    assert "warning: nerve lies outside" not in r.stdout
+    # a structure beyond the fiducials is warned about
+    far = FID + [0.0, 0.0, 30.0]
+    case2 = ck.write_case(tmp_path / "far", budget=budget(), extra={"placement": {"fiducials": far.tolist()}})
+    r2 = runner.invoke(app, ["check", str(case2)], env={"COLUMNS": "200"})
+    assert r2.exit_code == 0 and "warning: nerve lies outside the fiducials' convex hull" in r2.stdout, r2.stdout
