@@ -110,7 +110,7 @@ def phantom(
 def fiducials(
     labels: Path = typer.Argument(..., help="Label map (NIfTI, NRRD, ... or a DICOM series folder)."),
     label: int = typer.Option(..., "--label", help="Label value of the fiducials: each connected piece is one."),
-    count: Optional[int] = typer.Option(None, "--count", min=1, help="Refuse unless exactly this many are found."),
+    count: Optional[int] = typer.Option(None, "--count", min=3, help="Refuse unless exactly this many are found (>= 3)."),
     min_voxels: int = typer.Option(1, "--min-voxels", min=1, help="Refuse a piece smaller than this (a speck)."),
     output: Optional[Path] = typer.Option(None, "--output", "-o", help="Write the centroids: .mrk.json (a 3D "
                                                                         "Slicer point list) or .csv."),

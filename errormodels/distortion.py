@@ -140,6 +140,9 @@ class ImageDistortion(ErrorSource):
             self.A_mean = np.asarray(getattr(config, mean_key), dtype=float)
             self.A_std = np.asarray(config.A_std, dtype=float)
         if config.centre_mm is not None:
+            if getattr(context, "fiducials", None) is not None:
+                raise ValueError(f"centre_mm and the case's placement.fiducials ({context.fiducials_from}) "
+                                 f"both fix the distortion's centre: keep the case's")
             self.centre = np.asarray(config.centre_mm, dtype=float)
         else:
             pts, csv_path, from_case = source_fiducials(config.fiducials, context)

@@ -113,7 +113,7 @@ def test_best_rho_finds_the_maximum_of_the_bound(start):
 def test_box_distance_is_the_exact_distance_to_a_cell():
     """Identity metric: the Euclidean distance to a unit cube (closed form); a random metric:
     never above a dense search of the cell and within its grid's resolution."""
-    from margins.engine.analytic import box_distance2
+    from margins.engine.whitened import box_distance2
     rng = np.random.default_rng(1)
     c = rng.normal(size=(40, 3)) * 2
     cent = np.round(rng.normal(size=(40, 3, 3)) * 2)
@@ -143,7 +143,8 @@ def test_analytic_sphere_hits_the_chi2_radius():
 def test_whitened_distance_search_is_exhaustive():
     """The bounded scan finds the same minimum as solving every boundary cell of an irregular
     structure, for rotated, anisotropic metrics."""
-    from margins.engine.analytic import AnalyticScorer, box_distance2
+    from margins.engine.analytic import AnalyticScorer
+    from margins.engine.whitened import box_distance2
     from margins.engine.region import make_crop
     from margins.engine.trial import TrialModel
     from scipy import ndimage
@@ -190,6 +191,9 @@ def test_whitened_distance_reaches_cell_corners():
     # sigma 0.1 mm, cells 0.2 mm: to the corner (0.1, 0.1, 0.1) mm away, the face 0.3 mm away, the edge
     expect = np.array([np.sqrt(3.0), 3.0, np.sqrt(2.0)])
     assert np.allclose(dw, expect, rtol=0.05), (dw, expect)   # the sample's covariance, 2000 trials
+    inside = sc._whitened_distance(np.array([cell]), sc.grid.index_to_physical(np.array([cell])) + 0.03,
+                                   cov[:1])
+    assert inside[0] == 0.0                            # a mean position in the structure: distance 0
     mid = np.sqrt(1.0 + 4.0 + 4.0)             # the nearest face midpoint of the diagonal voxel: 3
     assert dw[0] < 0.6 * mid
 
@@ -271,3 +275,56 @@ def test_nested_levels_in_the_slicer_segmentation(tmp_path):
         layer, value = int(img.GetMetaData(p + "Layer")), int(img.GetMetaData(p + "LabelValue"))
         assert (levels == k).any()
         assert np.array_equal(data[layer] == value, levels == k)
+
+
+class _Biased:
+    """A shared Gaussian whose draws carry a fixed mean offset (mm): a biased source."""
+
+    @staticmethod
+    def make(sigma, bias, grid):
+        from errormodels.generic import Gaussian
+
+        class Biased(Gaussian):
+            def draw_shared(self, rng, n_trials):
+                return super().draw_shared(rng, n_trials) + np.asarray(bias, dtype=float)
+        g = synth.gaussian(sigma, "shared", grid)
+        g.__class__ = Biased
+        return g
+
+
+def _slab_thickness(bias, burr=0.0):
+    grid = synth.cube_grid((20, 20, 40), 0.1)
+    mask = np.zeros(grid.size, bool)
+    mask[:, :, :12] = True
+    src = [_Biased.make(0.02, [0.0, 0.0, bias], grid), synth.gaussian(0.05, "per_point", grid)]
+    res = grow("slab", mask, grid, synth.model(src, burr=burr), [0.99],
+               Settings(trials=3000, seed=1, certify=False, method="analytic", connectivity=6, burr_radius_mm=burr))
+    return float(thickness(res)[0].max())
+
+
+def test_a_bias_towards_the_structure_thickens_the_analytic_margin():
+    """The mean shared displacement moves every voxel: towards the slab (-z) the margin must grow
+    by about the bias, away from it (+z) shrink (the clearance is sdf(p + mu), not sdf(p - mu))."""
+    none, toward, away = _slab_thickness(0.0), _slab_thickness(-0.1), _slab_thickness(0.1)
+    assert toward >= none + 0.1 - 1e-9 and away <= none - 0.1 + 1e-9, (none, toward, away)
+
+
+def test_burr_radius_enters_the_shared_bound():
+    """Shared only (no per-point spread): the burr radius must keep the whole margin r thicker,
+    as the Monte Carlo engine's is (before, the chi-square bound ignored it and certification failed
+    round after round)."""
+    grid = synth.cube_grid(40, 0.25)
+    mask = synth.sphere(grid, 1.5)
+    m = synth.model([synth.gaussian(0.2, "shared", grid)], burr=0.6)
+    st = Settings(trials=4000, seed=2, method="analytic", burr_radius_mm=0.6)
+    res = grow("s", mask, grid, m, [0.99], st)
+    assert res.certified and res.certification_rounds <= 2, (res.certification_rounds, res.stop_reason)
+    assert np.median(thickness(res)[0]) >= 0.6 + 0.2 * np.sqrt(chi2.ppf(0.99, 3)) - 0.25
+
+
+def test_best_rho_at_a_shell_inside_the_structure_is_zero_preservation():
+    from margins.engine.analytic import best_rho
+    d, tau, sigma = np.array([0.5]), np.array([0.1]), np.array([0.05])
+    assert best_rho(0.0, d, tau, sigma) == (0.0, -np.inf)
+    rho, val = best_rho(1e-120, d, tau, sigma)
+    assert np.isfinite(val) and val < -500                     # F_chi(rho^2) ~ rho^3, no underflow crash

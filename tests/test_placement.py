@@ -28,9 +28,14 @@ FID = physical(BEADS)
 
 def budget(fiducials=None):
     reg = {"type": "registration", "name": "reg", "fle_rms_mm": 0.3}
-    if fiducials is not None:
+    extra = []
+    if isinstance(fiducials, dict):              # a distortion source with its own centre
+        extra = [{"type": "image_distortion", "mode": "rectified", "characteristic_A": np.eye(3).tolist(),
+                  "A_std": (np.ones((3, 3)) * 1e-4).tolist(), "centre_mm": [0.0, 0.0, 0.0]}]
+    elif fiducials is not None:
         reg["fiducials"] = fiducials
-    return {"sources": [reg, {"type": "gaussian", "name": "play", "sigma_mm": 0.05, "coupling": "per_point"}]}
+    return {"sources": [reg, {"type": "gaussian", "name": "play", "sigma_mm": 0.05, "coupling": "per_point"}]
+            + extra}
 
 
 def with_beads(folder):
@@ -72,7 +77,11 @@ def test_the_same_plan_from_the_budget_or_the_case(tmp_path):
     (None, {"placement": {"fiducials": {"label": 9, "count": 5}}},
      "label 9: 4 connected component(s), 5 fiducials expected"),
     (None, {"placement": {"fiducials": "missing.mrk.json"}}, "missing.mrk.json: file not found"),
-    (None, {"placement": {"fiducials": FID[:2].tolist()}}, "placement.fiducials"),
+    (None, {"placement": {"fiducials": FID[:2].tolist()}},
+     "placement.fiducials: at least 3 fiducials are needed for a registration (got a list of 2)"),
+    (None, {"placement": {"fiducials": [[0.0, 0.0, float("nan")]] * 3}}, "placement.fiducials"),
+    ({"centre": True}, {"placement": {"fiducials": FID.tolist()}},
+     "centre_mm and the case's placement.fiducials"),
     (None, {"placement": {"fiduciels": FID.tolist()}}, "placement.fiduciels"),
 ])
 def test_placement_refusals_name_the_field(tmp_path, budget_fid, extra, words):

@@ -6,6 +6,7 @@ The `simulation:` block is `margins.case.settings.Settings`, the engine's settin
 
 from __future__ import annotations
 
+import math
 import re
 from typing import Annotated, Union
 
@@ -87,9 +88,20 @@ class LabelFiducials(_Strict):
 
 
 class PlacementSpec(_Strict):
-    """Where the system sits on this patient (README, "Placement"); the budget's sources read it."""
+    """Where the system sits on this patient (README, "The case file"); the budget's sources read it."""
 
     fiducials: Union[str, LabelFiducials, list[Vec3]] | None = None
+
+    @field_validator("fiducials")
+    @classmethod
+    def _finite(cls, v):
+        if isinstance(v, list) and len(v) < 3:
+            raise ValueError("at least 3 fiducials are needed for a registration")
+        if isinstance(v, list) and not all(math.isfinite(x) for p in v for x in p):
+            raise ValueError("fiducials must be finite numbers (mm)")
+        if isinstance(v, str) and not v.strip():
+            raise ValueError("fiducials: give a point file, a list of [x, y, z] or {label: N}")
+        return v
 
 
 class CaseSpec(_Strict):

@@ -35,6 +35,8 @@ def read_text(path: Path) -> str:
 
 
 def _finite(path: Path, values, field: str) -> list[float]:
+    if isinstance(values, (str, bytes, dict)):
+        raise InputError(path, f"position {values!r} is not three numbers", field=field)
     try:
         out = [float(v) for v in values]
     except (TypeError, ValueError):
@@ -66,11 +68,18 @@ def read_mrk_json(path) -> tuple[list[str], np.ndarray]:
         raise InputError(path, "no 'markups' list: not a 3D Slicer markups file")
     names, pts = [], []
     for m, mk in enumerate(markups):
+        if not isinstance(mk, dict):
+            raise InputError(path, "a markup is not a JSON object", field=f"markups[{m}]")
+        cps = mk.get("controlPoints") or []
+        if not isinstance(cps, list):
+            raise InputError(path, "controlPoints is not a list", field=f"markups[{m}].controlPoints")
         units = str(mk.get("coordinateUnits", "mm"))
         if units != "mm":
             raise InputError(path, f"coordinate units {units!r}: only mm are read", field=f"markups[{m}]")
         factor = _frame(path, mk.get("coordinateSystem", "LPS"), f"markups[{m}].coordinateSystem")
-        for i, cp in enumerate(mk.get("controlPoints") or []):
+        for i, cp in enumerate(cps):
+            if not isinstance(cp, dict):
+                raise InputError(path, "a control point is not a JSON object", field=f"markups[{m}].controlPoints[{i}]")
             label = str(cp.get("label") or cp.get("id") or len(pts) + 1)
             field = f"markups[{m}].controlPoints[{i}] ({label})"
             status = cp.get("positionStatus", "defined")

@@ -6,7 +6,7 @@ stream's draws, so non-Gaussian shared sources enter by their first two moments)
 covariance sum_c Var(xi_c) L_c L_c^T (normal 1, uniform 1/3, sign 1, unit-vector component 1/3).
 The error is then treated as Gaussian with those moments. Along the unit SDF gradient n_v:
 
-    d_v = sdf(v) - E[r + b] - n.mu      the mean clearance (burr radius r, boundary shift b)
+    d_v = sdf(v) + n.mu - E[r + b]      the mean clearance (burr radius r, boundary shift b)
     tau_v = sqrt(n^T Sigma_s n + Var b)   the shared part's spread along n
     sigma_v = sqrt(n^T Sigma_p n)        the per-point part's spread along n
 
@@ -18,7 +18,8 @@ counts it; docs/method.md):
 * F_chi2,3(rho^2) is the probability that the shared error lies within rho of its mean in its
   own metric (Siebold et al.'s whitened-distance bound). With rho_max = min over the shell of the
   whitened distance from the voxel's mean displaced position to the structure's cells (boxes, as
-  the hit test counts them; exact, `box_distance2`), a shared error inside that ellipsoid moves no
+  the hit test counts them; exact, margins.engine.whitened; less (r + E[b]) / sigma_min with a burr radius
+  or a mean boundary shift, by the triangle inequality), a shared error inside that ellipsoid moves no
   shell voxel into the structure (exact for a sphere under a shared isotropic Gaussian, a lower
   bound for other shapes).
 * Inside it, the shared error moves voxel v at most rho tau_v towards the structure, so each
@@ -29,7 +30,7 @@ counts it; docs/method.md):
   clearance, which the product at the mean shift (rho = 0) misses on fine grids.
 
 The bound holds for every rho; the engine takes the best (the log of both factors is concave in
-rho, so a ternary search finds it). Without shared terms rho = 0 and P is the plain product; without
+rho: a safeguarded Newton search, `best_rho`). Without shared terms rho = 0 and P is the plain product; without
 per-point terms P = F_chi2,3(rho_max^2).
 
 Not conservative: concave pockets (the half-space term), non-Gaussian tails (uniform, sign and
@@ -55,6 +56,7 @@ from scipy.stats import chi2
 from errormodels.base import NORMAL, SIGN, SPHERE, UNIFORM
 
 from .montecarlo import BandScorer
+from .whitened import nearest_cell_scan, box_distance2
 
 FAMILY_VARIANCE = {NORMAL: 1.0, UNIFORM: 1.0 / 3.0, SIGN: 1.0, SPHERE: 1.0 / 3.0}
 CHUNK = 200_000          # voxels per linear-form evaluation
@@ -66,150 +68,6 @@ def boundary_cells(S: np.ndarray) -> np.ndarray:
     """Crop indices (K, 3) of the structure's cells that the nearest point of the structure can
     lie in, seen from outside: cells with a face on a non-structure cell or on the crop's edge."""
     return np.argwhere(S & ~ndimage.binary_erosion(S, border_value=0))
-
-
-def box_distance2(c: np.ndarray, A: np.ndarray, centres: np.ndarray) -> np.ndarray:
-    """min over y in the unit cell around each candidate centre (K, k, 3) of (y - c)^T A (y - c),
-    with c (K, 3) and A (K, 3, 3) positive definite, all in index units: the squared whitened
-    distance to each cell, exactly. The minimiser of a convex quadratic over a box is the
-    unconstrained minimiser of the quadratic restricted to one face pattern (each coordinate free,
-    at its lower or at its upper bound: 27 patterns, interior to vertices) that lies in the box;
-    every such feasible point is a point of the box, so the least of their values is the minimum."""
-    out = np.empty(centres.shape[:2])
-    _box_distance2_nb(np.ascontiguousarray(c, dtype=np.float64), np.ascontiguousarray(A, dtype=np.float64),
-                      np.ascontiguousarray(centres, dtype=np.float64), out)
-    return out
-
-
-@nb.njit(cache=True, inline="always")
-def _solve_free(A, r, free, nf):
-    """Set r[free] to the minimiser of r^T A r with the other coordinates of r fixed
-    (A_FF r_F = -A_FB r_B, Cramer's rule for 1-3 unknowns)."""
-    b0 = b1 = b2 = 0.0
-    for q in range(nf):
-        i = free[q]
-        acc = 0.0
-        for j in range(3):
-            fixed = True
-            for t in range(nf):
-                if free[t] == j:
-                    fixed = False
-            if fixed:
-                acc -= A[i, j] * r[j]
-        if q == 0:
-            b0 = acc
-        elif q == 1:
-            b1 = acc
-        else:
-            b2 = acc
-    if nf == 1:
-        r[free[0]] = b0 / A[free[0], free[0]]
-    elif nf == 2:
-        i, j = free[0], free[1]
-        det = A[i, i] * A[j, j] - A[i, j] * A[j, i]
-        r[i] = (b0 * A[j, j] - A[i, j] * b1) / det
-        r[j] = (A[i, i] * b1 - A[j, i] * b0) / det
-    else:
-        a00, a01, a02 = A[0, 0], A[0, 1], A[0, 2]
-        a10, a11, a12 = A[1, 0], A[1, 1], A[1, 2]
-        a20, a21, a22 = A[2, 0], A[2, 1], A[2, 2]
-        det = a00 * (a11 * a22 - a12 * a21) - a01 * (a10 * a22 - a12 * a20) + a02 * (a10 * a21 - a11 * a20)
-        r[0] = (b0 * (a11 * a22 - a12 * a21) - a01 * (b1 * a22 - a12 * b2) + a02 * (b1 * a21 - a11 * b2)) / det
-        r[1] = (a00 * (b1 * a22 - a12 * b2) - b0 * (a10 * a22 - a12 * a20) + a02 * (a10 * b2 - b1 * a20)) / det
-        r[2] = (a00 * (a11 * b2 - b1 * a21) - a01 * (a10 * b2 - b1 * a20) + b0 * (a10 * a21 - a11 * a20)) / det
-
-
-@nb.njit(cache=True)
-def _cell_d2(c, A, x, y, z, r, lo, hi, free):
-    """min of (p - c)^T A (p - c) over the unit cell around (x, y, z) (module: `box_distance2`)."""
-    lo[0], lo[1], lo[2] = x - 0.5 - c[0], y - 0.5 - c[1], z - 0.5 - c[2]
-    hi[0], hi[1], hi[2] = lo[0] + 1.0, lo[1] + 1.0, lo[2] + 1.0
-    best = np.inf
-    for p in range(27):
-        nf = 0
-        code = p
-        for i in range(3):
-            side = code % 3
-            code //= 3
-            if side == 0:
-                free[nf] = i
-                nf += 1
-                r[i] = 0.0
-            elif side == 1:
-                r[i] = lo[i]
-            else:
-                r[i] = hi[i]
-        if nf > 0:
-            _solve_free(A, r, free, nf)
-            inside = True
-            for q in range(nf):
-                i = free[q]
-                if r[i] < lo[i] - 1e-12 or r[i] > hi[i] + 1e-12:
-                    inside = False
-            if not inside:
-                continue
-        val = 0.0
-        for i in range(3):
-            for t in range(3):
-                val += r[i] * A[i, t] * r[t]
-        if val < best:
-            best = val
-    return best
-
-
-@nb.njit(cache=True, parallel=True)
-def _box_distance2_nb(c, A, centres, out):
-    K, m = centres.shape[0], centres.shape[1]
-    for k in nb.prange(K):
-        r, lo, hi = np.empty(3), np.empty(3), np.empty(3)
-        free = np.empty(3, dtype=np.int64)
-        for j in range(m):
-            out[k, j] = _cell_d2(c[k], A[k], centres[k, j, 0], centres[k, j, 1], centres[k, j, 2], r, lo, hi, free)
-
-
-@nb.njit(cache=True, parallel=True)
-def _whitened_scan_nb(c, A, spread, start2, boundary, out):
-    """out[k] = min over boundary cells of the squared A-distance from c[k] (index units), given
-    start2[k] >= that minimum (the distance to one boundary cell). Every cell that meets the
-    ellipsoid (p - c)^T A (p - c) <= start2 has its centre within sqrt(start2) spread_i + 1/2 of c
-    along axis i (spread_i = sqrt((A^-1)_ii): the ellipsoid's bounding box), so the scan of that box
-    is exhaustive. A cell whose centre is farther than the best so far plus the cell's own A-radius
-    (triangle inequality) is skipped without solving."""
-    K = c.shape[0]
-    nx, ny, nz = boundary.shape
-    for k in nb.prange(K):
-        Ak = A[k]
-        r, lo, hi = np.empty(3), np.empty(3), np.empty(3)
-        free = np.empty(3, dtype=np.int64)
-        rad = 0.0                                   # the cell's A-radius: its largest corner offset
-        for code in range(8):
-            d0, d1, d2 = 0.5 - (code & 1), 0.5 - ((code >> 1) & 1), 0.5 - ((code >> 2) & 1)
-            q = (d0 * (Ak[0, 0] * d0 + Ak[0, 1] * d1 + Ak[0, 2] * d2) + d1 * (Ak[1, 0] * d0 + Ak[1, 1] * d1 + Ak[1, 2] * d2)
-                 + d2 * (Ak[2, 0] * d0 + Ak[2, 1] * d1 + Ak[2, 2] * d2))
-            rad = max(rad, math.sqrt(max(q, 0.0)))
-        best = start2[k]
-        reach = math.sqrt(best)
-        lo0 = max(0, int(math.ceil(c[k, 0] - reach * spread[k, 0] - 0.5)))
-        hi0 = min(nx - 1, int(math.floor(c[k, 0] + reach * spread[k, 0] + 0.5)))
-        lo1 = max(0, int(math.ceil(c[k, 1] - reach * spread[k, 1] - 0.5)))
-        hi1 = min(ny - 1, int(math.floor(c[k, 1] + reach * spread[k, 1] + 0.5)))
-        lo2 = max(0, int(math.ceil(c[k, 2] - reach * spread[k, 2] - 0.5)))
-        hi2 = min(nz - 1, int(math.floor(c[k, 2] + reach * spread[k, 2] + 0.5)))
-        for x in range(lo0, hi0 + 1):
-            for y in range(lo1, hi1 + 1):
-                for z in range(lo2, hi2 + 1):
-                    if not boundary[x, y, z]:
-                        continue
-                    e0, e1, e2 = x - c[k, 0], y - c[k, 1], z - c[k, 2]
-                    cd = (e0 * (Ak[0, 0] * e0 + Ak[0, 1] * e1 + Ak[0, 2] * e2) + e1 * (Ak[1, 0] * e0 + Ak[1, 1] * e1 + Ak[1, 2] * e2)
-                          + e2 * (Ak[2, 0] * e0 + Ak[2, 1] * e1 + Ak[2, 2] * e2))
-                    gap = math.sqrt(max(cd, 0.0)) - rad
-                    if gap > 0.0 and gap * gap >= best:
-                        continue
-                    v = _cell_d2(c[k], Ak, x, y, z, r, lo, hi, free)
-                    if v < best:
-                        best = v
-        out[k] = best
 
 
 def gradient_at(field: np.ndarray, rows: np.ndarray, spacing) -> np.ndarray:
@@ -279,6 +137,10 @@ def _log_phi_sum(d, tau, sigma, rho):
 def _log_chi3(rho: float) -> tuple[float, float, float]:
     """log F(rho) for the chi distribution with 3 degrees of freedom (F_chi2,3(rho^2)), and its
     first two derivatives in rho."""
+    if rho <= 0.0:
+        return -np.inf, np.inf, -np.inf
+    if rho < 1e-4:                    # F = sqrt(2/pi) rho^3 / 3 (1 - 3 rho^2 / 10 + ...): no underflow
+        return math.log(math.sqrt(2.0 / math.pi) / 3.0) + 3.0 * math.log(rho), 3.0 / rho, -3.0 / (rho * rho)
     f = float(chi2.cdf(rho * rho, 3))
     logf = float(chi2.logcdf(rho * rho, 3))
     pdf = math.sqrt(2.0 / math.pi) * rho * rho * math.exp(-0.5 * rho * rho)
@@ -296,6 +158,8 @@ def best_rho(rho_max: float, d: np.ndarray, tau: np.ndarray, sigma: np.ndarray, 
         lc = _log_chi3(rho)
         s0, s1, s2 = _log_phi_sum(d, tau, sigma, rho)
         return lc[0] + s0, lc[1] + s1, lc[2] + s2
+    if rho_max <= 0.0:                               # a shell voxel's mean position is in the structure
+        return 0.0, -np.inf
     v, g1, g2 = g(rho_max)
     if g1 >= 0.0:
         return rho_max, v
@@ -335,12 +199,17 @@ class AnalyticScorer(BandScorer):
         self.theta_mean = theta.mean(0) if theta.shape[1] else np.zeros(0)
         self.theta_cov = np.atleast_2d(np.cov(theta.T)) if theta.shape[1] > 1 else (
             np.var(theta, axis=0).reshape(1, 1) if theta.shape[1] else np.zeros((0, 0)))
-        self.shift_mean = float(stream.thresh.mean())      # burr + mean boundary shift
+        # burr + mean boundary shift; where the threshold is not 0 the kernel's test is a lower bound
+        # of the distance to the cells that counts up to one cell diagonal more damage (2 rho,
+        # margins.engine.cells): the analytic figure takes that whole diagonal, never less
+        slack = tm.two_rho if np.any(stream.thresh != 0.0) else 0.0
+        self.shift_mean = float(stream.thresh.mean()) + slack
         self.shift_var = float(stream.thresh.var())
         self.var = np.array([FAMILY_VARIANCE[int(f)] for f in model.fam])
         self.has_shared = theta.shape[1] > 0 or self.shift_var > 0
         self.grid = tm.crop.grid
         self.sdf = sdf
+        self.cells = S
         self.cells_idx = boundary_cells(S)
         self.boundary = np.zeros(S.shape, dtype=np.bool_)
         self.boundary[tuple(self.cells_idx.T)] = True
@@ -369,7 +238,7 @@ class AnalyticScorer(BandScorer):
         cov_p = (L * self.var) @ np.swapaxes(L, 1, 2) if L.shape[2] else np.zeros((len(rows), 3, 3))
         n = gradient_at(self.sdf, rows, self.grid.spacing) @ self.grid.direction_matrix.T
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-        d = self.sdf[tuple(rows.T)] - self.shift_mean - np.einsum("pi,pi->p", n, mu)
+        d = self.sdf[tuple(rows.T)] + np.einsum("pi,pi->p", n, mu) - self.shift_mean   # sdf(p + mu) - E[r + b]
         tau = np.sqrt(np.maximum(np.einsum("pi,pij,pj->p", n, cov_s, n) + self.shift_var, 0.0))
         sigma = np.sqrt(np.maximum(np.einsum("pi,pij,pj->p", n, cov_p, n), 0.0))
         cov = cov_s + self.shift_var * np.einsum("pi,pj->pij", n, n)
@@ -397,7 +266,7 @@ class AnalyticScorer(BandScorer):
         structure), exactly. In index units the metric is A = M^T cov^-1 M (M = direction x
         spacing). The distance to the boundary cell with the nearest centre bounds the minimum;
         the boundary cells in the bounding box of that ellipsoid are then searched exhaustively
-        (`_whitened_scan_nb`)."""
+        (`nearest_cell_scan`)."""
         Minv = np.linalg.inv(self.grid.index_to_physical_matrix)
         cidx = np.ascontiguousarray(self.grid.physical_to_index(centres))
         cov_i = Minv[None] @ cov @ Minv.T[None]                           # covariance in index units
@@ -405,10 +274,14 @@ class AnalyticScorer(BandScorer):
         w = np.maximum(w, 1e-12 * np.maximum(w[:, -1:], 1e-30))
         A = np.ascontiguousarray((v / w[:, None, :]) @ np.swapaxes(v, 1, 2))
         spread = np.ascontiguousarray(np.sqrt(np.einsum("kij,kj,kij->ki", v, w, v)))   # sqrt((A^-1)_ii)
+        near = np.rint(cidx).astype(np.int64)
+        inside = np.all((near >= 0) & (near < np.asarray(self.sdf.shape)), axis=1)
+        inside[inside] = self.cells[tuple(near[inside].T)]
         _, idx = self.tree.query(cidx, k=1, workers=-1)
         start = box_distance2(cidx, A, self.cells_idx[idx][:, None, :].astype(float))[:, 0] * (1.0 + 1e-12)
         out = np.empty(len(cidx))
-        _whitened_scan_nb(cidx, A, spread, start, self.boundary, out)
+        nearest_cell_scan(cidx, A, spread, start, self.boundary, out)
+        out[inside] = 0.0                        # the mean position is in the structure itself
         return np.sqrt(np.maximum(out, 0.0))
 
     # --- the scorer interface ---------------------------------------------------------------------
@@ -418,7 +291,16 @@ class AnalyticScorer(BandScorer):
         flat = np.asarray(flat, dtype=np.int64)
         self._add(flat)
         d, tau, sigma, centres, cov = self._moments(rows)
-        dw = self._whitened_distance(rows, centres, cov) if self.has_shared else np.full(len(rows), np.inf)
+        if self.has_shared:
+            dw = self._whitened_distance(rows, centres, cov)
+            if self.shift_mean > 0:
+                # the drill must stay r + E[b] clear of the cells: a point within that Euclidean
+                # distance of them is within (r + E[b]) / sigma_min of them in the whitened metric
+                w = np.linalg.eigvalsh(cov)
+                sig_min = np.sqrt(np.maximum(w[:, 0], (1e-3 ** 2) * w[:, -1]))
+                dw = np.maximum(dw - self.shift_mean / np.maximum(sig_min, 1e-300), 0.0)
+        else:
+            dw = np.full(len(rows), np.inf)
         with np.errstate(divide="ignore", invalid="ignore"):
             keep = np.where(sigma > 0, np.exp(log_ndtr(d / np.where(sigma > 0, sigma, 1.0))), (d > 0).astype(float))
         self.dw[flat] = dw
