@@ -87,6 +87,10 @@ def check_summary(console: Console, case, work: dict, mem: dict, place: dict | N
         c = ", ".join(f"{v:.2f}" for v in place["centroid_mm"])
         console.print(f"[bold]placement[/] {place['fiducials']} fiducials ({place['source']}), centroid {c} mm"
                       + (f", FLE {place['fle_rms_mm']:.3f} mm RMS" if place["fle_rms_mm"] is not None else ""))
+        if place["robot_base"] is not None:
+            rb = place["robot_base"]
+            axes = "; ".join(f"{n} [{', '.join(f'{v:+.3f}' for v in ax)}]" for n, ax in zip("xyz", rb["axes"]))
+            console.print(f"[bold]robot base[/] origin {', '.join(f'{v:.2f}' for v in rb['origin_mm'])} mm, axes {axes}")
         p = Table(title="structures against the fiducials")
         for col in ("structure", "distance from centroid mm", "predicted TRE rms mm", "inside hull"):
             p.add_column(col, justify="left" if col == "structure" else "right")

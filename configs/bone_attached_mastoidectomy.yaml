@@ -12,11 +12,10 @@
 # cavity border; Dillon et al., J Med Devices 2015); `margin errors CASE.yaml` prints the figures
 # and tests/test_presets.py checks them.
 #
-# Frames: image space = the CT's physical frame (LPS, mm). The fiducials are the case's
-# (`placement.fiducials`: sample_cases/temporal_bone/fiducials.mrk.json for the sample). The robot
-# base pose and the positioning frame's nodes below are still image coordinates of the sample's
-# anatomy (the mastoid targets around the image origin within a 40 mm cube; a right ear, so the
-# skull's outward normal there is -x): moving them into the placement is the rest of issue 16.
+# Frames: image space = the CT's physical frame (LPS, mm). The patient's side is the case's
+# `placement:` - the fiducials (sample_cases/temporal_bone/fiducials.mrk.json for the sample) and
+# the robot base pose; the robot and its positioning frame below are in the robot base frame
+# (z outward, away from the skull). Gravity is given in image space (the patient on the table).
 sources:
   - type: registration
     name: registration
@@ -46,12 +45,9 @@ sources:
   - type: robot
     name: robot
 
-    base_translation_mm: [-75.0, 0.0, 0.0]   # robot base (= frame mount) 75 mm lateral of the target
-                                             # region centre: ~50 mm above the skull surface (x = -25)
-    base_axes:                               # robot base axes in image space (columns of R_b):
-      - [0.0, 1.0, 0.0]                      #   base x = image +y (posterior)
-      - [0.0, 0.0, -1.0]                     #   base y = image -z (inferior)
-      - [-1.0, 0.0, 0.0]                     #   base z = image -x (outward, away from the skull)
+    # The robot base pose is the case's (placement.robot_base: the base origin = frame mount, about
+    # 50 mm above the skull surface, base z pointing outward, away from the skull). Everything
+    # below is in the base frame, so it follows the robot wherever the case places it.
 
     joints:
       - name: x                              # first linear stage (ball screw + planetary gearbox)
@@ -124,15 +120,16 @@ sources:
     #   radius_vox: 1                        #   mean HU over 3x3x3 voxels
 
     attachment:                              # positioning frame + bone screws (D 3.4.2, Fig. 6)
+      frame: base                            # nodes, screw directions, com, skull normal: base frame
       mount_node: 0                          # the robot base is bolted to node 0
-      nodes_mm:                              # image space
-        - [-75.0, 0.0, 0.0]                  # 0 mount (robot base origin)
-        - [-75.0, 0.0, 40.0]                 # 1-3 top ring, radius 40 mm around the mount
-        - [-75.0, -34.641, -20.0]
-        - [-75.0, 34.641, -20.0]
-        - [-25.0, 0.0, 55.0]                 # 4-6 feet on the skull surface (x = -25), radius 55 mm:
-        - [-25.0, -47.631, -27.5]            #   legs splayed ~17 deg so the tripod carries shear axially
-        - [-25.0, 47.631, -27.5]
+      nodes_mm:                              # base frame (z outward, away from the skull)
+        - [0.0, 0.0, 0.0]                    # 0 mount (robot base origin)
+        - [0.0, -40.0, 0.0]                  # 1-3 top ring, radius 40 mm around the mount
+        - [-34.641, 20.0, 0.0]
+        - [34.641, 20.0, 0.0]
+        - [0.0, -55.0, -50.0]                # 4-6 feet on the skull surface (50 mm below the mount),
+        - [-47.631, 27.5, -50.0]             #   radius 55 mm: legs splayed ~17 deg so the tripod
+        - [47.631, 27.5, -50.0]              #   carries shear axially
       sections:
         spoke:                               # mount-to-ring arms: 12 x 8 mm aluminium bar
           E_mpa: 69000.0                     # 6061-T6 aluminium
@@ -146,16 +143,16 @@ sources:
           E_mpa: 69000.0
           G_mpa: 26000.0
           round_mm: 8.0
-      beams:
-        - {nodes: [0, 1], section: spoke}
-        - {nodes: [0, 2], section: spoke}
-        - {nodes: [0, 3], section: spoke}
-        - {nodes: [1, 2], section: ring}
-        - {nodes: [2, 3], section: ring}
-        - {nodes: [3, 1], section: ring}
-        - {nodes: [1, 4], section: leg}
-        - {nodes: [2, 5], section: leg}
-        - {nodes: [3, 6], section: leg}
+      beams:                                 # y_ref: the bar sections' local y axis (base frame)
+        - {nodes: [0, 1], section: spoke, y_ref: [1.0, 0.0, 0.0]}
+        - {nodes: [0, 2], section: spoke, y_ref: [0.0, -1.0, 0.0]}
+        - {nodes: [0, 3], section: spoke, y_ref: [0.0, -1.0, 0.0]}
+        - {nodes: [1, 2], section: ring, y_ref: [0.0, -1.0, 0.0]}
+        - {nodes: [2, 3], section: ring, y_ref: [0.0, -1.0, 0.0]}
+        - {nodes: [3, 1], section: ring, y_ref: [0.0, -1.0, 0.0]}
+        - {nodes: [1, 4], section: leg, y_ref: [0.0, -1.0, 0.0]}
+        - {nodes: [2, 5], section: leg, y_ref: [0.0, -1.0, 0.0]}
+        - {nodes: [3, 6], section: leg, y_ref: [0.0, -1.0, 0.0]}
       screw:                                 # bone anchor screws (one per leg)
         free_length_mm: 5.0                  # foot to the bone-screw interface
         diameter_mm: 2.0                     # 2 mm titanium bone screw (bending section)
@@ -164,14 +161,15 @@ sources:
                                              # Kobler et al., D ref. 27)
         torsional_stiffness_nmm_per_rad: 500.0   # screw-in-bone torsional stiffness (D: cadaver tests)
       screws:                                # directions into the bone (continuing the legs)
-        - {node: 4, direction: [0.9578, 0.0, 0.2873]}
-        - {node: 5, direction: [0.9578, -0.2489, -0.1437]}
-        - {node: 6, direction: [0.9578, 0.2489, -0.1437]}
+        - {node: 4, direction: [0.0, -0.2873, -0.9578]}
+        - {node: 5, direction: [-0.2489, 0.1437, -0.9578]}
+        - {node: 6, direction: [0.2489, 0.1437, -0.9578]}
       stiffness_range: [0.75, 1.0]           # per trial, uniform: OR fixation weaker than in the lab (D)
       factor_mode: per_screw                 # each screw's axial and torsional factor drawn separately
       linearise_at: mean                     # force compliance taken at the mean factor 0.875
       robot_mass_kg: 1.5                     # robot with spindle
-      gravity_direction: [0.866, 0.5, 0.0]   # supine, head turned 60 deg: mostly into the skull (+x)
-      skull_inward_normal: [1.0, 0.0, 0.0]   # into the skull at the mastoid; that weight component is
+      gravity_direction: [0.866, 0.5, 0.0]   # image space (the patient on the table): supine, head
+                                             # turned 60 deg, mostly into the skull of the sample
+      skull_inward_normal: [0.0, 0.0, -1.0]  # base frame: into the skull; that weight component is
                                              # dropped (the legs cannot sink into the bone, D 14)
-      robot_com_mm: [-100.0, 0.0, 0.0]       # robot's centre of mass 25 mm above the mount
+      robot_com_mm: [0.0, 0.0, 25.0]         # base frame: the centre of mass 25 mm above the mount

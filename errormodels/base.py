@@ -55,13 +55,15 @@ class PointTerm:
 @dataclass
 class SourceContext:
     """What a source may know of the case: the CT grid, its voxels (HU), the budget's folder and
-    the case's placement (its fiducials, LPS mm, and where they came from)."""
+    the case's placement (its fiducials, LPS mm, the robot base pose, and where they came from)."""
 
     grid: Any  # margins.core.geometry.Grid
     image: np.ndarray | None = None
     base_dir: Path = field(default_factory=Path.cwd)
     fiducials: np.ndarray | None = None
     fiducials_from: str | None = None
+    robot_base: tuple | None = None        # (R (3, 3), origin (3,)): the robot base pose in image space
+    robot_base_from: str | None = None
 
 
 class SourceConfig(BaseModel):

@@ -6,9 +6,9 @@ Budget block (image space = the CT's physical frame, LPS, mm; joint units: mm fo
 deg for revolute joints; stiffness N/mm for prismatic motion, N mm/rad for rotations):
 
     - type: robot
-      base_translation_mm: [-75, 0, 0]     # robot base origin in image space
-      base_axes: [[0, 1, 0], [0, 0, -1], [-1, 0, 0]]   # base x, y, z axes in image space
-      # base_rotation_deg: [rx, ry, rz]    #   or a rotation vector (deg) instead of base_axes
+      base_translation_mm: [-75, 0, 0]     # robot base origin in image space (omit all three to
+      base_axes: [[0, 1, 0], [0, 0, -1], [-1, 0, 0]]   # take the case's placement.robot_base;
+      # base_rotation_deg: [rx, ry, rz]    #   giving both is refused)
       joints:
         - {name: x, type: prismatic, axis: [1, 0, 0], origin_mm: [0, 0, 0], limits: [-30, 30],
            backlash: 0.006, homing_std: 0.005, encoder_resolution: 0.001, stiffness: 20000,
@@ -30,21 +30,23 @@ deg for revolute joints; stiffness N/mm for prismatic motion, N mm/rad for rotat
       safety_factor: 2.0
       force_from_density: {hu: [0, 1500], factor: [0.3, 1.0], radius_vox: 1}   # optional
       attachment:                          # optional (D 3.4.2): frame + bone screws
-        nodes_mm: [[-75, 0, 0], [-75, 0, 40], ...]   # image space; node `mount_node` = robot base
+        frame: base                        # nodes, screw directions, y_ref, skull normal and com in the
+                                           # robot base frame (they move with it); `image`: image space
+        nodes_mm: [[0, 0, 0], [0, -40, 0], ...]   # node `mount_node` = robot base
         mount_node: 0
         sections: {leg: {E_mpa: 69000, G_mpa: 26000, round_mm: 8.0}, ...}  # or rect_mm: [b, h],
                                            # tube_mm: [do, di], or A_mm2, Iy_mm4, Iz_mm4, J_mm4
         beams: [{nodes: [0, 1], section: spoke, y_ref: [0, 0, 1]}, ...]   # y_ref optional
         screw: {free_length_mm: 5, diameter_mm: 2, E_mpa: 110000,
                 axial_stiffness_n_per_mm: 800, torsional_stiffness_nmm_per_rad: 500}
-        screws: [{node: 4, direction: [0.9578, 0, 0.2873]}, ...]   # into the bone
+        screws: [{node: 4, direction: [0, -0.2873, -0.9578]}, ...]   # into the bone
         stiffness_range: [0.75, 1.0]       # per-trial factors on axial + torsional stiffness
         factor_mode: per_screw             # | per_kind (one axial, one torsional) | single
         linearise_at: mean                 # | weakest (force compliance at 0.75: conservative)
         robot_mass_kg: 1.5
-        gravity_direction: [0.866, 0.5, 0] # image space
-        skull_inward_normal: [1, 0, 0]     # weight component along it (into the skull) dropped
-        robot_com_mm: [-100, 0, 0]         # where the weight acts (default: the mount node)
+        gravity_direction: [0.866, 0.5, 0] # always image space (the patient on the table)
+        skull_inward_normal: [0, 0, -1]    # weight component along it (into the skull) dropped
+        robot_com_mm: [0, 0, 25]           # where the weight acts (default: the mount node)
 
 Model. For a target p the nominal IK gives q(p) (`redundancy` sets the revolute joint). The true
 tip is FwdKin(q*, G*, u*) + e_ctrl (D 12) with q* = q + homing (shared) + backlash (+-b, per point)
@@ -95,9 +97,17 @@ class Robot(ErrorSource):
             lim = None if jc.limits is None else (jc.limits[0] * jc.unit, jc.limits[1] * jc.unit)
             joints.append(Joint(jc.type, np.asarray(jc.axis, float), np.asarray(jc.origin_mm, float), lim,
                                 jc.name or f"{i + 1}"))
+        placed = getattr(context, "robot_base", None)
+        if placed is not None and c.gives_base:
+            raise ValueError(f"the robot base pose is given twice: here and in the case's placement.robot_base "
+                             f"({context.robot_base_from}); keep the case's")
+        if placed is not None:
+            rot, origin = (np.asarray(v, float) for v in placed)
+        else:
+            rot = c.base_rotation()
+            origin = np.asarray(c.base_translation_mm if c.base_translation_mm is not None else (0.0, 0.0, 0.0), float)
         self.chain = Chain(tuple(joints), np.asarray(c.tool_tip_mm, float),
-                           None if c.spindle_axis is None else np.asarray(c.spindle_axis, float),
-                           c.base_rotation(), np.asarray(c.base_translation_mm, float))
+                           None if c.spindle_axis is None else np.asarray(c.spindle_axis, float), rot, origin)
         self.rule = c.redundancy.build()
         n = self.chain.n
         if self.chain.kinds.count(PRISMATIC) != 3:
@@ -133,7 +143,7 @@ class Robot(ErrorSource):
         if c.force_from_density is not None:
             if context is None or context.image is None or context.grid is None:
                 raise ValueError("force_from_density needs the CT image (context.image and context.grid)")
-        self.attachment = c.attachment.build() if c.attachment is not None else None
+        self.attachment = c.attachment.build(rot, origin) if c.attachment is not None else None
         self.has_weight = self.attachment is not None and self.attachment.robot_mass_kg > 0
         # theta layout
         n_att = self.attachment.n_factors if self.attachment is not None else 0

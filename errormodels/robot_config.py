@@ -199,7 +199,8 @@ class ScrewConfig(_Strict):
 
 
 class AttachmentConfig(_Strict):
-    nodes_mm: list[Vec3]
+    frame: Literal["image", "base"] = "image"   # of nodes_mm, screw directions, robot_com_mm,
+    nodes_mm: list[Vec3]                        # skull_inward_normal and y_ref (gravity: image)
     mount_node: int = 0
     sections: dict[str, SectionConfig]
     beams: list[BeamConfig]
@@ -222,16 +223,37 @@ class AttachmentConfig(_Strict):
             raise ValueError("robot_mass_kg must be >= 0")
         return self
 
-    def build(self) -> Attachment:
+    def build(self, rotation: np.ndarray | None = None, origin: np.ndarray | None = None) -> Attachment:
+        """The attachment in image space: with `frame: base`, its points and directions are moved
+        by the robot base pose (rotation R, origin t: p_image = R p_base + t), so the frame and the
+        screw sites follow the robot wherever the case places it."""
+        R = np.eye(3) if rotation is None or self.frame == "image" else np.asarray(rotation, float)
+        t = np.zeros(3) if origin is None or self.frame == "image" else np.asarray(origin, float)
+
+        def point(p):
+            return None if p is None else np.asarray(p, float) @ R.T + t
+
+        def direction(d):
+            return None if d is None else np.asarray(d, float) @ R.T
         secs = {k: v.build() for k, v in self.sections.items()}
-        beams = [Beam(tuple(b.nodes), secs[b.section], b.y_ref) for b in self.beams]
+        nodes = np.asarray(self.nodes_mm, dtype=float)
+
+        def y_ref(b):
+            """A beam's section reference in image space; by default element_axes' rule (z, or y
+            along z), taken in the frame the nodes are given in, so it turns with the base."""
+            if b.y_ref is not None or self.frame == "image":
+                return direction(b.y_ref)
+            x = nodes[b.nodes[1]] - nodes[b.nodes[0]]
+            x = x / max(np.linalg.norm(x), 1e-300)
+            return direction([0.0, 0.0, 1.0] if abs(x[2]) < 0.9 else [0.0, 1.0, 0.0])
+        beams = [Beam(tuple(b.nodes), secs[b.section], y_ref(b)) for b in self.beams]
         sp = self.screw
-        screws = [Screw(s.node, np.asarray(s.direction, float), sp.free_length_mm, sp.diameter_mm,
+        screws = [Screw(s.node, direction(s.direction), sp.free_length_mm, sp.diameter_mm,
                         sp.E_mpa, sp.axial_stiffness_n_per_mm, sp.torsional_stiffness_nmm_per_rad)
                   for s in self.screws]
-        return Attachment(self.nodes_mm, beams, self.mount_node, screws, self.stiffness_range,
+        return Attachment(point(self.nodes_mm), beams, self.mount_node, screws, self.stiffness_range,
                           self.factor_mode, self.robot_mass_kg, self.gravity_direction,
-                          self.skull_inward_normal, self.robot_com_mm, self.linearise_at)
+                          direction(self.skull_inward_normal), point(self.robot_com_mm), self.linearise_at)
 
 
 class RobotConfig(SourceConfig):
@@ -240,7 +262,7 @@ class RobotConfig(SourceConfig):
     tool_tip_mm: Vec3
     spindle_axis: Optional[Vec3] = None
     tip_calibration_std_mm: ScalarOrVec3 = 0.0
-    base_translation_mm: Vec3 = (0.0, 0.0, 0.0)
+    base_translation_mm: Optional[Vec3] = None     # None: the case's placement.robot_base (or the origin)
     base_rotation_deg: Optional[Vec3] = None
     base_axes: Optional[tuple[Vec3, Vec3, Vec3]] = None
     redundancy: RedundancyConfig = RedundancyConfig()
@@ -266,11 +288,21 @@ class RobotConfig(SourceConfig):
         return self
 
     def base_rotation(self) -> np.ndarray:
-        if self.base_axes is not None:
-            m = np.asarray(self.base_axes, dtype=float).T  # columns = base axes in image space
-            if not np.allclose(m.T @ m, np.eye(3), atol=1e-6) or np.linalg.det(m) < 0:
-                raise ValueError("base_axes must be orthonormal unit vectors forming a right-handed frame")
-            return m
-        if self.base_rotation_deg is not None:
-            return rotvec_to_matrix(np.asarray(self.base_rotation_deg, float) * DEG)
-        return np.eye(3)
+        return base_rotation(self.base_axes, self.base_rotation_deg)
+
+    @property
+    def gives_base(self) -> bool:
+        return any(v is not None for v in (self.base_translation_mm, self.base_axes, self.base_rotation_deg))
+
+
+def base_rotation(axes=None, rotation_deg=None) -> np.ndarray:
+    """The robot base's rotation (columns = its x, y, z axes in image space) from three axes or a
+    rotation vector in degrees; the identity when neither is given."""
+    if axes is not None:
+        m = np.asarray(axes, dtype=float).T  # columns = base axes in image space
+        if not np.allclose(m.T @ m, np.eye(3), atol=1e-6) or np.linalg.det(m) < 0:
+            raise ValueError("base axes must be orthonormal unit vectors forming a right-handed frame")
+        return m
+    if rotation_deg is not None:
+        return rotvec_to_matrix(np.asarray(rotation_deg, float) * DEG)
+    return np.eye(3)

@@ -75,8 +75,13 @@ def drillable_shell(occupied: np.ndarray, connectivity: int = 26) -> np.ndarray:
 
 
 def preset_source(kind: str, preset: str = "bone_attached_mastoidectomy.yaml") -> dict:
-    """The first source block of type `kind` in a budget preset of configs/."""
+    """The first source block of type `kind` in a budget preset of configs/; a robot gets the
+    sample case's placement.robot_base (presets hold no patient coordinates) as its own base pose."""
     import yaml
     from pathlib import Path
-    path = Path(__file__).resolve().parents[1] / "configs" / preset
-    return next(s for s in yaml.safe_load(path.read_text())["sources"] if s["type"] == kind)
+    root = Path(__file__).resolve().parents[1]
+    block = next(s for s in yaml.safe_load((root / "configs" / preset).read_text())["sources"] if s["type"] == kind)
+    if kind == "robot" and "base_translation_mm" not in block:
+        base = yaml.safe_load((root / "sample_cases" / "temporal_bone" / "case.yaml").read_text())["placement"]["robot_base"]
+        block = {**block, "base_translation_mm": base["origin_mm"], "base_axes": base["axes"]}
+    return block

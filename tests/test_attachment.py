@@ -89,9 +89,11 @@ def test_single_screw_axial_torsion_lateral_and_scaling():
         assert abs(S[0, 0] - lateral) / lateral < 1e-9
 
 
-def robot_attachment():
+def robot_attachment(**change):
+    """The preset's attachment in image space, at the sample case's robot base pose."""
     cfg = preset_source("robot")
-    return AttachmentConfig(**cfg["attachment"]).build()
+    rc = RobotConfig(**cfg)
+    return AttachmentConfig(**{**cfg["attachment"], **change}).build(rc.base_rotation(), np.asarray(rc.base_translation_mm))
 
 
 def test_tip_compliance_matches_rigid_arm_fe():
@@ -183,9 +185,7 @@ def test_weight_linearisation_vs_exact():
 
 def test_mean_compliance_second_order():
     """S_mean = S(s_bar) + 1/2 var S'' against Gauss-Legendre quadrature of E_s[S(s)] (one factor)."""
-    cfg = preset_source("robot")["attachment"]
-    cfg["factor_mode"] = "single"
-    att = AttachmentConfig(**cfg).build()
+    att = robot_attachment(factor_mode="single")
     x, w = np.polynomial.legendre.leggauss(12)
     s = 0.875 + 0.125 * x
     mean = sum(wi / 2 * att.mount_compliance([si]) for si, wi in zip(s, w))

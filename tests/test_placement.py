@@ -93,10 +93,14 @@ def test_placement_refusals_name_the_field(tmp_path, budget_fid, extra, words):
 
 
 def test_check_reports_the_placement(tmp_path):
-    case = ck.write_case(tmp_path, budget=budget(), extra={"placement": {"fiducials": {"label": 9, "count": 4}}})
+    case = ck.write_case(tmp_path, budget=budget(), extra={"placement": {
+        "fiducials": {"label": 9, "count": 4},
+        "robot_base": {"origin_mm": [1.0, 2.0, 3.0], "axes": [[0, 1, 0], [0, 0, -1], [-1, 0, 0]]}}})
     with_beads(tmp_path)
     r = runner.invoke(app, ["check", str(case)], env={"COLUMNS": "200"})
     assert r.exit_code == 0, r.output
+    assert ("robot base origin 1.00, 2.00, 3.00 mm, axes x [+0.000, +1.000, +0.000]; "
+            "y [+0.000, +0.000, -1.000]; z [-1.000, +0.000, +0.000]") in r.stdout
     centre = FID.mean(0)
     assert "placement 4 fiducials (the case's placement.fiducials), centroid " + \
         ", ".join(f"{v:.2f}" for v in centre) + " mm, FLE 0.300 mm RMS" in r.stdout
@@ -112,3 +116,67 @@ def test_check_reports_the_placement(tmp_path):
     case2 = ck.write_case(tmp_path / "far", budget=budget(), extra={"placement": {"fiducials": far.tolist()}})
     r2 = runner.invoke(app, ["check", str(case2)], env={"COLUMNS": "200"})
     assert r2.exit_code == 0 and "warning: nerve lies outside the fiducials' convex hull" in r2.stdout, r2.stdout
+
+
+# --- the robot base pose ---------------------------------------------------------------------
+
+def _robot(pose, **change):
+    from errormodels.base import SourceContext
+    from errormodels.robot import Robot, RobotConfig
+    from tests.synth import preset_source
+    cfg = {k: v for k, v in preset_source("robot").items() if k not in ("base_translation_mm", "base_axes")}
+    cfg["attachment"] = {**cfg["attachment"], "robot_mass_kg": 0.0, **change}
+    return Robot(RobotConfig(**cfg), SourceContext(grid=None, robot_base=pose, robot_base_from="test"))
+
+
+def test_the_robot_and_its_frame_move_with_the_placed_base():
+    """A base pose moved by a rigid motion (Q, s) moves every shared error of the robot, its
+    positioning frame and screws included, with it: G at Q p + s is Q G(p), to rounding."""
+    from errormodels.robot_config import base_rotation
+    import yaml
+    from pathlib import Path
+    base = yaml.safe_load((Path(__file__).resolve().parents[1] / "sample_cases" / "temporal_bone" /
+                           "case.yaml").read_text())["placement"]["robot_base"]
+    R, t = base_rotation(base["axes"]), np.asarray(base["origin_mm"], float)
+    Q, s = base_rotation(rotation_deg=[20.0, -35.0, 50.0]), np.array([40.0, -15.0, 120.0])
+    a, b = _robot((R, t)), _robot((Q @ R, Q @ t + s))
+    pts = np.array([[-10.0, 0.0, 0.0], [-6.0, 5.0, -4.0], [-12.0, -6.0, 7.0]])
+    Ga, Gb = a.shared_sensitivity(pts), b.shared_sensitivity(pts @ Q.T + s)
+    assert Ga.shape == Gb.shape and np.abs(Ga).max() > 0
+    assert np.allclose(Gb, np.einsum("ij,pjm->pim", Q, Ga), atol=1e-9 * np.abs(Ga).max())
+    # the tip force's compliance (robot and frame, a unit-vector term): C at Q p + s is Q C(p) Q^T
+    def force_term(robot, p):
+        return next(term.L for term in robot.point_terms(p) if term.family == "sphere")
+    La, Lb = force_term(a, pts), force_term(b, pts @ Q.T + s)
+    assert np.allclose(Lb, Q @ La @ Q.T, atol=1e-9 * np.abs(La).max())
+    # the same frame given in image space at pose A gives A's figures; left there, it does not
+    # follow the base to B (so the check above can fail)
+    att = a.config.attachment
+
+    def in_image(rot, origin):
+        return {"frame": "image", "nodes_mm": (np.asarray(att.nodes_mm) @ rot.T + origin).tolist(),
+                "screws": [{"node": sc.node, "direction": (np.asarray(sc.direction) @ rot.T).tolist()}
+                           for sc in att.screws],
+                "beams": [{"nodes": list(bm.nodes), "section": bm.section,
+                           "y_ref": (np.asarray(bm.y_ref) @ rot.T).tolist()} for bm in att.beams],
+                "skull_inward_normal": (np.asarray(att.skull_inward_normal) @ rot.T).tolist(),
+                "robot_com_mm": (np.asarray(att.robot_com_mm) @ rot.T + origin).tolist()}
+    assert np.allclose(force_term(_robot((R, t), **in_image(R, t)), pts), La, atol=1e-12 * np.abs(La).max())
+    stuck = _robot((Q @ R, Q @ t + s), **in_image(R, t))
+    assert not np.allclose(force_term(stuck, pts @ Q.T + s), Lb, atol=1e-3 * np.abs(La).max())
+
+
+def test_robot_base_given_twice_is_refused(tmp_path):
+    from errormodels.base import SourceContext
+    from errormodels.robot import Robot, RobotConfig
+    from margins.core.exceptions import InputError
+    from tests.synth import preset_source
+    with pytest.raises(ValueError, match="the robot base pose is given twice: here and in the case's "
+                                         "placement.robot_base \\(case.yaml: placement.robot_base\\)"):
+        Robot(RobotConfig(**preset_source("robot")),
+              SourceContext(grid=None, robot_base=(np.eye(3), np.zeros(3)), robot_base_from="case.yaml: placement.robot_base"))
+    case = ck.write_case(tmp_path, extra={"placement": {"robot_base": {"origin_mm": [0, 0, 0],
+                                                                       "axes": [[1, 0, 0], [0, 1, 0], [0, 1, 0]]}}})
+    r = runner.invoke(app, ["check", str(case)])
+    assert r.exit_code == 1 and "placement.robot_base.axes: base axes must be orthonormal" in r.stderr, r.stderr
+    assert InputError

@@ -4,8 +4,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from errormodels.base import SourceContext
+from errormodels.robot_config import base_rotation
 from margins.case.budget import load_budget
 from margins.engine.errorstats import source_stats
 from margins.core.pointreg import predict_tre_rms
@@ -24,9 +26,15 @@ MASTOID = np.array([[x, y, z] for x in (-12.0, -8.0, -4.0) for y in (-8.0, 0.0, 
 FIDUCIALS = read_points(Path(__file__).resolve().parents[1] / "sample_cases" / "temporal_bone" / "fiducials.mrk.json")[1]
 
 
+SAMPLE_BASE = yaml.safe_load((CONFIGS.parent / "sample_cases" / "temporal_bone" / "case.yaml").read_text())[
+    "placement"]["robot_base"]
+ROBOT_BASE = (base_rotation(SAMPLE_BASE["axes"]), np.asarray(SAMPLE_BASE["origin_mm"], float))
+
+
 def budget(name):
     return load_budget(name, CONFIGS / "case.yaml", SourceContext(grid=GRID, fiducials=FIDUCIALS,
-                                                                   fiducials_from="fiducials.mrk.json"))
+                                                                   fiducials_from="fiducials.mrk.json",
+                                                                   robot_base=ROBOT_BASE, robot_base_from="sample"))
 
 
 def stats(b, points, n=6000):

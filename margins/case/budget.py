@@ -54,7 +54,8 @@ def load_budget(spec, case_file: Path, context: SourceContext) -> Budget:
         raise InputError(source, "a non-empty list of error sources is needed", pre + "sources")
     types = errormodels.source_types()
     ctx = SourceContext(grid=context.grid, image=context.image, base_dir=base, fiducials=context.fiducials,
-                        fiducials_from=context.fiducials_from)
+                        fiducials_from=context.fiducials_from, robot_base=context.robot_base,
+                        robot_base_from=context.robot_base_from)
     sources = []
     for i, item in enumerate(items):
         where = f"{pre}sources[{i}]"

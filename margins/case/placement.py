@@ -1,7 +1,8 @@
 """The case's placement: where the system sits on this patient, apart from the budget (which
-describes the system). Today: the fiducials, as a point file (CSV, 3D Slicer .mrk.json/.fcsv),
-inline points, or the connected pieces of a label of the case's label map. The budget's
-registration and image_distortion sources read them when their own `fiducials:` is absent.
+describes the system). The fiducials, as a point file (CSV, 3D Slicer .mrk.json/.fcsv), inline
+points, or the connected pieces of a label of the case's label map (the registration and
+image_distortion sources read them when their own `fiducials:` is absent); and the robot base
+pose (the robot source reads it; an attachment given in the base frame moves with it).
 """
 
 from __future__ import annotations
@@ -15,6 +16,19 @@ from margins.core.fiducials import label_centroids
 from margins.core.points import read_points
 
 from .spec import LabelFiducials, PlacementSpec
+
+
+def placement_robot_base(spec: PlacementSpec | None, source: str) -> tuple[tuple | None, str | None]:
+    """((R, origin), where from) of the case's robot base pose, or (None, None)."""
+    base = spec.robot_base if spec is not None else None
+    if base is None:
+        return None, None
+    from errormodels.robot_config import base_rotation
+    try:
+        rot = base_rotation(base.axes, base.rotation_deg)
+    except ValueError as exc:
+        raise InputError(source, str(exc), "placement.robot_base.axes") from None
+    return (rot, np.asarray(base.origin_mm, dtype=float)), f"{source}: placement.robot_base"
 
 
 def placement_fiducials(spec: PlacementSpec | None, base: Path, labels: np.ndarray | None, grid, source: str,
@@ -65,6 +79,8 @@ def placement_report(case) -> dict | None:
         rows.append({"structure": s.name, "centroid_mm": c[0].tolist(),
                      "distance_mm": float(np.linalg.norm(c[0] - centre)), "tre_rms_mm": tre,
                      "inside_hull": bool(hull is not None and hull.find_simplex(c)[0] >= 0)})
+    base = getattr(case, "robot_base", None)
     return {"fiducials": len(fid), "centroid_mm": centre.tolist(),
+            "robot_base": None if base is None else {"origin_mm": base[1].tolist(), "axes": base[0].T.tolist()},
             "source": "the case's placement.fiducials" if case.fiducials is not None else f"budget source {reg.name}",
             "fle_rms_mm": reg.fle_rms_mm if reg is not None else None, "hull": hull is not None, "structures": rows}

@@ -87,10 +87,26 @@ class LabelFiducials(_Strict):
     min_voxels: int = Field(default=1, ge=1)
 
 
+class RobotBaseSpec(_Strict):
+    """The robot base frame in image space (LPS mm): its origin, and its x, y, z axes (or a rotation
+    vector in degrees; neither: the image axes)."""
+
+    origin_mm: Vec3
+    axes: Annotated[list[Vec3], Field(min_length=3, max_length=3)] | None = None
+    rotation_deg: Vec3 | None = None
+
+    @model_validator(mode="after")
+    def _one_rotation(self):
+        if self.axes is not None and self.rotation_deg is not None:
+            raise ValueError("give axes or rotation_deg, not both")
+        return self
+
+
 class PlacementSpec(_Strict):
     """Where the system sits on this patient (README, "The case file"); the budget's sources read it."""
 
     fiducials: Union[str, LabelFiducials, list[Vec3]] | None = None
+    robot_base: RobotBaseSpec | None = None
 
     @field_validator("fiducials")
     @classmethod

@@ -18,6 +18,12 @@ target:
   label: 1
 placement:
   fiducials: fiducials.mrk.json    # the registration's fiducial screws (a 3D Slicer point list, LPS)
+  robot_base:                      # the robot base (= frame mount) in image space, 50 mm above the
+    origin_mm: [-75.0, 0.0, 0.0]   #   skull surface (x = -25), lateral of the mastoid
+    axes:                          # base x = image +y (posterior), y = image -z (inferior),
+      - [0.0, 1.0, 0.0]            #   z = image -x (outward, away from the skull)
+      - [0.0, 0.0, -1.0]
+      - [-1.0, 0.0, 0.0]
 errors: ../../configs/bone_attached_mastoidectomy.yaml
 simulation:
   trials: 20000
