@@ -186,7 +186,7 @@ def test_whitened_distance_reaches_cell_corners():
     sc = AnalyticScorer(tm, Settings(trials=2000, seed=0, method="analytic"), S.copy(), ~S)
     cell = np.argwhere(S)[0]
     rows = (cell + np.array([[1, 1, 1], [2, 0, 0], [1, 1, 0]])).astype(int)
-    d, tau, sigma, centres, cov = sc._moments(rows)
+    d, tau, sigma, centres, cov = sc._moments(rows, np.ravel_multi_index(rows.T, sc.sdf.shape))
     dw = sc._whitened_distance(rows, centres, cov)
     # sigma 0.1 mm, cells 0.2 mm: to the corner (0.1, 0.1, 0.1) mm away, the face 0.3 mm away, the edge
     expect = np.array([np.sqrt(3.0), 3.0, np.sqrt(2.0)])

@@ -169,7 +169,6 @@ def test_the_robot_and_its_frame_move_with_the_placed_base():
 def test_robot_base_given_twice_is_refused(tmp_path):
     from errormodels.base import SourceContext
     from errormodels.robot import Robot, RobotConfig
-    from margins.core.exceptions import InputError
     from tests.synth import preset_source
     with pytest.raises(ValueError, match="the robot base pose is given twice: here and in the case's "
                                          "placement.robot_base \\(case.yaml: placement.robot_base\\)"):
@@ -179,4 +178,3 @@ def test_robot_base_given_twice_is_refused(tmp_path):
                                                                        "axes": [[1, 0, 0], [0, 1, 0], [0, 1, 0]]}}})
     r = runner.invoke(app, ["check", str(case)])
     assert r.exit_code == 1 and "placement.robot_base.axes: base axes must be orthonormal" in r.stderr, r.stderr
-    assert InputError

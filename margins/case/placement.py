@@ -79,7 +79,7 @@ def placement_report(case) -> dict | None:
         rows.append({"structure": s.name, "centroid_mm": c[0].tolist(),
                      "distance_mm": float(np.linalg.norm(c[0] - centre)), "tre_rms_mm": tre,
                      "inside_hull": bool(hull is not None and hull.find_simplex(c)[0] >= 0)})
-    base = getattr(case, "robot_base", None)
+    base = case.robot_base
     return {"fiducials": len(fid), "centroid_mm": centre.tolist(),
             "robot_base": None if base is None else {"origin_mm": base[1].tolist(), "axes": base[0].T.tolist()},
             "source": "the case's placement.fiducials" if case.fiducials is not None else f"budget source {reg.name}",

@@ -229,10 +229,12 @@ class AnalyticScorer(BandScorer):
         self._add(np.flatnonzero((band & ~occupied).ravel()))
 
     # --- per-voxel moments ------------------------------------------------------------------------
-    def _moments(self, rows: np.ndarray):
-        """(d, tau, sigma, mean displaced position, shared covariance) of voxel rows (K, 3)."""
+    def _moments(self, rows: np.ndarray, flat: np.ndarray):
+        """(d, tau, sigma, mean displaced position, shared covariance) of voxel rows (K, 3) with
+        crop flat indices `flat`; the linear form through the trial model's cache, so a costly
+        budget's forms serve the certification's rounds too."""
         pts = self.grid.index_to_physical(rows)
-        G, L = self.tm.model.linear_form(pts)
+        G, L = self.tm.form(rows, flat)
         mu = G @ self.theta_mean if G.shape[2] else np.zeros((len(rows), 3))
         cov_s = (G @ self.theta_cov) @ np.swapaxes(G, 1, 2) if G.shape[2] else np.zeros((len(rows), 3, 3))
         cov_p = (L * self.var) @ np.swapaxes(L, 1, 2) if L.shape[2] else np.zeros((len(rows), 3, 3))
@@ -245,19 +247,24 @@ class AnalyticScorer(BandScorer):
         return d, tau, sigma, pts + mu, cov
 
     def _add(self, flat: np.ndarray) -> None:
-        """Moments of band voxels not seen yet (chunked: the band of a large surface is millions)."""
+        """Moments of the band's voxels (chunked: the band of a large surface is millions)."""
         flat = np.asarray(flat, dtype=np.int64)
-        flat = flat[self.slot[flat] < 0]
-        if len(flat) == 0:
-            return
         parts = []
         for a in range(0, len(flat), CHUNK):
-            rows = np.stack(np.unravel_index(flat[a:a + CHUNK], self.sdf.shape), axis=1)
-            parts.append(self._moments(rows)[:3])
-        d, tau, sigma = (np.concatenate([p[i] for p in parts]) for i in range(3))
+            f = flat[a:a + CHUNK]
+            parts.append(self._moments(np.stack(np.unravel_index(f, self.sdf.shape), axis=1), f)[:3])
+        if parts:
+            self._store(flat, *(np.concatenate([p[i] for p in parts]) for i in range(3)))
+
+    def _store(self, flat: np.ndarray, d: np.ndarray, tau: np.ndarray, sigma: np.ndarray) -> None:
+        """Keep the clearance and spreads of the voxels of `flat` not kept yet (drillable from now)."""
+        new = self.slot[flat] < 0
+        if not new.any():
+            return
+        flat = flat[new]
         self.slot[flat] = len(self.d) + np.arange(len(flat))
-        self.d, self.tau, self.sigma = (np.concatenate([self.d, d]), np.concatenate([self.tau, tau]),
-                                        np.concatenate([self.sigma, sigma]))
+        self.d, self.tau, self.sigma = (np.concatenate([self.d, d[new]]), np.concatenate([self.tau, tau[new]]),
+                                        np.concatenate([self.sigma, sigma[new]]))
         self.alive = np.concatenate([self.alive, np.ones(len(flat), dtype=bool)])
 
     def _whitened_distance(self, rows: np.ndarray, centres: np.ndarray, cov: np.ndarray) -> np.ndarray:
@@ -289,8 +296,8 @@ class AnalyticScorer(BandScorer):
         if len(rows) == 0:
             return
         flat = np.asarray(flat, dtype=np.int64)
-        self._add(flat)
-        d, tau, sigma, centres, cov = self._moments(rows)
+        d, tau, sigma, centres, cov = self._moments(rows, flat)
+        self._store(flat, d, tau, sigma)            # shell voxels beyond the first band join it
         if self.has_shared:
             dw = self._whitened_distance(rows, centres, cov)
             if self.shift_mean > 0:
