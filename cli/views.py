@@ -91,6 +91,14 @@ def check_summary(console: Console, case, work: dict, mem: dict, place: dict | N
             rb = place["robot_base"]
             axes = "; ".join(f"{n} [{', '.join(f'{v:+.3f}' for v in ax)}]" for n, ax in zip("xyz", rb["axes"]))
             console.print(f"[bold]robot base[/] origin {', '.join(f'{v:.2f}' for v in rb['origin_mm'])} mm, axes {axes}")
+            an = rb.get("anatomy")
+            if an is not None:
+                sp = ", ".join(f"{v:.2f}" for v in an["surface_point_mm"])
+                console.print(f"  anchored on the bone surface: anchor {an['anchor']}, surface point {sp} mm "
+                              f"({an['depth_mm']:.1f} mm from the anchor), stand-off {an['standoff_mm']:g} mm, "
+                              f"surface flatness {an['flatness_mm']:.2f} mm RMS over {an['surface_voxels']} voxels")
+        if place.get("gravity") is not None:
+            console.print(f"[bold]gravity[/] [{', '.join(f'{v:+.3f}' for v in place['gravity'])}] (image space)")
         p = Table(title="structures against the fiducials")
         for col in ("structure", "distance from centroid mm", "predicted TRE rms mm", "inside hull"):
             p.add_column(col, justify="left" if col == "structure" else "right")
@@ -122,10 +130,14 @@ def error_table(console: Console, table: list[dict]) -> None:
         t = Table(title=f"error at {entry['structure']} (pilot trials, mm)")
         t.add_column("source", no_wrap=True)
         t.add_column("coupling")
-        for col in ("RMS", "mean |e|", "principal std", "max/min", "first two"):
+        for col in ("RMS", "mean |e|", "share", "principal std", "max/min", "first two"):
             t.add_column(col, justify="right", no_wrap=col == "principal std")
         for r in entry["sources"]:
-            t.add_row(escape(r["name"]), r["coupling"], f"{r['rms_mm']:.3f}", f"{r['mean_mm']:.3f}",
+            name = ("  " if r["type"] == "component" else "") + escape(r["name"])
+            t.add_row(name, r["coupling"], f"{r['rms_mm']:.3f}", f"{r['mean_mm']:.3f}",
+                      f"{100 * r['share']:.0f} %",
                       "/".join(f"{v:.3f}" for v in r["principal_std_mm"]), f"{r['anisotropy']:.2f}",
                       f"{100 * r['share_first_two']:.0f} %")
         console.print(t)
+        console.print("share: the row's mean squared error over the total's (correlated parts need not add "
+                      "up to 100 %)")

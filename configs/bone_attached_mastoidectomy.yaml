@@ -15,7 +15,8 @@
 # Frames: image space = the CT's physical frame (LPS, mm). The patient's side is the case's
 # `placement:` - the fiducials (sample_cases/temporal_bone/fiducials.mrk.json for the sample) and
 # the robot base pose; the robot and its positioning frame below are in the robot base frame
-# (z outward, away from the skull). Gravity is given in image space (the patient on the table).
+# (z outward, away from the skull). The direction of gravity is the case's too
+# (placement.gravity_direction): this file holds no patient coordinates.
 sources:
   - type: registration
     name: registration
@@ -153,23 +154,33 @@ sources:
         - {nodes: [1, 4], section: leg, y_ref: [0.0, -1.0, 0.0]}
         - {nodes: [2, 5], section: leg, y_ref: [0.0, -1.0, 0.0]}
         - {nodes: [3, 6], section: leg, y_ref: [0.0, -1.0, 0.0]}
-      screw:                                 # bone anchor screws (one per leg)
-        free_length_mm: 5.0                  # foot to the bone-screw interface
+      screw:                                 # bone anchor screws (one per leg) and their hold in bone
+        free_length_mm: 5.0                  # foot to the screw-bone interface (titanium beam)
         diameter_mm: 2.0                     # 2 mm titanium bone screw (bending section)
         E_mpa: 110000.0                      # Ti-6Al-4V
-        axial_stiffness_n_per_mm: 800.0      # screw-in-bone axial stiffness (order of cadaver data,
-                                             # Kobler et al., D ref. 27)
-        torsional_stiffness_nmm_per_rad: 500.0   # screw-in-bone torsional stiffness (D: cadaver tests)
+        # The screw-bone interface (springs between the screw and the bone, in the screw's axes).
+        # Nominal values: Kobler et al., "Mechanical characterization of bone anchors used with a
+        # bone-attached, parallel robot for skull surgery", Med Eng Phys 2015;37:460-468 (Dillon
+        # et al. 2016, ref. 27: the anchors' axial stiffness in cadaver temporal bone); Dillon et
+        # al. 2016 section 3.4.2 (torsion, fresh cadaver bone). Their tables are not in the seed
+        # text and were not available offline, so each value below is a physically plausible
+        # choice with its rationale, on the weak side, for a site to replace by its measurements.
+        axial_stiffness_n_per_mm: 800.0      # along the screw (pull-out direction)
+        lateral_stiffness_n_per_mm: 300.0    # across the screw: thread shear in 2-3 mm of cortex
+        bending_stiffness_nmm_per_rad: 2000.0   # tilt of the screw in the cortex (~ k_lat l^2 for
+                                             # a few mm of engaged thread and the far cortex)
+        torsional_stiffness_nmm_per_rad: 500.0   # about the screw axis (Dillon et al.: cadaver tests)
       screws:                                # directions into the bone (continuing the legs)
         - {node: 4, direction: [0.0, -0.2873, -0.9578]}
         - {node: 5, direction: [-0.2489, 0.1437, -0.9578]}
         - {node: 6, direction: [0.2489, 0.1437, -0.9578]}
-      stiffness_range: [0.75, 1.0]           # per trial, uniform: OR fixation weaker than in the lab (D)
-      factor_mode: per_screw                 # each screw's axial and torsional factor drawn separately
-      linearise_at: mean                     # force compliance taken at the mean factor 0.875
+      stiffness_range: [0.75, 1.0]           # per trial, uniform: fixation in the OR weaker than in
+                                             # the lab (Dillon et al. 2016, section 3.4.2)
+      factor_mode: per_screw                 # each screw's axial, lateral and torsional factor drawn
+                                             # separately; every trial's compliance solved exactly
       robot_mass_kg: 1.5                     # robot with spindle
-      gravity_direction: [0.866, 0.5, 0.0]   # image space (the patient on the table): supine, head
-                                             # turned 60 deg, mostly into the skull of the sample
+                                             # gravity: the case's placement.gravity_direction (how
+                                             # this patient lies on the table, in the CT's frame)
       skull_inward_normal: [0.0, 0.0, -1.0]  # base frame: into the skull; that weight component is
                                              # dropped (the legs cannot sink into the bone, D 14)
       robot_com_mm: [0.0, 0.0, 25.0]         # base frame: the centre of mass 25 mm above the mount

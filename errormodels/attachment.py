@@ -1,40 +1,39 @@
-"""Compliance of a bone-attached robot's positioning frame and bone screws (D 3.4.2, D 14, 15).
+"""Compliance of a bone-attached robot's positioning frame and bone screws (Dillon et al. 2016,
+section 3.4.2, eqs. 14-15).
 
 A 3-D space frame of 12-DOF Euler-Bernoulli beam elements (per node ux, uy, uz, rx, ry, rz; per
 element E, G, A, Iy, Iz, J and local axes: x along the element, y from a reference vector,
 z = x cross y). Units: mm, N, MPa (N/mm^2), N mm.
 
 * Frame beams: aluminium members between frame nodes.
-* Bone screws: one element per screw from the frame's foot node along the screw direction
-  (into the bone) to a bone node that is fixed (all 6 DOF). As in D ("a three-dimensional space
-  frame element is fit to this data"), the element's axial term EA/L is the measured screw-in-bone
-  axial stiffness k_a (N/mm) and its torsional term GJ/L the measured torsional stiffness k_t
-  (N mm/rad, about the screw axis); bending comes from the screw's own section (E, diameter,
-  free length).
-* Per trial, the screws' axial and torsional stiffnesses are scaled by factors s drawn uniformly in
-  [0.75, 1] (D: imperfect fixation in the OR). The global stiffness is affine in s:
+* Bone screws: each screw is a titanium beam (its own round section) from the frame's foot node
+  along the screw direction, over its free length, to an interface node where it enters the bone.
+* The screw-bone interface: a six-spring element between the interface node and the (fixed) bone,
+  in the screw's axes: axial k_a (along the screw), lateral k_l (translation across it, both
+  directions), bending k_b (tilting about the two cross axes: the rotational stiffness of the
+  thread in the cortex) and torsional k_t (about the screw axis). These are the least known and the
+  weakest parts of the attachment (Kobler et al., Med Eng Phys 2015, measured the anchors' axial
+  and lateral behaviour in temporal bone; Dillon et al. 2016 fit a space-frame element to axial and
+  torsional data).
+* Per trial, each interface's stiffnesses are scaled by factors s drawn uniformly in
+  `factor_range` (default [0.75, 1]; Dillon et al.: fixation in the operating room is weaker than
+  in the laboratory): one factor per screw and kind - axial, lateral (k_l and k_b together: the
+  same bone holds the thread against shear and tilt) and torsional - (`per_screw`), one per kind
+  (`per_kind`) or one for all (`single`). The global stiffness is affine in s:
   K(s) = K_0 + sum_i s_i K_i.
 * The robot base is rigid and sits on the mount node. A tip force f at p is carried to the mount as
   the wrench w = [f; r x f] (r = p - mount); the mount moves by d = [u; omega] = S(s) w, with
   S(s) the 6 x 6 mount block of K(s)^-1, and the tip, rigidly attached, by u + omega x r:
   Delta p_attach = A(r)^T S(s) A(r) f,  A(r) = [I; [r]x]   (symmetric, positive semidefinite).
 * The robot's weight m g acts at its centre of mass; its component pushing into the skull is
-  dropped (the legs' tips cannot move into the bone, D 14): with n the unit inward skull normal,
-  f_w' = f_w - (f_w . n) n if f_w . n > 0, else f_w. Delta p = Delta p_robot + Delta p_attach (D 15).
+  dropped (the legs' tips cannot move into the bone, eq. 14): with n the unit inward skull normal,
+  f_w' = f_w - (f_w . n) n if f_w . n > 0, else f_w. Delta p = Delta p_robot + Delta p_attach (eq. 15).
 
-How it enters the linear base form (see `errormodels.robot`): the exact model is
-Delta p = A^T S(s) A (f + weight wrench). The per-trial factors s are shared; the force direction
-is per point. It is linearised about s_bar (the mean of the draw, or the weakest 0.75 when
-`linearise_at: weakest`, a conservative choice):
-  weight part  A^T [S_mean + sum_i dS/ds_i (s_i - s_bar)] w_weight: shared, G columns (one
-               column for the constant term with theta = 1, one per factor with theta = s_i - s_bar);
-  force part   A^T S_mean A f: a per-point 'sphere' term,
-with s_bar the mean of the draw (0.875) and S_mean = S(s_bar) + 1/2 sum_i var(s_i) d2S/ds_i^2 the
-mean compliance over the draws to second order (S is convex in s). `linearise_at: weakest` uses
-S(0.75, ..., 0.75) for the force term instead (an upper bound: conservative).
-The dropped remainder is the bilinear term A^T (S(s) - S_mean) A f (stiffness variation times
-force direction, which the form G theta + L xi cannot hold) plus the curvature of S in s; both are
-measured by the tests (about 1 % of the attachment's force deflection with independent screws).
+Nothing is linearised in s: every trial's S(s) is solved exactly (`mount_compliances`, on the
+frame statically condensed onto the mount and the interface nodes, the only places s acts), and
+the engine applies it to every point of that trial (errormodels.base, the 'mount' term): weaker
+screws in a trial deflect every point of that trial more. K(s) grows with s in the Loewner order, so
+S(s) <= S(low, ..., low) for every draw (`envelope`): the bound the engine's culling uses.
 """
 
 from __future__ import annotations
@@ -43,7 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .kinematics import skew
+from .base import mount_transfer
 
 GRAVITY = 9.80665  # m/s^2
 
@@ -154,13 +153,35 @@ class Beam:
 
 @dataclass(frozen=True)
 class Screw:
+    """One bone screw and its screw-bone interface (nominal stiffnesses)."""
+
     node: int  # frame node the screw passes through (leg foot)
     direction: np.ndarray  # unit, into the bone
-    free_length: float  # mm, foot to the bone node
-    diameter: float  # mm (bending section)
+    free_length: float  # mm, foot to the screw-bone interface
+    diameter: float  # mm (the screw's titanium section)
     E: float  # MPa (screw material)
-    k_axial: float  # N/mm, screw-in-bone, nominal
-    k_torsion: float  # N mm/rad, about the screw axis, nominal
+    k_axial: float  # N/mm, interface, along the screw
+    k_lateral: float  # N/mm, interface, across the screw (each cross direction)
+    k_bending: float  # N mm/rad, interface, tilt about each cross axis
+    k_torsion: float  # N mm/rad, interface, about the screw axis
+
+
+KINDS = ("axial", "lateral", "torsion")     # factor kinds of one interface (lateral: k_l and k_b)
+
+
+def interface_parts(screw: Screw) -> dict[str, np.ndarray]:
+    """The interface's 6 x 6 stiffness (ux..rz of the interface node against the fixed bone) per
+    factor kind, in global axes."""
+    lam = element_axes(np.zeros(3), np.asarray(screw.direction, float))
+    out = {}
+    for kind, diag in (("axial", (screw.k_axial, 0, 0, 0, 0, 0)),
+                       ("lateral", (0, screw.k_lateral, screw.k_lateral, 0, screw.k_bending, screw.k_bending)),
+                       ("torsion", (0, 0, 0, screw.k_torsion, 0, 0))):
+        k = np.zeros((6, 6))
+        k[:3, :3] = lam.T @ np.diag(diag[:3]) @ lam
+        k[3:, 3:] = lam.T @ np.diag(diag[3:]) @ lam
+        out[kind] = k
+    return out
 
 
 class SpaceFrame:
@@ -210,14 +231,14 @@ class SpaceFrame:
 
 
 class Attachment:
-    """Frame + screws + mount: the compliance seen at the tool tip (see module docstring)."""
+    """Frame + screws + interfaces + mount: the compliance seen at the tool tip (module docstring)."""
 
     FACTOR_MODES = ("per_screw", "per_kind", "single")
 
     def __init__(self, nodes, beams: list[Beam], mount_node: int, screws: list[Screw],
                  factor_range=(0.75, 1.0), factor_mode: str = "per_screw",
                  robot_mass_kg: float = 0.0, gravity_direction=(0.0, 0.0, -1.0),
-                 skull_inward_normal=(0.0, 0.0, -1.0), robot_com=None, linearise_at: str = "mean"):
+                 skull_inward_normal=(0.0, 0.0, -1.0), robot_com=None):
         nodes = np.asarray(nodes, dtype=float).reshape(-1, 3)
         n_frame = len(nodes)
         if not (0 <= mount_node < n_frame):
@@ -229,22 +250,20 @@ class Attachment:
             raise ValueError("stiffness factor range must satisfy 0 < low <= high")
         if factor_mode not in self.FACTOR_MODES:
             raise ValueError(f"factor_mode must be one of {self.FACTOR_MODES}")
-        if linearise_at not in ("mean", "weakest"):
-            raise ValueError("linearise_at must be 'mean' or 'weakest'")
         self.factor_range = (float(lo), float(hi))
         self.factor_mode = factor_mode
         self.mount_node = int(mount_node)
         self.mount = nodes[mount_node].copy()
         self.screws = screws
-        bone = []
+        tips = []
         for s in screws:
             if not (0 <= s.node < n_frame):
                 raise ValueError(f"screw node {s.node} is not a node")
             d = np.asarray(s.direction, float)
-            d = d / np.linalg.norm(d)
-            bone.append(nodes[s.node] + s.free_length * d)
-        all_nodes = np.vstack([nodes, np.asarray(bone)])
-        self.frame = SpaceFrame(all_nodes, fixed=list(range(n_frame, n_frame + len(screws))))
+            tips.append(nodes[s.node] + s.free_length * d / np.linalg.norm(d))
+        all_nodes = np.vstack([nodes, np.asarray(tips)])
+        self.interface_nodes = list(range(n_frame, n_frame + len(screws)))
+        self.frame = SpaceFrame(all_nodes, fixed=[])     # the interfaces hold it to the bone
         for b in beams:
             i, j = b.nodes
             for v in (i, j):
@@ -252,21 +271,13 @@ class Attachment:
                     raise ValueError(f"beam node {v} is not a node")
             L = np.linalg.norm(nodes[j] - nodes[i])
             self.frame.add(i, j, self.frame.element_matrix(i, j, local_stiffness(L, b.section), b.ref))
-        K0 = self.frame.assemble()
-        # screws: bending part fixed, axial / torsion parts scaled per trial
-        self._K_axial, self._K_torsion = [], []
-        for k, s in enumerate(screws):
-            i, j = s.node, n_frame + k
-            L = s.free_length
-            sec = Section.round(s.E, s.E / 2.6, s.diameter)
-            # axial EA/L := k_axial, torsional GJ/L := k_torsion
-            sec = Section(sec.E, sec.G, s.k_axial * L / sec.E, sec.Iy, sec.Iz, s.k_torsion * L / sec.G)
-            parts = local_stiffness_parts(L, sec)
-            lam = element_axes(all_nodes[i], all_nodes[j])
-            K0 = K0 + self.frame.scatter(i, j, to_global(parts["bending"], lam))
-            self._K_axial.append(self.frame.scatter(i, j, to_global(parts["axial"], lam)))
-            self._K_torsion.append(self.frame.scatter(i, j, to_global(parts["torsion"], lam)))
-        self._K0 = K0
+        for s, j in zip(screws, self.interface_nodes):
+            sec = Section.round(s.E, s.E / 2.6, s.diameter)      # Ti-6Al-4V: G = E / 2.6
+            self.frame.add(s.node, j, self.frame.element_matrix(s.node, j, local_stiffness(s.free_length, sec)))
+        self._K0 = self.frame.assemble()
+        # interface springs per screw and kind (6 x 6 at the interface node)
+        self._springs = np.stack([[interface_parts(s)[k] for k in KINDS] for s in screws])  # (n, 3, 6, 6)
+        self._condense()
         # weight
         self.robot_mass_kg = float(robot_mass_kg)
         g = np.asarray(gravity_direction, float)
@@ -274,116 +285,91 @@ class Attachment:
         self.gravity_direction = g / np.linalg.norm(g)
         self.skull_inward_normal = n / np.linalg.norm(n)
         self.robot_com = self.mount.copy() if robot_com is None else np.asarray(robot_com, float).reshape(3)
-        self.linearise_at = linearise_at
-        self._cache: dict[tuple, np.ndarray] = {}
+
+    def _condense(self) -> None:
+        """K_0 condensed onto the mount and interface DOFs (b), the only DOFs the factors and the
+        loads touch: K_c = K_bb - K_bi K_ii^-1 K_ib (exact static condensation)."""
+        keep = [self.mount_node] + self.interface_nodes
+        b = np.concatenate([6 * k + np.arange(6) for k in keep])
+        i = np.setdiff1d(np.arange(self.frame.n_dof), b)
+        K = self._K0
+        if not len(i):
+            self._Kc0 = K[np.ix_(b, b)].copy()
+            return
+        Kii = K[np.ix_(i, i)]
+        try:
+            X = np.linalg.solve(Kii, K[np.ix_(i, b)])
+        except np.linalg.LinAlgError:
+            raise ValueError("the attachment frame is a mechanism (singular stiffness): check that every "
+                             "node is connected to the mount or a screw") from None
+        if np.linalg.cond(Kii) > 1e14:
+            raise ValueError("the attachment frame is (nearly) a mechanism: singular stiffness")
+        self._Kc0 = K[np.ix_(b, b)] - K[np.ix_(b, i)] @ X
+        self._Kc0 = 0.5 * (self._Kc0 + self._Kc0.T)
 
     # -- factors -----------------------------------------------------------------------------
     @property
     def n_factors(self) -> int:
-        return {"per_screw": 2 * len(self.screws), "per_kind": 2, "single": 1}[self.factor_mode]
+        return {"per_screw": len(KINDS) * len(self.screws), "per_kind": len(KINDS), "single": 1}[self.factor_mode]
 
     def expand(self, factors: np.ndarray) -> np.ndarray:
-        """Per-screw (axial, torsion) factors (n_screws, 2) from the drawn factor vector."""
-        f = np.asarray(factors, dtype=float).ravel()
-        if f.size != self.n_factors:
+        """Per-screw factors (..., n_screws, 3: axial, lateral, torsion) from drawn factors (..., n_f)."""
+        f = np.asarray(factors, dtype=float)
+        if f.shape[-1] != self.n_factors:
             raise ValueError(f"need {self.n_factors} stiffness factors")
-        ns = len(self.screws)
+        ns, lead = len(self.screws), f.shape[:-1]
         if self.factor_mode == "per_screw":
-            return f.reshape(ns, 2)
-        if self.factor_mode == "per_kind":
-            return np.broadcast_to(f, (ns, 2)).copy()
-        return np.full((ns, 2), f[0])
+            return f.reshape(*lead, ns, len(KINDS))
+        return np.broadcast_to(f[..., None, :], (*lead, ns, len(KINDS))).copy()   # per kind / single
 
     def draw_factors(self, rng: np.random.Generator, n_trials: int) -> np.ndarray:
         lo, hi = self.factor_range
         return rng.uniform(lo, hi, (n_trials, self.n_factors))
 
-    @property
-    def nominal_factors(self) -> np.ndarray:
-        """s_bar, the mean of the draw: theta = s - s_bar is zero-mean."""
-        lo, hi = self.factor_range
-        return np.full(self.n_factors, 0.5 * (lo + hi))
-
-    @property
-    def factor_variance(self) -> float:
-        lo, hi = self.factor_range
-        return (hi - lo) ** 2 / 12.0
-
     def stiffness(self, factors) -> np.ndarray:
+        """The full K(s) (every DOF, the bone springs on the interface nodes)."""
         s = self.expand(factors)
         K = self._K0.copy()
-        for k in range(len(self.screws)):
-            K += s[k, 0] * self._K_axial[k] + s[k, 1] * self._K_torsion[k]
+        for k, j in enumerate(self.interface_nodes):
+            K[6 * j:6 * j + 6, 6 * j:6 * j + 6] += np.einsum("c,cij->ij", s[k], self._springs[k])
         return K
 
-    def stiffness_derivative(self, index: int) -> np.ndarray:
-        """dK / d factor[index] (K is affine in the factors)."""
-        e = np.zeros(self.n_factors)
-        e[index] = 1.0
-        return self.stiffness(e) - self.stiffness(np.zeros(self.n_factors))
-
     # -- mount compliance ----------------------------------------------------------------------
-    def _mount_solution(self, factors) -> np.ndarray:
-        key = tuple(np.round(np.asarray(factors, float).ravel(), 15))
-        if key not in self._cache:
-            E = np.zeros((self.frame.n_dof, 6))
-            E[6 * self.mount_node + np.arange(6), np.arange(6)] = 1.0
-            if len(self._cache) > 64:
-                self._cache.clear()
-            self._cache[key] = self.frame.solve(self.stiffness(factors), E)
-        return self._cache[key]
+    def mount_compliances(self, factors) -> np.ndarray:
+        """S(s) (T, 6, 6): mount displacement/rotation [u; omega] (mm, rad) per mount wrench
+        [F; M] (N, N mm), exactly for each row of factors (T, n_f)."""
+        f = np.atleast_2d(np.asarray(factors, dtype=float))
+        s = self.expand(f)                                             # (T, n, 3)
+        T = len(f)
+        K = np.broadcast_to(self._Kc0, (T,) + self._Kc0.shape).copy()
+        for k in range(len(self.screws)):
+            o = 6 * (k + 1)
+            K[:, o:o + 6, o:o + 6] += np.einsum("tc,cij->tij", s[:, k], self._springs[k])
+        E = np.zeros((T, K.shape[1], 6))
+        E[:, np.arange(6), np.arange(6)] = 1.0
+        S = np.linalg.solve(K, E)[:, :6, :]
+        return 0.5 * (S + np.swapaxes(S, 1, 2))
 
     def mount_compliance(self, factors) -> np.ndarray:
-        """S(s): mount displacement/rotation [u; omega] (mm, rad) per mount wrench [F; M] (N, N mm)."""
-        X = self._mount_solution(factors)
-        S = X[6 * self.mount_node + np.arange(6)]
-        return 0.5 * (S + S.T)
+        return self.mount_compliances(np.asarray(factors, float).reshape(1, -1))[0]
 
-    def mount_compliance_derivatives(self, factors) -> np.ndarray:
-        """dS/ds_i (n_factors, 6, 6) = -X^T dK_i X, X = K^-1 E_mount."""
-        X = self._mount_solution(factors)
-        return np.stack([-X.T @ self.stiffness_derivative(i) @ X for i in range(self.n_factors)])
-
-    def mean_mount_compliance(self) -> np.ndarray:
-        """E_s[S(s)] to second order: S(s_bar) + 1/2 sum_i var(s_i) d2S/ds_i^2, with
-        d2S/ds_i^2 = 2 X^T dK_i K^-1 dK_i X (the compliance is convex in the stiffness factors, so
-        S(s_bar) alone would be biased low)."""
-        s0 = self.nominal_factors
-        if "mean" not in self._cache:
-            X = self._mount_solution(s0)
-            K = self.stiffness(s0)
-            S = self.mount_compliance(s0)
-            for i in range(self.n_factors):
-                dKX = self.stiffness_derivative(i) @ X
-                S = S + self.factor_variance * (dKX.T @ self.frame.solve(K, dKX))
-            self._cache["mean"] = 0.5 * (S + S.T)
-        return self._cache["mean"]
-
-    def force_mount_compliance(self) -> np.ndarray:
-        """The S used for the per-point force term: the mean compliance, or the weakest screws'
-        (all factors at the low end of the range) for `linearise_at: weakest` (conservative)."""
-        if self.linearise_at == "weakest":
-            return self.mount_compliance(np.full(self.n_factors, self.factor_range[0]))
-        return self.mean_mount_compliance()
+    def envelope(self) -> np.ndarray:
+        """S at every factor's low end: >= S(s) of every draw in the Loewner order (K grows with s)."""
+        return self.mount_compliance(np.full(self.n_factors, self.factor_range[0]))
 
     # -- loads and tip -----------------------------------------------------------------------
     def transfer(self, points: np.ndarray) -> np.ndarray:
         """A(r) (P, 6, 3): the mount wrench [f; r x f] of a unit tip force at each point."""
-        r = np.atleast_2d(np.asarray(points, float)) - self.mount
-        A = np.zeros((len(r), 6, 3))
-        A[:, :3, :] = np.eye(3)
-        A[:, 3:, :] = skew(r)
-        return A
+        return mount_transfer(np.atleast_2d(np.asarray(points, float)) - self.mount)
 
-    def tip_compliance(self, points: np.ndarray, factors=None) -> np.ndarray:
-        """A^T S(s) A (P, 3, 3), mm/N; without factors the force-term compliance
-        (`force_mount_compliance`)."""
-        S = self.force_mount_compliance() if factors is None else self.mount_compliance(factors)
+    def tip_compliance(self, points: np.ndarray, factors) -> np.ndarray:
+        """A^T S(s) A (P, 3, 3), mm/N, for one set of factors."""
+        S = self.mount_compliance(factors)
         A = self.transfer(points)
         return np.einsum("pki,kl,plj->pij", A, S, A)
 
     def weight_force(self) -> np.ndarray:
-        """f_w' (N): m g with its component into the skull dropped (D 14)."""
+        """f_w' (N): m g with its component into the skull dropped (eq. 14)."""
         fw = self.robot_mass_kg * GRAVITY * self.gravity_direction
         n = self.skull_inward_normal
         into = fw @ n
@@ -401,16 +387,10 @@ class Attachment:
             return np.einsum("pki,k->pi", A, d)
         return np.einsum("pki,tk->tpi", A, d)
 
-    def weight_displacement(self, points, factors) -> np.ndarray:
-        """Exact tip displacement (P, 3) from the weight for the factors."""
-        return self.tip_from_mount(points, self.mount_compliance(factors) @ self.weight_wrench())
+    def weight_motions(self, factors) -> np.ndarray:
+        """The mount's motion under the weight, S(s) w (T, 6), per row of factors."""
+        return np.einsum("tij,j->ti", self.mount_compliances(factors), self.weight_wrench())
 
-    def weight_sensitivity(self, points) -> tuple[np.ndarray, np.ndarray]:
-        """Linearised weight displacement: constant part (P, 3) (the mean over the draws, to second
-        order) and per-factor columns (P, 3, n_f) for theta = s - s_bar."""
-        s0 = self.nominal_factors
-        w = self.weight_wrench()
-        const = self.tip_from_mount(points, self.mean_mount_compliance() @ w)
-        dS = self.mount_compliance_derivatives(s0)
-        cols = np.stack([self.tip_from_mount(points, dS[i] @ w) for i in range(self.n_factors)], axis=2)
-        return const, cols
+    def weight_displacement(self, points, factors) -> np.ndarray:
+        """Exact tip displacement (P, 3) from the weight for one set of factors."""
+        return self.tip_from_mount(points, self.mount_compliance(factors) @ self.weight_wrench())

@@ -1,6 +1,8 @@
 """Image distortion of the CT scanner (D 3.1, D 1-3, docs/method.md): a shared affine stretch.
 
-Points are taken relative to the centroid c of the registration fiducials, p~ = p - c.
+Points are taken relative to the centroid c of the registration fiducials, p~ = p - c. The
+matrices are the scanner's, along the CT's axes (its direction matrix D: M in image space is
+D M D^T), so an obliquely stored CT or a rigidly moved case keeps the scanner's distortion.
 
 * mode `unknown` (D 2): no measurement of this scanner; per trial draw A_c from a population of
   similar scanners (entries: mean `A_mean`, std `A_std`, kept symmetric); p* = A_c p~, so
@@ -165,6 +167,9 @@ class ImageDistortion(ErrorSource):
 
     def draw_shared(self, rng, n_trials):
         m = self.linear_part(self.draw_matrices(rng, n_trials))
+        d = self.ct_axes                 # A is the scanner's, along the CT's axes: D M D^T in image space
+        if d is not None:
+            m = d @ m @ d.T
         return affine_theta(m, np.zeros((n_trials, 3)))
 
     def shared_sensitivity(self, points):

@@ -6,7 +6,7 @@ Budget block (positions in mm, CT physical frame):
       fiducials: fiducials.csv          # CSV (x, y, z[, name]) relative to the budget's folder,
                                         # or inline: [[x, y, z], ...] (at least 3, not collinear)
       fle_rms_mm: 0.25                  # isotropic RMS FLE (per-axis std = FLE / sqrt 3), or
-      # fle_sigma_mm: [0.1, 0.1, 0.2]   #   per-axis std, or
+      # fle_sigma_mm: [0.1, 0.1, 0.2]   #   per-axis std (along the CT's axes, as the covariances), or
       # fle_covariance: [[[..3x3..]], ...]   #   one 3x3 covariance (mm^2) per fiducial
       method: simulate                  # or tre_gaussian
 
@@ -213,7 +213,7 @@ class Registration(ErrorSource):
     # --- shared (simulate) ---
     def draw_transforms(self, rng: np.random.Generator, n_trials: int) -> tuple[np.ndarray, np.ndarray]:
         """n_trials mis-registrations (R (T,3,3), t (T,3)): a point p goes to R p + t."""
-        return registration_errors(self.fiducials, self.fle_rms, n_trials, rng, self.fle_cov)
+        return registration_errors(self.fiducials, self.fle_rms, n_trials, rng, self.fle_cov, self.ct_axes)
 
     def draw_shared(self, rng, n_trials):
         if not self.shared_dim:
@@ -230,7 +230,10 @@ class Registration(ErrorSource):
     # --- per point (tre_gaussian) ---
     def covariance(self, points) -> np.ndarray:
         """First-order TRE covariance (P, 3, 3) at the points."""
-        return tre_covariance(self.fiducials, self.fle_rms, points, fle_covariance=self.fle_cov)
+        cov, d = self.fle_cov, self.ct_axes
+        if cov is not None and d is not None:
+            cov = d @ cov @ d.T                     # given along the CT's axes
+        return tre_covariance(self.fiducials, self.fle_rms, points, fle_covariance=cov)
 
     def point_terms(self, points):
         if not self.has_point_terms:

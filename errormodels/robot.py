@@ -37,14 +37,14 @@ deg for revolute joints; stiffness N/mm for prismatic motion, N mm/rad for rotat
         sections: {leg: {E_mpa: 69000, G_mpa: 26000, round_mm: 8.0}, ...}  # or rect_mm: [b, h],
                                            # tube_mm: [do, di], or A_mm2, Iy_mm4, Iz_mm4, J_mm4
         beams: [{nodes: [0, 1], section: spoke, y_ref: [0, 0, 1]}, ...]   # y_ref optional
-        screw: {free_length_mm: 5, diameter_mm: 2, E_mpa: 110000,
-                axial_stiffness_n_per_mm: 800, torsional_stiffness_nmm_per_rad: 500}
+        screw: {free_length_mm: 5, diameter_mm: 2, E_mpa: 110000,        # the screw-bone interface:
+                axial_stiffness_n_per_mm: 800, lateral_stiffness_n_per_mm: 300,
+                bending_stiffness_nmm_per_rad: 2000, torsional_stiffness_nmm_per_rad: 500}
         screws: [{node: 4, direction: [0, -0.2873, -0.9578]}, ...]   # into the bone
-        stiffness_range: [0.75, 1.0]       # per-trial factors on axial + torsional stiffness
-        factor_mode: per_screw             # | per_kind (one axial, one torsional) | single
-        linearise_at: mean                 # | weakest (force compliance at 0.75: conservative)
+        stiffness_range: [0.75, 1.0]       # per-trial factors on the interface stiffnesses
+        factor_mode: per_screw             # | per_kind (axial, lateral, torsional) | single
         robot_mass_kg: 1.5
-        gravity_direction: [0.866, 0.5, 0] # always image space (the patient on the table)
+        # gravity_direction: [0.866, 0.5, 0]   # image space; default: the case's placement.gravity_direction
         skull_inward_normal: [0, 0, -1]    # weight component along it (into the skull) dropped
         robot_com_mm: [0, 0, 25]           # where the weight acts (default: the mount node)
 
@@ -52,21 +52,22 @@ Model. For a target p the nominal IK gives q(p) (`redundancy` sets the revolute 
 tip is FwdKin(q*, G*, u*) + e_ctrl (D 12) with q* = q + homing (shared) + backlash (+-b, per point)
 + encoder rounding (uniform +-res/2, per point), G* the origins / tip offset plus additive
 calibration errors (shared) and u* the joint axes rotated by small calibration rotations (shared).
-Deflection: Delta p = [C_robot(q*) + C_attach(s)] f + C_attach(s) f_weight' (D 13-15), with
+Deflection: Delta p = [C_robot(q*) + C_attach(s)] f + C_attach(s) f_weight' (eqs. 13-15), with
 C_robot = J chi^-1 J^T over real + virtual joints, f = F(p) u, u a random unit vector per point,
-F = tip_force_n * safety_factor * density factor.
+F = tip_force_n * safety_factor * density factor, s the trial's screw-bone interface factors.
 
 Base form. theta = [homing (joints with std > 0), origin / tip calibration components (std > 0),
-axis calibration components (std > 0), attachment factors s - s_bar, 1 (weight constant)],
-G = the first-order sensitivities at (q(p), nominal geometry, s_bar): homing J_q, lengths and axes
-d FwdKin / d G from the analytic geometric Jacobian (`Chain.geometric_jacobian`; central
-differences are the tests' reference), attachment as in `errormodels.attachment`. Point terms (in
-this order, only those present): 'sign' J_q diag(b); 'uniform' J_q diag(res/2); 'uniform'
-diag(async bound); 'sphere' F(p) [C_robot(q) + C_attach,mean] (the attachment compliance averaged
-over the stiffness draws, see `errormodels.attachment`). `exact_displacement` evaluates the full
-nonlinear model above for given theta / xi (same layout), with C_robot at (q*, G*, u*) and the
-attachment solved for the trial's screw factors. Nominal joint values come from the nominal chain
-(the controller's model); an unreachable target raises ValueError naming the point.
+axis calibration components (std > 0), the interface factors s (no G: they act through the trial's
+mount compliance), the mount's motion under the weight S(s) w (6, exact per trial, G = A(r)^T)],
+G = the first-order sensitivities at (q(p), nominal geometry) for the kinematic parts: homing J_q,
+lengths and axes d FwdKin / d G from the analytic geometric Jacobian (`Chain.geometric_jacobian`;
+central differences are the tests' reference). Point terms (in this order, only those present):
+'sign' J_q diag(b); 'uniform' J_q diag(res/2); 'uniform' diag(async bound); the force: 'mount'
+F(p) C_robot(q) plus the trial's attachment compliance A^T S(s) A F(p) (errormodels.base), or
+'sphere' F(p) C_robot(q) without an attachment. `exact_displacement` evaluates the full nonlinear
+model above for given theta / xi (same layout), with C_robot at (q*, G*, u*). Nominal joint values
+come from the nominal chain (the controller's model); an unreachable target raises ValueError
+naming the point.
 """
 
 from __future__ import annotations
@@ -143,14 +144,18 @@ class Robot(ErrorSource):
         if c.force_from_density is not None:
             if context is None or context.image is None or context.grid is None:
                 raise ValueError("force_from_density needs the CT image (context.image and context.grid)")
-        self.attachment = c.attachment.build(rot, origin) if c.attachment is not None else None
+        gravity = getattr(context, "gravity", None)
+        if gravity is not None and c.attachment is not None and c.attachment.gravity_direction is not None:
+            raise ValueError(f"the direction of gravity is given twice: attachment.gravity_direction and the case's "
+                             f"placement.gravity_direction ({context.gravity_from}); keep the case's")
+        self.attachment = c.attachment.build(rot, origin, gravity) if c.attachment is not None else None
         self.has_weight = self.attachment is not None and self.attachment.robot_mass_kg > 0
         # theta layout
         n_att = self.attachment.n_factors if self.attachment is not None else 0
         self._slices = {}
         pos = 0
         for key, size in (("home", len(self.home_index)), ("geo", len(self.geo_index)),
-                          ("att", n_att), ("bias", 1 if self.has_weight else 0)):
+                          ("att", n_att), ("weight", 6 if self.has_weight else 0)):
             self._slices[key] = slice(pos, pos + size)
             pos += size
         self.shared_dim = pos
@@ -165,6 +170,7 @@ class Robot(ErrorSource):
         if self.force > 0 and (self.has_compliance or self.attachment is not None):
             self._terms.append("force")
         self.has_point_terms = bool(self._terms)
+        self.has_mount = "force" in self._terms and self.attachment is not None
         self._cache_key = None
         self._cache_val = None
 
@@ -219,12 +225,8 @@ class Robot(ErrorSource):
         if len(self.geo_index):
             G[:, :, self._slices["geo"]] = self.chain.geometric_jacobian(q)[:, :, self.geo_index]
         terms = []
-        C = None
-        if self.attachment is not None:
-            if self.has_weight:
-                const, cols = self.attachment.weight_sensitivity(points)
-                G[:, :, self._slices["att"]] = cols
-                G[:, :, self._slices["bias"]] = const[:, :, None]
+        if self.has_weight:
+            G[:, :, self._slices["weight"]] = np.swapaxes(self.attachment.transfer(points), 1, 2)
         for t in self._terms:
             if t == "backlash":
                 idx = np.flatnonzero(self.backlash > 0)
@@ -236,12 +238,11 @@ class Robot(ErrorSource):
                 idx = np.flatnonzero(self.async_bound > 0)
                 L = np.zeros((P, 3, len(idx)))
                 L[:, idx, np.arange(len(idx))] = self.async_bound[idx]
-                terms.append(PointTerm("uniform", L))
-            elif t == "force":
-                C = self._robot_compliance(self.chain, q, Jfull)
-                if self.attachment is not None:
-                    C = C + self.attachment.tip_compliance(points)
-                terms.append(PointTerm("sphere", C * self.force_magnitude(points)[:, None, None]))
+                terms.append(PointTerm("uniform", self.along_ct_axes(L)))
+            elif t == "force":         # the force's direction drawn along the CT's axes: f = F D u
+                C = self._robot_compliance(self.chain, q, Jfull) * self.force_magnitude(points)[:, None, None]
+                terms.append(PointTerm("mount" if self.has_mount else "sphere",
+                                       C if self.ct_axes is None else C @ self.ct_axes))
         out = {"q": q, "G": G, "terms": terms}
         self._cache_key, self._cache_val = key, out
         return out
@@ -253,22 +254,61 @@ class Robot(ErrorSource):
         theta[:, s["home"]] = rng.standard_normal((n_trials, len(self.home_index))) * self.homing_std[self.home_index]
         theta[:, s["geo"]] = rng.standard_normal((n_trials, len(self.geo_index))) * self.geo_std
         if self.attachment is not None:
-            theta[:, s["att"]] = self.attachment.draw_factors(rng, n_trials) - self.attachment.nominal_factors
-        theta[:, s["bias"]] = 1.0
+            theta[:, s["att"]] = self.attachment.draw_factors(rng, n_trials)
+            if self.has_weight:
+                theta[:, s["weight"]] = self.attachment.weight_motions(theta[:, s["att"]])
         return theta
 
     def stiffness_factors(self, theta: np.ndarray) -> np.ndarray:
-        """Screw stiffness factors (T, n_factors) in drawn theta (in [0.75, 1] by default). Without a
-        robot weight their G columns are zero (they act only through the dropped bilinear term) but
-        they stay in theta so that `exact_displacement` sees them."""
-        theta = np.atleast_2d(theta)
-        return theta[:, self._slices["att"]] + self.attachment.nominal_factors
+        """Screw-bone interface factors (T, n_factors) in drawn theta (in [0.75, 1] by default)."""
+        return np.atleast_2d(theta)[:, self._slices["att"]]
+
+    # the mount term along the CT's axes D (errormodels.base): arms D^T r, compliances T^T S T with
+    # T = diag(D, D); the engine turns the result back by `mount_axes`
+    def mount_arms(self, points):
+        points = np.atleast_2d(np.asarray(points, dtype=float))
+        r = points - self.attachment.mount
+        if self.ct_axes is not None:
+            r = r @ self.ct_axes
+        return np.concatenate([r, self.force_magnitude(points)[:, None]], axis=1)
+
+    def _along_ct(self, S):
+        d = self.ct_axes
+        if d is None:
+            return S
+        T = np.zeros((6, 6))
+        T[:3, :3] = T[3:, 3:] = d
+        return T.T @ S @ T
+
+    def mount_compliances(self, theta):
+        return self._along_ct(self.attachment.mount_compliances(self.stiffness_factors(theta)))
+
+    def envelope(self):
+        return self._along_ct(self.attachment.envelope())
+
+    @property
+    def mount_axes(self):
+        return self.ct_axes
+
+    def components(self):
+        """The attachment: the frame and screws under the weight and under the milling force."""
+        if self.attachment is None:
+            return {}
+        w = self._slices["weight"]
+        return {"attachment": (np.arange(w.start, w.stop), self.has_mount)}
 
     def shared_sensitivity(self, points):
         return self._linear(points)["G"].copy()
 
     def point_terms(self, points):
         return list(self._linear(points)["terms"])
+
+    def point_layout(self):
+        sizes = {"backlash": ("sign", int(np.count_nonzero(self.backlash > 0))),
+                 "encoder": ("uniform", int(np.count_nonzero(self.encoder_half > 0))),
+                 "async": ("uniform", int(np.count_nonzero(self.async_bound > 0))),
+                 "force": ("mount" if self.has_mount else "sphere", 3)}
+        return [sizes[t] for t in self._terms]
 
     def exact_displacement(self, points, theta, xi):
         """The nonlinear model (T, P, 3) for theta (T, shared_dim) and xi in `point_terms` order."""
@@ -303,15 +343,19 @@ class Robot(ErrorSource):
             e = chain.forward(qs) - points
             if "async" in xi_by:
                 idx = np.flatnonzero(self.async_bound > 0)
-                e[:, idx] += xi_by["async"][t] * self.async_bound[idx]
+                a = np.zeros((P, 3))
+                a[:, idx] = xi_by["async"][t] * self.async_bound[idx]
+                e += a if self.ct_axes is None else a @ self.ct_axes.T
             if "force" in xi_by:
                 f = xi_by["force"][t] * F[:, None]
+                if self.ct_axes is not None:
+                    f = f @ self.ct_axes.T
                 C = self._robot_compliance(chain, qs)
                 if self.attachment is not None:
                     C = C + self.attachment.tip_compliance(points, fac[t])
                 e += np.einsum("pij,pj->pi", C, f)
             if self.has_weight:
-                e += theta[t, s["bias"]] * self.attachment.weight_displacement(points, fac[t])
+                e += self.attachment.weight_displacement(points, fac[t])
             out[t] = e
         return out
 

@@ -181,12 +181,15 @@ class ScrewPropsConfig(_Strict):
     free_length_mm: float
     diameter_mm: float
     E_mpa: float
-    axial_stiffness_n_per_mm: float
-    torsional_stiffness_nmm_per_rad: float
+    axial_stiffness_n_per_mm: float          # screw-bone interface, along the screw
+    lateral_stiffness_n_per_mm: float        # across the screw
+    bending_stiffness_nmm_per_rad: float     # tilt of the screw in the bone
+    torsional_stiffness_nmm_per_rad: float   # about the screw axis
 
     @model_validator(mode="after")
     def _check(self):
         for k in ("free_length_mm", "diameter_mm", "E_mpa", "axial_stiffness_n_per_mm",
+                  "lateral_stiffness_n_per_mm", "bending_stiffness_nmm_per_rad",
                   "torsional_stiffness_nmm_per_rad"):
             if not getattr(self, k) > 0:
                 raise ValueError(f"screw {k} must be > 0")
@@ -208,9 +211,8 @@ class AttachmentConfig(_Strict):
     screws: list[ScrewConfig]
     stiffness_range: tuple[float, float] = (0.75, 1.0)
     factor_mode: Literal["per_screw", "per_kind", "single"] = "per_screw"
-    linearise_at: Literal["mean", "weakest"] = "mean"
     robot_mass_kg: float = 0.0
-    gravity_direction: Vec3 = (0.0, 1.0, 0.0)
+    gravity_direction: Optional[Vec3] = None    # image space; None: the case's placement.gravity_direction
     skull_inward_normal: Vec3 = (1.0, 0.0, 0.0)
     robot_com_mm: Optional[Vec3] = None
 
@@ -223,10 +225,16 @@ class AttachmentConfig(_Strict):
             raise ValueError("robot_mass_kg must be >= 0")
         return self
 
-    def build(self, rotation: np.ndarray | None = None, origin: np.ndarray | None = None) -> Attachment:
+    def build(self, rotation: np.ndarray | None = None, origin: np.ndarray | None = None,
+              gravity: np.ndarray | None = None) -> Attachment:
         """The attachment in image space: with `frame: base`, its points and directions are moved
         by the robot base pose (rotation R, origin t: p_image = R p_base + t), so the frame and the
-        screw sites follow the robot wherever the case places it."""
+        screw sites follow the robot wherever the case places it. `gravity` (image space) is the
+        case's, used where the block gives none."""
+        g = self.gravity_direction if self.gravity_direction is not None else gravity
+        if g is None and self.robot_mass_kg > 0:
+            raise ValueError("the robot's weight needs the direction of gravity in this CT: give the case's "
+                             "placement.gravity_direction (image space, LPS)")
         R = np.eye(3) if rotation is None or self.frame == "image" else np.asarray(rotation, float)
         t = np.zeros(3) if origin is None or self.frame == "image" else np.asarray(origin, float)
 
@@ -249,11 +257,12 @@ class AttachmentConfig(_Strict):
         beams = [Beam(tuple(b.nodes), secs[b.section], y_ref(b)) for b in self.beams]
         sp = self.screw
         screws = [Screw(s.node, direction(s.direction), sp.free_length_mm, sp.diameter_mm,
-                        sp.E_mpa, sp.axial_stiffness_n_per_mm, sp.torsional_stiffness_nmm_per_rad)
+                        sp.E_mpa, sp.axial_stiffness_n_per_mm, sp.lateral_stiffness_n_per_mm,
+                        sp.bending_stiffness_nmm_per_rad, sp.torsional_stiffness_nmm_per_rad)
                   for s in self.screws]
         return Attachment(point(self.nodes_mm), beams, self.mount_node, screws, self.stiffness_range,
-                          self.factor_mode, self.robot_mass_kg, self.gravity_direction,
-                          direction(self.skull_inward_normal), point(self.robot_com_mm), self.linearise_at)
+                          self.factor_mode, self.robot_mass_kg, (0.0, 0.0, -1.0) if g is None else g,
+                          direction(self.skull_inward_normal), point(self.robot_com_mm))
 
 
 class RobotConfig(SourceConfig):

@@ -76,12 +76,16 @@ def drillable_shell(occupied: np.ndarray, connectivity: int = 26) -> np.ndarray:
 
 def preset_source(kind: str, preset: str = "bone_attached_mastoidectomy.yaml") -> dict:
     """The first source block of type `kind` in a budget preset of configs/; a robot gets the
-    sample case's placement.robot_base (presets hold no patient coordinates) as its own base pose."""
+    sample case's placement.robot_base and gravity_direction (presets hold no patient coordinates)
+    as its own."""
     import yaml
     from pathlib import Path
     root = Path(__file__).resolve().parents[1]
     block = next(s for s in yaml.safe_load((root / "configs" / preset).read_text())["sources"] if s["type"] == kind)
     if kind == "robot" and "base_translation_mm" not in block:
-        base = yaml.safe_load((root / "sample_cases" / "temporal_bone" / "case.yaml").read_text())["placement"]["robot_base"]
+        place = yaml.safe_load((root / "sample_cases" / "temporal_bone" / "case.yaml").read_text())["placement"]
+        base = place["robot_base"]
         block = {**block, "base_translation_mm": base["origin_mm"], "base_axes": base["axes"]}
+        if "attachment" in block:
+            block["attachment"] = {**block["attachment"], "gravity_direction": place["gravity_direction"]}
     return block

@@ -72,21 +72,33 @@ def test_element_rigid_body_modes_and_symmetry():
     assert np.linalg.eigvalsh(K).min() > -1e-8 * np.abs(K).max()
 
 
-def single_screw(k_a=800.0, k_t=500.0, L=5.0, d=2.0, E=110000.0, mode="per_screw"):
-    screw = Screw(0, np.array([0.0, 0.0, -1.0]), L, d, E, k_a, k_t)
+K_A, K_L, K_B, K_T = 800.0, 300.0, 2000.0, 500.0
+
+
+def single_screw(L=5.0, d=2.0, E=110000.0, mode="per_screw", direction=(0.0, 0.0, -1.0)):
+    screw = Screw(0, np.asarray(direction, float), L, d, E, K_A, K_L, K_B, K_T)
     return Attachment([[0.0, 0.0, 0.0]], [], 0, [screw], factor_mode=mode)
 
 
-def test_single_screw_axial_torsion_lateral_and_scaling():
-    k_a, k_t, L, d, E = 800.0, 500.0, 5.0, 2.0, 110000.0
-    att = single_screw(k_a, k_t, L, d, E)
-    I = np.pi * d ** 4 / 64
-    for s_a, s_t in [(1.0, 1.0), (0.75, 0.9), (0.8, 0.75)]:
-        S = att.mount_compliance([s_a, s_t])
-        assert abs(S[2, 2] - 1 / (s_a * k_a)) * s_a * k_a < 1e-9  # axial spring, scaled
-        assert abs(S[5, 5] - 1 / (s_t * k_t)) * s_t * k_t < 1e-9  # torsion about the screw axis
-        lateral = L ** 3 / (3 * E * I)  # bending of the screw (not scaled)
-        assert abs(S[0, 0] - lateral) / lateral < 1e-9
+def test_single_screw_interface_closed_forms_and_scaling():
+    """One screw on the mount: springs in series with the titanium screw. Axial L/EA + 1/k_a,
+    lateral L^3/3EI + 1/k_l + L^2/k_b (the foot's shear moves the interface and tilts it by F L / k_b),
+    torsion L/GJ + 1/k_t; each interface term scaled by its own factor."""
+    L, d, E = 5.0, 2.0, 110000.0
+    att = single_screw(L, d, E)
+    A, I, G = np.pi * d ** 2 / 4, np.pi * d ** 4 / 64, E / 2.6
+    for s_a, s_l, s_t in [(1.0, 1.0, 1.0), (0.75, 0.9, 0.8), (0.8, 0.75, 1.0)]:
+        S = att.mount_compliance([s_a, s_l, s_t])
+        axial = L / (E * A) + 1 / (s_a * K_A)
+        lateral = L ** 3 / (3 * E * I) + 1 / (s_l * K_L) + L ** 2 / (s_l * K_B)
+        torsion = L / (G * 2 * I) + 1 / (s_t * K_T)
+        assert S[2, 2] == pytest.approx(axial, rel=1e-12)
+        assert S[0, 0] == pytest.approx(lateral, rel=1e-12) and S[1, 1] == pytest.approx(lateral, rel=1e-12)
+        assert S[5, 5] == pytest.approx(torsion, rel=1e-12)
+        # tilt under a moment at the foot: L / EI + 1 / k_b
+        assert S[3, 3] == pytest.approx(L / (E * I) + 1 / (s_l * K_B), rel=1e-12)
+    # the interface dominates the lateral compliance: the screw's own bending is a few per cent
+    assert L ** 3 / (3 * E * I) < 0.05 * (1 / K_L + L ** 2 / K_B)
 
 
 def robot_attachment(**change):
@@ -96,18 +108,78 @@ def robot_attachment(**change):
     return AttachmentConfig(**{**cfg["attachment"], **change}).build(rc.base_rotation(), np.asarray(rc.base_translation_mm))
 
 
+def independent_mount_compliance(att, factors):
+    """The frame's mount compliance assembled here from scratch: frame beams as the preset gives
+    them, each screw a titanium beam to its interface node, each interface a 12-DOF zero-length
+    spring element to a fixed bone node in axes built here (another cross direction than the
+    model's), the full stiffness solved without condensation."""
+    cfg = preset_source("robot")
+    rc = RobotConfig(**cfg)
+    ac = AttachmentConfig(**cfg["attachment"])
+    R, t = rc.base_rotation(), np.asarray(rc.base_translation_mm)
+    nodes = np.asarray(ac.nodes_mm) @ R.T + t
+    sp = ac.screw
+    dirs = [np.asarray(s.direction) @ R.T for s in ac.screws]
+    dirs = [v / np.linalg.norm(v) for v in dirs]
+    n0, ns = len(nodes), len(dirs)
+    tips = np.array([nodes[s.node] + sp.free_length_mm * v for s, v in zip(ac.screws, dirs)])
+    allnodes = np.vstack([nodes, tips, tips])                  # bone nodes coincide with the tips
+    fr = SpaceFrame(allnodes, fixed=list(range(n0 + ns, n0 + 2 * ns)))
+    K = np.zeros((fr.n_dof, fr.n_dof))
+    for b, beam in zip(ac.beams, att_beams_refs(ac, R)):
+        i, j = b.nodes
+        L = np.linalg.norm(nodes[j] - nodes[i])
+        sec = ac.sections[b.section].build()
+        K += fr.scatter(i, j, fr.element_matrix(i, j, local_stiffness(L, sec), beam))
+    f = att.expand(np.asarray(factors, float))
+    for k, (s, v) in enumerate(zip(ac.screws, dirs)):
+        j = n0 + k
+        sec = Section.round(sp.E_mpa, sp.E_mpa / 2.6, sp.diameter_mm)
+        K += fr.scatter(s.node, j, fr.element_matrix(s.node, j, local_stiffness(sp.free_length_mm, sec)))
+        a = np.cross(v, [0.3, 0.9, -0.2])
+        a /= np.linalg.norm(a)
+        lam = np.stack([v, a, np.cross(v, a)])
+        kt = lam.T @ np.diag([f[k, 0] * sp.axial_stiffness_n_per_mm, f[k, 1] * sp.lateral_stiffness_n_per_mm,
+                              f[k, 1] * sp.lateral_stiffness_n_per_mm]) @ lam
+        kr = lam.T @ np.diag([f[k, 2] * sp.torsional_stiffness_nmm_per_rad, f[k, 1] * sp.bending_stiffness_nmm_per_rad,
+                              f[k, 1] * sp.bending_stiffness_nmm_per_rad]) @ lam
+        kk = np.zeros((6, 6))
+        kk[:3, :3], kk[3:, 3:] = kt, kr
+        K += fr.scatter(j, n0 + ns + k, np.block([[kk, -kk], [-kk, kk]]))
+    E = np.zeros((fr.n_dof, 6))
+    E[6 * ac.mount_node + np.arange(6), np.arange(6)] = 1.0
+    return fr.solve(K, E)[6 * ac.mount_node + np.arange(6)]
+
+
+def att_beams_refs(ac, R):
+    return [None if b.y_ref is None else np.asarray(b.y_ref) @ R.T for b in ac.beams]
+
+
+def test_mount_compliance_against_an_independent_frame_solution():
+    """Every trial's condensed, batched S(s) equals the uncondensed FE assembled independently."""
+    att = robot_attachment()
+    s = att.draw_factors(np.random.default_rng(11), 6)
+    S = att.mount_compliances(s)
+    for k in range(len(s)):
+        ref = independent_mount_compliance(att, s[k])
+        assert np.abs(S[k] - ref).max() < 1e-9 * np.abs(ref).max()
+    # and the factors act: the weakest and the strongest screws differ by far more than that
+    lo, hi = att.mount_compliance(np.full(att.n_factors, 0.75)), att.mount_compliance(np.ones(att.n_factors))
+    assert np.abs(lo - hi).max() > 0.05 * np.abs(hi).max()
+
+
 def test_tip_compliance_matches_rigid_arm_fe():
     """A^T S A f equals the tip displacement of an FE model with a very stiff arm mount -> tip."""
     att = robot_attachment()
+    s = np.linspace(0.76, 0.99, att.n_factors)
     p = np.array([[8.0, -12.0, 5.0]])
-    C = att.tip_compliance(p, att.nominal_factors)[0]
+    C = att.tip_compliance(p, s)[0]
     assert np.allclose(C, C.T) and np.linalg.eigvalsh(C).min() > 0
-    # same FE plus a node at the tip joined to the mount by a (nearly) rigid beam
     nodes = np.vstack([att.frame.nodes, p])
     fr = SpaceFrame(nodes, att.frame.fixed)
     K = np.zeros((fr.n_dof, fr.n_dof))
     n0 = att.frame.n_dof
-    K[:n0, :n0] = att.stiffness(att.nominal_factors)
+    K[:n0, :n0] = att.stiffness(s)
     rigid = Section(1e9, 1e9, 1e4, 1e6, 1e6, 1e6)  # ~1e-7 of the frame's compliance
     m, tip = att.mount_node, len(nodes) - 1
     L = np.linalg.norm(p[0] - att.mount)
@@ -119,41 +191,38 @@ def test_tip_compliance_matches_rigid_arm_fe():
         assert np.abs(u - C @ f).max() < 1e-6 * np.abs(C).max()
 
 
-def test_weaker_screws_more_compliant_and_linear_in_load():
+def test_weaker_screws_more_compliant_and_the_envelope_bounds_every_draw():
     att = robot_attachment()
     p = np.array([[0.0, 0.0, 0.0], [15.0, -10.0, 5.0]])
     c_lo = att.tip_compliance(p, np.full(att.n_factors, 0.75))
     c_hi = att.tip_compliance(p, np.full(att.n_factors, 1.0))
-    assert np.all(np.linalg.eigvalsh(c_lo - c_hi) > -1e-15)
-    assert np.all(np.trace(c_lo, axis1=1, axis2=2) > np.trace(c_hi, axis1=1, axis2=2))
-    # the mount compliance of stiffness factors s: S(s) = K(s)^-1 block; derivative by FD
-    s0 = att.nominal_factors
-    dS = att.mount_compliance_derivatives(s0)
-    h = 1e-4
-    scale = np.abs(dS).max()
-    for i in range(att.n_factors):
-        e = np.zeros(att.n_factors)
-        e[i] = h
-        fd = (att.mount_compliance(s0 + e) - att.mount_compliance(s0 - e)) / (2 * h)
-        assert np.abs(fd - dS[i]).max() < 1e-6 * scale
-    assert np.abs(dS[0]).max() > 0.01 * scale  # the axial factors matter
+    assert np.all(np.linalg.eigvalsh(c_lo - c_hi) > 0)
+    env = att.envelope()
+    S = att.mount_compliances(att.draw_factors(np.random.default_rng(3), 500))
+    assert np.linalg.eigvalsh(env - S).min() > -1e-12 * np.abs(env).max()
+    # each kind acts on its own: axial and lateral by per cent (a tripod carries the mount's loads
+    # as axial and shear forces at the feet), torsion barely (it would need a twisting foot)
+    stiff = np.trace(att.mount_compliance(np.ones(att.n_factors))[:3, :3])
+    for kind, gain in ((0, 1.01), (1, 1.05), (2, 1.0)):
+        f = np.ones((len(att.screws), 3))
+        f[:, kind] = 0.75
+        assert np.trace(att.mount_compliance(f.ravel())[:3, :3]) > gain * stiff
 
 
 def test_screw_stiffness_draws_within_range():
     src = Robot(RobotConfig(**preset_source("robot")), SourceContext(grid=None))
     theta = src.draw_shared(np.random.default_rng(5), 4000)
     s = src.stiffness_factors(theta)
-    assert s.shape == (4000, 6)  # 3 screws x (axial, torsion)
+    assert s.shape == (4000, 9)  # 3 screws x (axial, lateral, torsion)
     assert s.min() >= 0.75 and s.max() <= 1.0
     assert s.min() < 0.76 and s.max() > 0.99  # the whole range is used
     assert abs(s.mean() - 0.875) < 0.005
-    # per screw and kind independent
-    assert np.abs(np.corrcoef(s.T) - np.eye(6)).max() < 0.06
+    assert np.abs(np.corrcoef(s.T) - np.eye(9)).max() < 0.06     # per screw and kind independent
 
 
 def test_weight_component_into_skull_dropped():
     base = dict(nodes=[[0.0, 0.0, 0.0]], beams=[], mount_node=0,
-                screws=[Screw(0, np.array([1.0, 0.0, 0.0]), 5.0, 2.0, 110000.0, 800.0, 500.0)])
+                screws=[Screw(0, np.array([1.0, 0.0, 0.0]), 5.0, 2.0, 110000.0, K_A, K_L, K_B, K_T)])
     n = np.array([1.0, 0.0, 0.0])
     att = Attachment(**base, robot_mass_kg=2.0, gravity_direction=(0.6, 0.8, 0.0), skull_inward_normal=n)
     f = att.weight_force()
@@ -164,49 +233,80 @@ def test_weight_component_into_skull_dropped():
     assert np.allclose(att.weight_force(), 2.0 * 9.80665 * np.array([-0.6, 0.8, 0.0]))
 
 
-def test_weight_linearisation_vs_exact():
-    att = robot_attachment()
-    pts = np.random.default_rng(2).uniform(-20, 20, (30, 3))
-    const, cols = att.weight_sensitivity(pts)
-    rng = np.random.default_rng(3)
-    s = att.draw_factors(rng, 200)
-    exact = np.stack([att.weight_displacement(pts, si) for si in s])
-    lin = const + np.einsum("pim,tm->tpi", cols, s - att.nominal_factors)
-    var = exact - exact.mean(axis=0)
-    err = np.sqrt(((exact - lin) ** 2).mean())
-    # first order in s: the residual is the curvature of S ~ 1/s over +-14 % (about 7 % of the
-    # varying part, below 1 % of the whole weight deflection); the constant is the mean over draws
-    assert err < 0.10 * np.sqrt((var ** 2).mean())
-    assert err < 0.015 * np.sqrt((exact ** 2).mean())
-    # and it is the first-order Taylor: without the factor columns the error is much larger
-    err0 = np.sqrt(((exact - const) ** 2).mean())
-    assert err0 > 5 * err
+# --- the engine uses each trial's compliance at every point ------------------------------------------
+def attachment_only(**att_change):
+    """The preset's robot with rigid joints and no kinematic error or weight: what moves the tip
+    is the milling force through the positioning frame and the screws alone."""
+    cfg = preset_source("robot")
+    for j in cfg["joints"]:
+        for k in ("backlash", "homing_std", "encoder_resolution", "origin_calibration_std_mm",
+                  "axis_calibration_std_rad"):
+            j[k] = 0.0
+        j["stiffness"], j["virtual_stiffness"] = None, None
+    cfg["tip_calibration_std_mm"], cfg["async_control_mm"] = 0.0, 0.0
+    cfg["attachment"] = {**cfg["attachment"], "robot_mass_kg": 0.0, **att_change}
+    return Robot(RobotConfig(**cfg), SourceContext(grid=None))
 
 
-def test_mean_compliance_second_order():
-    """S_mean = S(s_bar) + 1/2 var S'' against Gauss-Legendre quadrature of E_s[S(s)] (one factor)."""
-    att = robot_attachment(factor_mode="single")
-    x, w = np.polynomial.legendre.leggauss(12)
-    s = 0.875 + 0.125 * x
-    mean = sum(wi / 2 * att.mount_compliance([si]) for si, wi in zip(s, w))
-    err_corrected = np.abs(att.mean_mount_compliance() - mean).max()
-    err_plain = np.abs(att.mount_compliance(att.nominal_factors) - mean).max()
-    assert err_corrected < 0.05 * err_plain
-    assert err_corrected < 1e-4 * np.abs(mean).max()
+PTS = np.array([[x, y, z] for x in (-12.0, -8.0, -4.0) for y in (-10.0, 10.0) for z in (-10.0, 10.0)])
 
 
-def test_force_part_bilinear_remainder_is_the_compliance_spread():
-    """The dropped term A^T (S(s) - S_mean) A f: its RMS relative to the attachment's force
-    deflection is the spread of the compliance over the draws (about 1 % for independent screws:
-    half the compliance is the frame, and the three screws' variations partly average out)."""
-    att = robot_attachment()
-    pts = np.random.default_rng(4).uniform(-20, 20, (20, 3))
-    rng = np.random.default_rng(6)
-    s = att.draw_factors(rng, 200)
-    u = rng.normal(size=(200, 20, 3))
-    u /= np.linalg.norm(u, axis=2, keepdims=True)
-    C0 = att.tip_compliance(pts)
-    lin = np.einsum("pij,tpj->tpi", C0, u)
-    exact = np.stack([np.einsum("pij,pj->pi", att.tip_compliance(pts, si), ui) for si, ui in zip(s, u)])
-    rel = np.sqrt(((exact - lin) ** 2).mean()) / np.sqrt((exact ** 2).mean())
-    assert 0.002 < rel < 0.03
+def engine_draws(src, n_trials, seed=3):
+    """The engine's displacements of `src` at PTS, and its per-point unit vectors and factors."""
+    from margins.engine.errormodel import ErrorModel
+    from margins.engine.kernel import point_draws
+    model = ErrorModel([src], seed=seed)
+    stream = model.stream("rank", n_trials)
+    vids = np.arange(len(PTS), dtype=np.uint64) * np.uint64(7919)
+    e = model.displacements(PTS, stream, vids)
+    c = model.mount_col
+    u = point_draws(vids, np.arange(n_trials), model.fam, model.colkey, stream.key)[:, :, c:c + 3]
+    return e, u, src.stiffness_factors(stream.theta)
+
+
+def test_each_trial_moves_every_point_by_its_own_screws():
+    """The engine's displacement is F A^T S(s_k) A u for the trial's own factors s_k (S from the
+    independent frame solution) at every point; in the trials whose every screw is weaker than the
+    mean draw, every point deflects more along its force than the mean compliance gives, and in
+    those whose every screw is stiffer, every point deflects less (not an average over points)."""
+    src = attachment_only()
+    att = src.attachment
+    T = 20_000
+    e, u, s = engine_draws(src, T)
+    F = src.force
+    A = att.transfer(PTS)
+    for k in range(0, T, 2500):
+        S = independent_mount_compliance(att, s[k])
+        ref = F * np.einsum("pki,kl,plj,pj->pi", A, S, A, u[k])
+        assert np.abs(e[k] - ref).max() < 1e-9 * np.abs(ref).max()
+    C_mean = att.tip_compliance(PTS, np.full(att.n_factors, 0.875))
+    along = np.einsum("tpi,tpi->tp", e, u) / (F * np.einsum("tpi,pij,tpj->tp", u, C_mean, u))
+    weak, strong = np.all(s < 0.875, axis=1), np.all(s > 0.875, axis=1)
+    assert weak.sum() >= 15 and strong.sum() >= 15                 # 20 000 / 512 expected each
+    assert np.all(along[weak] > 1.0) and np.all(along[strong] < 1.0)
+    assert along[weak].min() > 1.005                               # by a clear margin, not rounding
+
+
+def test_screw_randomisation_changes_the_tip_error_distribution():
+    """Drawn interfaces (75-100 % of nominal) against nominal ones, on the same force directions:
+    the mean tip deflection grows measurably, by what an independent frame solution over the same
+    draws gives."""
+    T = 6000
+    drawn, u, s = engine_draws(attachment_only(), T)
+    nominal, u1, _ = engine_draws(attachment_only(stiffness_range=[1.0, 1.0]), T)
+    assert np.array_equal(u, u1)                                   # common random numbers
+    a, b = np.linalg.norm(drawn, axis=2).mean(axis=1), np.linalg.norm(nominal, axis=2).mean(axis=1)
+    diff = a - b
+    assert diff.mean() > 10 * diff.std() / np.sqrt(T)              # decisive
+    assert 1.04 < a.mean() / b.mean() < 1.25                       # 1/0.875 on the interface share
+    # independent: the frame solved from scratch on 150 of the trials
+    src = attachment_only()
+    att, F, A = src.attachment, src.force, src.attachment.transfer(PTS)
+    pick = np.arange(0, T, T // 150)
+    ind = np.array([np.linalg.norm(F * np.einsum("pki,kl,plj,pj->pi", A, independent_mount_compliance(att, s[k]),
+                                                  A, u[k]), axis=1).mean() for k in pick])
+    assert np.allclose(ind, a[pick], rtol=1e-9)
+    S1 = independent_mount_compliance(att, np.ones(att.n_factors))
+    ind1 = np.array([np.linalg.norm(F * np.einsum("pki,kl,plj,pj->pi", A, S1, A, u[k]), axis=1).mean()
+                     for k in pick])
+    assert np.allclose(ind1, b[pick], rtol=1e-9)

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from errormodels.base import mount_transfer
 from margins.engine import kernel as K
 from margins.engine import streams
 from margins.case.settings import Settings
@@ -16,7 +17,7 @@ from margins.engine.growth import grow
 
 from . import synth
 
-NORMAL, UNIFORM, SIGN, SPHERE = K.NORMAL, K.UNIFORM, K.SIGN, K.SPHERE
+NORMAL, UNIFORM, SIGN, SPHERE, MOUNT = K.NORMAL, K.UNIFORM, K.SIGN, K.SPHERE, K.MOUNT
 
 
 def keys(n, source=0):
@@ -66,25 +67,56 @@ def run(case, kernel, shortcut=False, subset=None, **over):
         cands = Candidates(pick.sum(1).astype(np.int64), np.concatenate([[0], np.cumsum(pick.sum(1))[:-1]]),
                            np.nonzero(pick)[1].astype(np.int32))
     bounds = None
+    mount = c.get("mount")
     if shortcut:
-        L_mm = c["Li"] * c["spacing"][None, :, None]
+        L_mm = c.get("L_env", c["Li"] * c["spacing"][None, :, None])
         bnn, normn, _ = point_parts(L_mm, c["fam"])
         bounds = (bnn, normn)
     args = (c["idx"], c["vids"], c["Gi"], c["theta"], c["Li"], c["fam"], c["colkey"], c["skey"], c["trial0"],
             c["thresh"], c["cells"], c["sd"], c["spacing"], c["extrude"], cands)
-    out = K.damage_kernel(*args, K.PAIRS, kernel=kernel, bounds=bounds)
+    out = K.damage_kernel(*args, K.PAIRS, kernel=kernel, bounds=bounds, mount=mount)
     full = np.zeros((P, T), bool)
     full[pick] = out
-    assert np.array_equal(K.damage_kernel(*args, K.COUNTS, kernel=kernel, bounds=bounds), full.sum(1))
-    assert np.array_equal(K.damage_kernel(*args, K.UNION, kernel=kernel, bounds=bounds), full.any(0))
+    assert np.array_equal(K.damage_kernel(*args, K.COUNTS, kernel=kernel, bounds=bounds, mount=mount), full.sum(1))
+    assert np.array_equal(K.damage_kernel(*args, K.UNION, kernel=kernel, bounds=bounds, mount=mount), full.any(0))
     return full
 
 
+def mount_case(seed=7, T=900):
+    """kernel_case with its unit vector a 'mount' term: arms and forces per voxel, a per-trial
+    compliance S_k = c_k S_0 (c_k in [0.4, 1]), so S_0 is the envelope."""
+    case = kernel_case(seed, T=T)
+    rng = np.random.default_rng(seed + 100)
+    P = len(case["idx"])
+    case["fam"] = np.where(case["fam"] == SPHERE, MOUNT, case["fam"])
+    arms = np.concatenate([rng.uniform(-40, 40, (P, 3)), rng.uniform(5, 30, (P, 1))], axis=1)
+    B = rng.normal(size=(6, 6)) * np.array([3e-3] * 3 + [6e-5] * 3)
+    S0 = B @ B.T
+    c = rng.uniform(0.4, 1.0, T)
+    S = c[:, None, None] * S0
+    minv = np.diag(1.0 / case["spacing"])
+    case["mount"] = (arms, S.reshape(T, 36), minv)
+    A = mount_transfer(arms[:, :3])
+    L_mm = case["Li"] * case["spacing"][None, :, None]
+    env = L_mm.copy()
+    env[:, :, 6:9] += arms[:, 3, None, None] * np.einsum("pki,kl,plj->pij", A, S0, A)
+    case["L_env"] = env
+    case["mount_ref"] = (A, S, arms[:, 3], minv)
+    return case
+
+
 def displaced(case):
-    """Continuous crop indices of every (voxel, trial), from the documented linear form."""
+    """Continuous crop indices of every (voxel, trial), from the documented linear form (and a
+    mount term's A^T S_k A F u, written out independently)."""
     xi = K.point_draws(case["vids"], np.arange(len(case["theta"])), case["fam"], case["colkey"],
                        case["skey"])
     e = np.einsum("pim,tm->pti", case["Gi"], case["theta"]) + np.einsum("pid,tpd->pti", case["Li"], xi)
+    if "mount_ref" in case:
+        A, S, F, minv = case["mount_ref"]
+        c = int(np.flatnonzero(case["fam"] == MOUNT)[0])
+        u = xi[:, :, c:c + 3]
+        mm = np.einsum("pki,tkl,plj,tpj->pti", A, S, A, u) * F[:, None, None]
+        e = e + mm @ minv.T
     return case["idx"][:, None, :] + e
 
 
@@ -106,6 +138,35 @@ def test_numpy_fallback_gives_bit_identical_damage(seed, zero):
     other = run(case, "numpy", extrude=~case["extrude"])
     assert not np.array_equal(a, other)
     assert np.array_equal(run(case, "numba", extrude=~case["extrude"], shortcut=True), other)
+
+
+def test_mount_term_bit_identical_in_both_kernels_and_the_documented_form():
+    """A 'mount' term (each trial's compliance on the unit vector): numba with and without its
+    early decisions (bounded by the envelope) and numpy agree on every pair, and the damage is the
+    membership of the tip displaced by the documented formula (threshold 0 trials)."""
+    case = mount_case()
+    a = run(case, "numba")
+    assert 0.05 < a.mean() < 0.95
+    assert np.array_equal(a, run(case, "numpy"))
+    assert np.array_equal(a, run(case, "numba", shortcut=True))
+    # the compliance matters: the same draws with S_k = S_0 in every trial change decisions
+    arms, S, minv = case["mount"]
+    same = run(case, "numba", mount=(arms, np.broadcast_to(S[:1], S.shape).copy(), minv))
+    assert (same != a).sum() > 20
+    zero = mount_case()
+    zero["thresh"] = np.zeros(len(zero["theta"]))
+    q = displaced(zero)
+    ext = zero["extrude"]
+    n = np.array(zero["sd"].shape) - 1
+    for ax in range(3):
+        if ext[ax, 0]:
+            q[..., ax] = np.maximum(q[..., ax], 0.0)
+        if ext[ax, 1]:
+            q[..., ax] = np.minimum(q[..., ax], n[ax])
+    want = synth.in_cells(zero["cells"].astype(bool), q)
+    got = run(zero, "numba", shortcut=True)
+    # the formula's einsum and the kernel's sums round differently: a few pairs on a cell face
+    assert (got != want).mean() < 1e-4 and got.mean() > 0.05
 
 
 def test_exact_cell_test_is_cell_membership():

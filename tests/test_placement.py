@@ -144,9 +144,12 @@ def test_the_robot_and_its_frame_move_with_the_placed_base():
     Ga, Gb = a.shared_sensitivity(pts), b.shared_sensitivity(pts @ Q.T + s)
     assert Ga.shape == Gb.shape and np.abs(Ga).max() > 0
     assert np.allclose(Gb, np.einsum("ij,pjm->pim", Q, Ga), atol=1e-9 * np.abs(Ga).max())
-    # the tip force's compliance (robot and frame, a unit-vector term): C at Q p + s is Q C(p) Q^T
+    # the tip force's compliance (robot and frame at nominal screws, a unit-vector term): C at
+    # Q p + s is Q C(p) Q^T
     def force_term(robot, p):
-        return next(term.L for term in robot.point_terms(p) if term.family == "sphere")
+        fixed = next(term.L for term in robot.point_terms(p) if term.family == "mount")
+        frame = robot.attachment.tip_compliance(p, np.ones(robot.attachment.n_factors))
+        return fixed + robot.mount_arms(p)[:, 3, None, None] * frame
     La, Lb = force_term(a, pts), force_term(b, pts @ Q.T + s)
     assert np.allclose(Lb, Q @ La @ Q.T, atol=1e-9 * np.abs(La).max())
     # the same frame given in image space at pose A gives A's figures; left there, it does not

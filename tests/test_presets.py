@@ -26,15 +26,18 @@ MASTOID = np.array([[x, y, z] for x in (-12.0, -8.0, -4.0) for y in (-8.0, 0.0, 
 FIDUCIALS = read_points(Path(__file__).resolve().parents[1] / "sample_cases" / "temporal_bone" / "fiducials.mrk.json")[1]
 
 
-SAMPLE_BASE = yaml.safe_load((CONFIGS.parent / "sample_cases" / "temporal_bone" / "case.yaml").read_text())[
-    "placement"]["robot_base"]
+SAMPLE_PLACE = yaml.safe_load((CONFIGS.parent / "sample_cases" / "temporal_bone" / "case.yaml").read_text())[
+    "placement"]
+SAMPLE_BASE = SAMPLE_PLACE["robot_base"]
 ROBOT_BASE = (base_rotation(SAMPLE_BASE["axes"]), np.asarray(SAMPLE_BASE["origin_mm"], float))
+GRAVITY = np.asarray(SAMPLE_PLACE["gravity_direction"], float) / np.linalg.norm(SAMPLE_PLACE["gravity_direction"])
 
 
 def budget(name):
     return load_budget(name, CONFIGS / "case.yaml", SourceContext(grid=GRID, fiducials=FIDUCIALS,
                                                                    fiducials_from="fiducials.mrk.json",
-                                                                   robot_base=ROBOT_BASE, robot_base_from="sample"))
+                                                                   robot_base=ROBOT_BASE, robot_base_from="sample",
+                                                                   gravity=GRAVITY, gravity_from="sample"))
 
 
 def stats(b, points, n=6000):
@@ -88,6 +91,37 @@ def test_margin_errors_prints_each_source_at_each_structure():
                                                "external_auditory_canal"]
     for t in table:
         names = [row["name"] for row in t["sources"]]
-        assert names == ["registration", "ct-distortion", "robot", "total"]
-        tot = t["sources"][-1]
-        assert tot["rms_mm"] ** 2 == pytest.approx(sum(r["rms_mm"] ** 2 for r in t["sources"][:-1]), rel=0.1)
+        assert names == ["registration", "ct-distortion", "robot", "robot: attachment", "total"]
+        rows = {row["name"]: row for row in t["sources"]}
+        tot = rows["total"]
+        sources = [rows[n] for n in ("registration", "ct-distortion", "robot")]
+        assert tot["rms_mm"] ** 2 == pytest.approx(sum(r["rms_mm"] ** 2 for r in sources), rel=0.1)
+        # the skull attachment (frame + screw-bone interfaces) carries a visible part of the error
+        att = rows["robot: attachment"]
+        assert att["type"] == "component" and 0.04 < att["share"] < 0.25
+        assert att["rms_mm"] < rows["robot"]["rms_mm"]
+    r = CliRunner().invoke(app, ["errors", str(case), "--trials", "300"])
+    assert r.exit_code == 0 and "robot: attachment" in r.stdout and "share" in r.stdout
+
+
+def test_the_attachment_row_is_the_frame_under_force_and_weight_trial_by_trial():
+    """`margin errors`' attachment row re-simulated independently: per pilot trial, the frame's
+    compliance at that trial's screw factors (Attachment.tip_compliance) on the force along the
+    engine's unit vector, plus the weight's sag at the same factors."""
+    from margins.engine.errormodel import ErrorModel
+    from margins.engine.errorstats import displacement_stats
+    from margins.engine.kernel import point_draws
+    b = budget("bone_attached_mastoidectomy.yaml")
+    rows = stats(b, MASTOID, 400)
+    att_row = next(r for r in rows if r["name"] == "robot: attachment")
+    robot, sid = b.sources[2], 2
+    one = ErrorModel([robot], seed=1, source_ids=[sid])
+    stream = one.stream("pilot", 400)
+    vids = GRID.linear_ids(np.round(GRID.physical_to_index(MASTOID)).astype(int))
+    c = one.mount_col
+    u = point_draws(vids, np.arange(400), one.fam[c:c + 3], one.colkey[c:c + 3], stream.key)
+    att, F = robot.attachment, robot.force_magnitude(MASTOID)
+    s = robot.stiffness_factors(stream.theta)
+    e = np.stack([np.einsum("pij,pj->pi", att.tip_compliance(MASTOID, s[k]), u[k] * F[:, None])
+                  + att.weight_displacement(MASTOID, s[k]) for k in range(400)])
+    assert displacement_stats(e)["rms_mm"] == pytest.approx(att_row["rms_mm"], rel=1e-9)

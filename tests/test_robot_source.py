@@ -10,6 +10,7 @@ from pydantic import ValidationError
 from errormodels import source_types
 from errormodels.base import SourceContext
 from errormodels.robot import Robot, RobotConfig
+from margins.engine.errormodel import mount_displacements
 from margins.core.geometry import Grid
 
 RAW = preset_source("robot")
@@ -39,9 +40,12 @@ def xi_draws(terms, T, P, rng):
 
 
 def linear(src, pts, theta, xi):
+    """The engine's form: G theta + L xi, plus a mount term's trial compliance on its unit vector."""
     e = np.einsum("pim,tm->tpi", src.shared_sensitivity(pts), theta)
     for t, x in zip(src.point_terms(pts), xi):
         e = e + np.einsum("pid,tpd->tpi", t.L, x)
+        if t.family == "mount":
+            e = e + mount_displacements(src.mount_arms(pts), src.mount_compliances(theta).reshape(len(theta), 36), x)
     return e
 
 
@@ -75,21 +79,31 @@ def test_registered_and_strict():
 
 def test_layout_of_the_mastoid_block():
     src = make(RAW)
-    # homing 4 + lengths 4x3 + tip 3 + axes 4x3 + screw factors 3x2 + weight constant 1
-    assert src.shared_dim == 4 + 12 + 3 + 12 + 6 + 1
+    # homing 4 + lengths 4x3 + tip 3 + axes 4x3 + interface factors 3 screws x 3 kinds + the
+    # mount's motion under the weight 6
+    assert src.shared_dim == 4 + 12 + 3 + 12 + 9 + 6
     pts = cube(7)
-    assert src.shared_sensitivity(pts).shape == (7, 3, src.shared_dim)
+    G = src.shared_sensitivity(pts)
+    assert G.shape == (7, 3, src.shared_dim)
     fam = [(t.family, t.L.shape[2]) for t in src.point_terms(pts)]
-    assert fam == [("sign", 3), ("uniform", 4), ("uniform", 3), ("sphere", 3)]
-    assert src.coupling == "mixed"
+    assert fam == [("sign", 3), ("uniform", 4), ("uniform", 3), ("mount", 3)]
+    assert src.coupling == "mixed" and src.has_mount
     th = src.draw_shared(np.random.default_rng(0), 5)
-    assert np.all(th[:, -1] == 1.0)  # the weight's constant column
+    s = th[:, 31:40]
+    assert np.all((s >= 0.75) & (s <= 1.0)) and np.all(G[:, :, 31:40] == 0.0)   # factors act via S_k
+    # the weight columns hold S(s) w exactly, with G = A(r)^T
+    att = src.attachment
+    assert np.allclose(th[:, 40:], att.weight_motions(s), rtol=1e-12, atol=0)
+    assert np.allclose(G[:, :, 40:], np.swapaxes(att.transfer(pts), 1, 2))
 
 
 def test_exact_is_zero_without_errors():
-    src = make(RAW)
+    cfg = copy.deepcopy(RAW)
+    cfg["attachment"]["robot_mass_kg"] = 0.0
+    src = make(cfg)
     pts = cube(20)
-    theta = np.zeros((1, src.shared_dim))  # also the weight constant off
+    theta = np.zeros((1, src.shared_dim))
+    theta[:, src._slices["att"]] = 1.0               # nominal screws; no weight, no errors
     xi = [np.zeros((1, 20, t.L.shape[2])) for t in src.point_terms(pts)]
     assert np.abs(src.exact_displacement(pts, theta, xi)).max() < 1e-9
 
@@ -190,7 +204,7 @@ def test_linear_matches_exact_with_tilted_spindle_and_large_errors():
     assert rel < 0.02
     # the exact model really is nonlinear here (the test would notice a linear 'exact')
     big = theta.copy()
-    big[:, :-1] *= 30
+    big[:, :31] *= 30                                # the kinematic errors
     ex_big = src.exact_displacement(pts, big, xi)
     lin_big = linear(src, pts, big, xi)
     assert np.abs(ex_big - lin_big).max() > 1e-3
@@ -207,11 +221,14 @@ def test_force_term_is_F_times_compliance():
     q = src.joint_values(pts)
     C = src.chain.compliance(q, src.stiffness)
     assert np.allclose(force.L, RAW["tip_force_n"] * RAW["safety_factor"] * C)  # F x safety factor
-    # with the attachment the frame's compliance adds
+    # with the attachment the same unit vector goes through the trial's frame compliance too
     full = make(RAW)
-    (force2,) = [t for t in full.point_terms(pts) if t.family == "sphere"]
-    extra = force2.L - force.L
-    assert np.all(np.linalg.eigvalsh(extra) > 0)
+    (force2,) = [t for t in full.point_terms(pts) if t.family == "mount"]
+    assert np.allclose(force2.L, force.L)
+    arms = full.mount_arms(pts)
+    assert np.allclose(arms[:, :3], pts - full.attachment.mount)
+    assert np.allclose(arms[:, 3], RAW["tip_force_n"] * RAW["safety_factor"])
+    assert np.linalg.eigvalsh(full.envelope()).min() > 0
 
 
 def test_force_from_density_mapping():
@@ -239,8 +256,9 @@ def test_force_from_density_mapping():
 # --- calibration guard ----------------------------------------------------------------------------
 
 def test_mean_free_space_error_in_planned_range():
-    """The robot block alone gives ~0.25-0.35 mm mean |e| (tip force included); with registration
-    and distortion the preset lands in 0.3-0.5 mm (tests/test_presets.py)."""
+    """The robot block alone gives ~0.3-0.4 mm mean |e| (tip force and the screw-bone interface
+    included); with registration and distortion the preset lands in 0.3-0.5 mm at the mastoid
+    (tests/test_presets.py)."""
     src = make(RAW)
     pts = np.array([[0.0, 0.0, 0.0], [20.0, 20.0, 20.0], [-20.0, -20.0, -20.0]])
     rng = np.random.default_rng(5)
@@ -248,4 +266,4 @@ def test_mean_free_space_error_in_planned_range():
     theta = src.draw_shared(rng, T)
     e = linear(src, pts, theta, xi_draws(src.point_terms(pts), T, 3, rng))
     mean = np.linalg.norm(e, axis=2).mean(axis=0)
-    assert np.all((mean > 0.2) & (mean < 0.4))
+    assert np.all((mean > 0.25) & (mean < 0.45))

@@ -7,6 +7,8 @@ validated by that source's own schema. Paths inside a budget resolve against the
 
 from __future__ import annotations
 
+import dataclasses
+
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -53,9 +55,7 @@ def load_budget(spec, case_file: Path, context: SourceContext) -> Budget:
     if not isinstance(items, list) or not items:
         raise InputError(source, "a non-empty list of error sources is needed", pre + "sources")
     types = errormodels.source_types()
-    ctx = SourceContext(grid=context.grid, image=context.image, base_dir=base, fiducials=context.fiducials,
-                        fiducials_from=context.fiducials_from, robot_base=context.robot_base,
-                        robot_base_from=context.robot_base_from)
+    ctx = dataclasses.replace(context, base_dir=base)
     sources = []
     for i, item in enumerate(items):
         where = f"{pre}sources[{i}]"

@@ -20,7 +20,7 @@ from margins.core.geometry import Grid, reorient_to
 from margins.io.images import read_image
 
 from .budget import Budget, load_budget
-from .placement import placement_fiducials, placement_robot_base
+from .placement import placement_fiducials, placement_gravity, placement_robot_base
 from .schema import load_yaml, validate
 from .settings import Settings
 from .spec import CaseSpec
@@ -61,6 +61,8 @@ class Case:
     inputs: dict = field(default_factory=dict)    # role -> resolved path
     fiducials: np.ndarray | None = None           # placement.fiducials (LPS mm), if the case gives them
     robot_base: tuple | None = None               # placement.robot_base: (R, origin), if the case gives it
+    gravity: np.ndarray | None = None             # placement.gravity_direction (image space)
+    robot_base_info: dict | None = None           # an anchored base: the surface point, normal, anchor
 
 
 def _resolve(base: Path, value: str) -> Path:
@@ -148,10 +150,13 @@ def load_case(path: Path, output: Path | None = None, overrides: dict | None = N
     target = mask_of(spec.target, "target", "target") if spec.target is not None else None
 
     fiducials, fiducials_from = placement_fiducials(spec.placement, base, labels, ct_grid, src, inputs)
-    robot_base, robot_base_from = placement_robot_base(spec.placement, src)
+    robot_base, robot_base_from, robot_base_info = placement_robot_base(spec.placement, src, ct, ct_grid, target,
+                                                                         structures)
+    gravity, gravity_from = placement_gravity(spec.placement, src)
     budget = load_budget(spec.errors, path, SourceContext(grid=ct_grid, image=ct, base_dir=base, fiducials=fiducials,
                                                           fiducials_from=fiducials_from, robot_base=robot_base,
-                                                          robot_base_from=robot_base_from))
+                                                          robot_base_from=robot_base_from, gravity=gravity,
+                                                          gravity_from=gravity_from))
     if isinstance(spec.errors, str):
         inputs["errors"] = Path(budget.source_file)
     for i, source in enumerate(budget.sources):
@@ -174,4 +179,4 @@ def load_case(path: Path, output: Path | None = None, overrides: dict | None = N
     out = output if output is not None else (_resolve(base, spec.output) if spec.output
                                              else base / "out" / name)
     return Case(path, spec, name, ct_grid, ct, structures, target, budget, settings, Path(out), notes, inputs,
-                fiducials, robot_base)
+                fiducials, robot_base, gravity, robot_base_info)

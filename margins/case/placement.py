@@ -2,7 +2,8 @@
 describes the system). The fiducials, as a point file (CSV, 3D Slicer .mrk.json/.fcsv), inline
 points, or the connected pieces of a label of the case's label map (the registration and
 image_distortion sources read them when their own `fiducials:` is absent); and the robot base
-pose (the robot source reads it; an attachment given in the base frame moves with it).
+pose (the robot source reads it; an attachment given in the base frame moves with it) and the
+direction of gravity in this CT (the robot's weight on its attachment).
 """
 
 from __future__ import annotations
@@ -18,17 +19,52 @@ from margins.core.points import read_points
 from .spec import LabelFiducials, PlacementSpec
 
 
-def placement_robot_base(spec: PlacementSpec | None, source: str) -> tuple[tuple | None, str | None]:
-    """((R, origin), where from) of the case's robot base pose, or (None, None)."""
+def placement_robot_base(spec: PlacementSpec | None, source: str, ct=None, grid=None, target=None,
+                         structures=()) -> tuple[tuple | None, str | None, dict | None]:
+    """((R, origin), where from, what the anatomy gave or None) of the case's robot base pose, or
+    (None, None, None). An anchored base is found on the CT's bone surface (margins.core.bone_surface);
+    its anchor is 'target' (the target's centroid), a structure's name (its centroid) or a point."""
     base = spec.robot_base if spec is not None else None
     if base is None:
+        return None, None, None
+    field = "placement.robot_base"
+    if base.anchor is None:
+        from errormodels.robot_config import base_rotation
+        try:
+            rot = base_rotation(base.axes, base.rotation_deg)
+        except ValueError as exc:
+            raise InputError(source, str(exc), f"{field}.axes") from None
+        return (rot, np.asarray(base.origin_mm, dtype=float)), f"{source}: {field}", None
+    from margins.core.bone_surface import surface_pose
+    anchor = base.anchor
+    if isinstance(anchor, str):
+        masks = {s.name: s.mask for s in structures}
+        if anchor == "target":
+            mask = target
+            if mask is None:
+                raise InputError(source, "anchor 'target' needs the case's target", f"{field}.anchor")
+        elif anchor in masks:
+            mask = masks[anchor]
+        else:
+            raise InputError(source, f"anchor '{anchor}' is neither 'target' nor a structure "
+                                     f"({', '.join(masks) or 'none'})", f"{field}.anchor")
+        point = grid.index_to_physical(np.argwhere(mask).mean(axis=0, keepdims=True))[0]
+    else:
+        point = np.asarray(anchor, dtype=float)
+    R, origin, info = surface_pose(ct, grid, point, base.standoff_mm, base.bone_hu, base.normal_radius_mm,
+                                   base.search_mm, base.outward, base.x_axis, source, field)
+    info["anchor"] = anchor if isinstance(anchor, str) else "point"
+    info["standoff_mm"] = base.standoff_mm
+    return (R, origin), f"{source}: {field} (anchored on the bone surface)", info
+
+
+def placement_gravity(spec: PlacementSpec | None, source: str) -> tuple[np.ndarray | None, str | None]:
+    """(gravity direction in image space, as given - the attachment normalises it -, where from)
+    of the case, or (None, None)."""
+    g = spec.gravity_direction if spec is not None else None
+    if g is None:
         return None, None
-    from errormodels.robot_config import base_rotation
-    try:
-        rot = base_rotation(base.axes, base.rotation_deg)
-    except ValueError as exc:
-        raise InputError(source, str(exc), "placement.robot_base.axes") from None
-    return (rot, np.asarray(base.origin_mm, dtype=float)), f"{source}: placement.robot_base"
+    return np.asarray(g, dtype=float), f"{source}: placement.gravity_direction"
 
 
 def placement_fiducials(spec: PlacementSpec | None, base: Path, labels: np.ndarray | None, grid, source: str,
@@ -81,6 +117,8 @@ def placement_report(case) -> dict | None:
                      "inside_hull": bool(hull is not None and hull.find_simplex(c)[0] >= 0)})
     base = case.robot_base
     return {"fiducials": len(fid), "centroid_mm": centre.tolist(),
-            "robot_base": None if base is None else {"origin_mm": base[1].tolist(), "axes": base[0].T.tolist()},
+            "robot_base": None if base is None else {"origin_mm": base[1].tolist(), "axes": base[0].T.tolist(),
+                                                     "anatomy": case.robot_base_info},
+            "gravity": None if case.gravity is None else (case.gravity / np.linalg.norm(case.gravity)).tolist(),
             "source": "the case's placement.fiducials" if case.fiducials is not None else f"budget source {reg.name}",
             "fle_rms_mm": reg.fle_rms_mm if reg is not None else None, "hull": hull is not None, "structures": rows}

@@ -88,17 +88,39 @@ class LabelFiducials(_Strict):
 
 
 class RobotBaseSpec(_Strict):
-    """The robot base frame in image space (LPS mm): its origin, and its x, y, z axes (or a rotation
-    vector in degrees; neither: the image axes)."""
+    """The robot base frame in image space (LPS mm): either its origin and x, y, z axes (or a
+    rotation vector in degrees; neither: the image axes), or derived from the anatomy: the bone
+    surface nearest an anchor (`target`'s centroid, a structure's name, or a point), its outward
+    normal as base z, the origin `standoff_mm` out along it (margins.core.bone_surface)."""
 
-    origin_mm: Vec3
+    origin_mm: Vec3 | None = None
     axes: Annotated[list[Vec3], Field(min_length=3, max_length=3)] | None = None
     rotation_deg: Vec3 | None = None
+    anchor: Union[str, Vec3] | None = None
+    standoff_mm: float | None = Field(default=None, gt=0)
+    bone_hu: float = 300.0
+    normal_radius_mm: float = Field(default=10.0, gt=0)
+    search_mm: float = Field(default=60.0, gt=0)
+    outward: Vec3 | None = None
+    x_axis: Vec3 | None = None
 
     @model_validator(mode="after")
-    def _one_rotation(self):
+    def _one_form(self):
         if self.axes is not None and self.rotation_deg is not None:
             raise ValueError("give axes or rotation_deg, not both")
+        if (self.origin_mm is None) == (self.anchor is None):
+            raise ValueError("give origin_mm (with axes or rotation_deg) or anchor (with standoff_mm), one of them")
+        if self.anchor is not None:
+            if self.axes is not None or self.rotation_deg is not None:
+                raise ValueError("an anchored base takes its axes from the bone surface: drop axes / rotation_deg "
+                                 "(x_axis orients it)")
+            if self.standoff_mm is None:
+                raise ValueError("an anchored base needs standoff_mm (the base origin's distance from the bone)")
+        elif any(v is not None for v in (self.standoff_mm, self.outward, self.x_axis)) or \
+                "bone_hu" in self.model_fields_set or "normal_radius_mm" in self.model_fields_set or \
+                "search_mm" in self.model_fields_set:
+            raise ValueError("standoff_mm, bone_hu, normal_radius_mm, search_mm, outward and x_axis belong to an "
+                             "anchored base (anchor: ...)")
         return self
 
 
@@ -107,6 +129,14 @@ class PlacementSpec(_Strict):
 
     fiducials: Union[str, LabelFiducials, list[Vec3]] | None = None
     robot_base: RobotBaseSpec | None = None
+    gravity_direction: Vec3 | None = None      # image space (LPS): how the patient lies on the table
+
+    @field_validator("gravity_direction")
+    @classmethod
+    def _unit(cls, v):
+        if v is not None and (not all(math.isfinite(x) for x in v) or math.hypot(*v) < 1e-9):
+            raise ValueError("gravity_direction must be a finite, non-zero vector (image space, LPS)")
+        return v
 
     @field_validator("fiducials")
     @classmethod

@@ -171,15 +171,18 @@ def tre_covariance(fiducials, fle_rms: float, targets, fle_covariance=None) -> n
 
 
 def perturb(fiducials, fle_rms: float, n: int, rng: np.random.Generator,
-            fle_covariance=None) -> np.ndarray:
+            fle_covariance=None, axes=None) -> np.ndarray:
     """n localised copies (n, N, 3) of the fiducials: isotropic (std FLE/sqrt 3 per axis) or with
-    per-fiducial covariances (N, 3, 3) / one shared (3, 3)."""
+    per-fiducial covariances (N, 3, 3) / one shared (3, 3). The draws are along `axes` (columns,
+    image space; the CT's direction matrix), the identity when None."""
     f = np.asarray(fiducials, dtype=float)
     z = rng.standard_normal((n, len(f), 3))
     if fle_covariance is None:
-        return f + z * (fle_rms / math.sqrt(3.0))
-    cov = np.broadcast_to(np.asarray(fle_covariance, dtype=float), (len(f), 3, 3))
-    return f + np.einsum("nij,tnj->tni", psd_factor(cov), z)
+        e = z * (fle_rms / math.sqrt(3.0))
+    else:
+        cov = np.broadcast_to(np.asarray(fle_covariance, dtype=float), (len(f), 3, 3))
+        e = np.einsum("nij,tnj->tni", psd_factor(cov), z)
+    return f + (e if axes is None else e @ np.asarray(axes, dtype=float).T)
 
 
 def psd_factor(cov: np.ndarray) -> np.ndarray:
@@ -194,11 +197,11 @@ def psd_factor(cov: np.ndarray) -> np.ndarray:
 
 
 def registration_errors(fiducials, fle_rms: float, n: int, rng: np.random.Generator,
-                        fle_covariance=None) -> tuple[np.ndarray, np.ndarray]:
+                        fle_covariance=None, axes=None) -> tuple[np.ndarray, np.ndarray]:
     """n simulated mis-registrations (R (n,3,3), t (n,3)): the perturbed fiducials registered onto
-    the true ones, so a point p is mapped to R p + t instead of p."""
+    the true ones, so a point p is mapped to R p + t instead of p (FLE along `axes`, `perturb`)."""
     f = np.asarray(fiducials, dtype=float)
-    moved = perturb(f, fle_rms, n, rng, fle_covariance)
+    moved = perturb(f, fle_rms, n, rng, fle_covariance, axes)
     return rigid_register(moved, np.broadcast_to(f, moved.shape))
 
 

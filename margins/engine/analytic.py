@@ -3,7 +3,8 @@
 Each source's linear form e = G(p) theta + sum_c L_c(p) xi_c gives, per voxel v, the mean
 mu = G E[theta], the shared covariance G Cov(theta) G^T (theta's moments are taken from the rank
 stream's draws, so non-Gaussian shared sources enter by their first two moments) and the per-point
-covariance sum_c Var(xi_c) L_c L_c^T (normal 1, uniform 1/3, sign 1, unit-vector component 1/3).
+covariance sum_c Var(xi_c) L_c L_c^T (normal 1, uniform 1/3, sign 1, unit-vector component 1/3; a
+mount term at its envelope compliance, errormodels.base).
 The error is then treated as Gaussian with those moments. Along the unit SDF gradient n_v:
 
     d_v = sdf(v) + n.mu - E[r + b]      the mean clearance (burr radius r, boundary shift b)
@@ -53,12 +54,12 @@ from scipy.spatial import cKDTree
 from scipy.special import log_ndtr
 from scipy.stats import chi2
 
-from errormodels.base import NORMAL, SIGN, SPHERE, UNIFORM
+from errormodels.base import MOUNT, NORMAL, SIGN, SPHERE, UNIFORM
 
 from .montecarlo import BandScorer
 from .whitened import nearest_cell_scan, box_distance2
 
-FAMILY_VARIANCE = {NORMAL: 1.0, UNIFORM: 1.0 / 3.0, SIGN: 1.0, SPHERE: 1.0 / 3.0}
+FAMILY_VARIANCE = {NORMAL: 1.0, UNIFORM: 1.0 / 3.0, SIGN: 1.0, SPHERE: 1.0 / 3.0, MOUNT: 1.0 / 3.0}
 CHUNK = 200_000          # voxels per linear-form evaluation
 Z_NEGLIGIBLE = 9.0       # log Phi(9) = -1.1e-19: voxels this many sigma clear add nothing
 RHO_CAP = 40.0           # F_chi2,3(40^2) = 1 in float64: no wider shared ellipsoid is needed
@@ -235,6 +236,8 @@ class AnalyticScorer(BandScorer):
         budget's forms serve the certification's rounds too."""
         pts = self.grid.index_to_physical(rows)
         G, L = self.tm.form(rows, flat)
+        # a mount term at its envelope compliance (the weakest screws of every trial): an upper envelope
+        L = self.tm.model.envelope_form(L, self.tm.model.mount_arms(pts))
         mu = G @ self.theta_mean if G.shape[2] else np.zeros((len(rows), 3))
         cov_s = (G @ self.theta_cov) @ np.swapaxes(G, 1, 2) if G.shape[2] else np.zeros((len(rows), 3, 3))
         cov_p = (L * self.var) @ np.swapaxes(L, 1, 2) if L.shape[2] else np.zeros((len(rows), 3, 3))

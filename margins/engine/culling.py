@@ -27,7 +27,7 @@ import math
 
 import numpy as np
 
-from errormodels.base import FAMILIES
+from errormodels.base import FAMILIES, VECTOR_FAMILIES
 
 from .preservation import ranges
 
@@ -58,7 +58,7 @@ def point_parts(L_mm: np.ndarray, fam: np.ndarray) -> tuple[np.ndarray, np.ndarr
     normal = []
     c, d = 0, len(fam)
     while c < d:
-        w = 3 if fam[c] == FAMILIES["sphere"] else 1
+        w = 3 if fam[c] in VECTOR_FAMILIES else 1
         if fam[c] == FAMILIES["normal"]:
             normal.append(c)
         elif w == 3:

@@ -28,17 +28,28 @@ def displacement_stats(e: np.ndarray) -> dict:
 
 
 def source_stats(model: ErrorModel, grid, points: np.ndarray, n_trials: int = 4000) -> list[dict]:
-    """One row per source of `model` and a final 'total' row, at physical `points` (P, 3)."""
+    """One row per source of `model` (each followed by rows for its named parts, e.g. the robot's
+    skull attachment, type 'component') and a final 'total' row, at physical `points` (P, 3).
+    `share` is a row's mean squared error over the total's (parts of correlated sources need
+    not add up to 1)."""
     points = np.asarray(points, dtype=float).reshape(-1, 3)
     vids = grid.linear_ids(np.round(grid.physical_to_index(points)).astype(int))
     rows = []
     for sid, src in zip(model.source_ids, model.sources):
         one = ErrorModel([src], model.seed, model.burr, source_ids=[sid])
-        e = one.displacements(points, one.stream("pilot", n_trials), vids)
+        stream = one.stream("pilot", n_trials)
+        e = one.displacements(points, stream, vids)
         rows.append({"name": src.name, "type": src.type_name, "coupling": src.coupling,
                      **displacement_stats(e)})
+        for part, (cols, mount) in src.components().items():
+            e = one.component_displacements(points, stream, vids, cols, mount)
+            rows.append({"name": f"{src.name}: {part}", "type": "component", "coupling": src.coupling,
+                         **displacement_stats(e)})
     e = model.displacements(points, model.stream("pilot", n_trials), vids)
     rows.append({"name": "total", "type": "total", "coupling": "-", **displacement_stats(e)})
+    total = rows[-1]["rms_mm"] ** 2
+    for r in rows:
+        r["share"] = r["rms_mm"] ** 2 / total if total > 0 else 0.0
     return rows
 
 

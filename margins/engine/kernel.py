@@ -5,8 +5,9 @@ cannot fail) the kernel forms the displacement in the crop's index space
 
     d = Gi[v] @ theta[k] + sum_c Li[v, :, c] * xi_c(k, v)
 
-draws xi from the counter-based hash (see `margins.engine.streams`) and tests the tip q = idx[v] + d
-against the structure's voxel cells (docs/method.md, the hit test):
+draws xi from the counter-based hash (see `margins.engine.streams`), adds a 'mount' term's trial
+compliance (minv A(r_v)^T S_k A(r_v) F_v u, u the term's unit vector; errormodels.base) and tests
+the tip q = idx[v] + d against the structure's voxel cells (docs/method.md, the hit test):
 
 * threshold 0 (point tip, no boundary shift): damage iff the cell containing q (its nearest
   centre) is labelled. A voxel labelled as the structure is the structure: exact.
@@ -40,8 +41,8 @@ A voxel's hash base in one trial is ``base = mix(mix(stream key + voxel id * G) 
 * normal: Box-Muller, ``sqrt(-2 log u) cos(2 pi w)`` with ``u = (n + 1/2) / 2^52`` from the top
   52 bits of h (never 0 or 1; the largest |z| is 8.6, P(|Z| > 8.6) ~ 1e-17) and w from 53 bits of
   h' (2 bits of quadrant, 51 of fraction, reduced exactly in integers);
-* sphere (three columns, a uniformly random unit vector): Archimedes, ``z`` uniform on [-1, 1]
-  from h, the azimuth from h', ``(sqrt(1 - z^2) cos phi, sqrt(1 - z^2) sin phi, z)``.
+* sphere and mount (three columns, a uniformly random unit vector): Archimedes, ``z`` uniform on
+  [-1, 1] from h, the azimuth from h', ``(sqrt(1 - z^2) cos phi, sqrt(1 - z^2) sin phi, z)``.
 
 Every transform is an exact method, so the families are exactly standard normal, uniform on
 [-1, 1], +-1 with equal odds and uniform on the sphere up to the 52/53-bit resolution of the
@@ -76,7 +77,7 @@ import os
 
 import numpy as np
 
-from errormodels.base import NORMAL, SIGN, SPHERE, UNIFORM
+from errormodels.base import MOUNT, NORMAL, SIGN, SPHERE, UNIFORM
 
 try:  # numba is a dependency; the numpy path does not need it
     import numba as nb
@@ -295,8 +296,24 @@ def _cell_test_np(q, thresh, cells, sd, spacing, extrude):
 _NP_PAIRS = 1 << 18
 
 
+def _mount_np(e, x, y, z, ar, S, minv):
+    """e += minv A(r)^T S_k A(r) F u for the pairs' unit vectors u = (x, y, z), arms ar = (r0, r1,
+    r2, F) and trial compliances S (pairs, 36): the numba kernel's `_mount` operation for operation."""
+    r0, r1, r2, F = ar[:, 0], ar[:, 1], ar[:, 2], ar[:, 3]
+    v = (F * x, F * y, F * z, F * (r1 * z - r2 * y), F * (r2 * x - r0 * z), F * (r0 * y - r1 * x))
+    w = []
+    for i in range(6):
+        a = S[:, 6 * i] * v[0]
+        for j in range(1, 6):
+            a = a + S[:, 6 * i + j] * v[j]
+        w.append(a)
+    t = (w[0] + (w[4] * r2 - w[5] * r1), w[1] + (w[5] * r0 - w[3] * r2), w[2] + (w[3] * r1 - w[4] * r0))
+    for a in range(3):
+        e[a] = e[a] + ((minv[a, 0] * t[0] + minv[a, 1] * t[1]) + minv[a, 2] * t[2])
+
+
 def _damage_numpy(idx, vkey, Gi, theta, Li, fam, colkey, trial0, thresh, cells, sd, spacing, extrude,
-                  cand_ptr, cand, out):
+                  cand_ptr, cand, out, mcol, arms, mount, minv):
     """Every candidate pair evaluated in full (the fallback has no shortcut: being exact, the
     numba kernel's early decisions must give the very same booleans)."""
     m = theta.shape[1]
@@ -316,11 +333,14 @@ def _damage_numpy(idx, vkey, Gi, theta, Li, fam, colkey, trial0, thresh, cells, 
             e.append(ea)
         if len(fam):
             base = _mix_np(vkey[pv] + (trial0 + tc).astype(np.uint64) * _M1)
-            for c, x in enumerate(_point_columns_np(base, fam, colkey)):
+            cols = _point_columns_np(base, fam, colkey)
+            for c, x in enumerate(cols):
                 for a in range(3):
                     L = Li[pv, a, c]
                     if np.any(L != 0.0):   # e + 0 * x == e for finite x: skipping changes nothing
                         e[a] = e[a] + L * x
+                if c == mcol + 2:
+                    _mount_np(e, cols[mcol], cols[mcol + 1], cols[mcol + 2], arms[pv], mount[tc], minv)
         q = [idx[pv, a] + e[a] for a in range(3)]
         out[a0:a1] = _cell_test_np(q, thresh[tc], cells, sd, spacing, extrude)
 
@@ -524,8 +544,35 @@ if nb is not None:
                     union[tr[t]] = 1     # blocks of one trial may race: they all write 1
 
     @_jit
-    def _point_part(e0, e1, e2, base, xs, ys, zs, Li, p, fam, colkey, colkey2, n):
-        """Add the per-point terms of voxel p to e for the n hash bases, column by column."""
+    def _mount(e0, e1, e2, xs, ys, zs, tr, arms, mount, minv, p, n):
+        """e += minv A(r)^T S_k A(r) F u: the unit vectors u of a 'mount' term through each pair's
+        trial compliance S_k (mount[tr[t]], 36 row-major), r and F the voxel's arm (arms[p])."""
+        r0, r1, r2, F = arms[p, 0], arms[p, 1], arms[p, 2], arms[p, 3]
+        for t in range(n):
+            x, y, z = xs[t], ys[t], zs[t]
+            k = tr[t]
+            v0 = F * x
+            v1 = F * y
+            v2 = F * z
+            v3 = F * (r1 * z - r2 * y)
+            v4 = F * (r2 * x - r0 * z)
+            v5 = F * (r0 * y - r1 * x)
+            w0 = ((((mount[k, 0] * v0 + mount[k, 1] * v1) + mount[k, 2] * v2) + mount[k, 3] * v3) + mount[k, 4] * v4) + mount[k, 5] * v5
+            w1 = ((((mount[k, 6] * v0 + mount[k, 7] * v1) + mount[k, 8] * v2) + mount[k, 9] * v3) + mount[k, 10] * v4) + mount[k, 11] * v5
+            w2 = ((((mount[k, 12] * v0 + mount[k, 13] * v1) + mount[k, 14] * v2) + mount[k, 15] * v3) + mount[k, 16] * v4) + mount[k, 17] * v5
+            w3 = ((((mount[k, 18] * v0 + mount[k, 19] * v1) + mount[k, 20] * v2) + mount[k, 21] * v3) + mount[k, 22] * v4) + mount[k, 23] * v5
+            w4 = ((((mount[k, 24] * v0 + mount[k, 25] * v1) + mount[k, 26] * v2) + mount[k, 27] * v3) + mount[k, 28] * v4) + mount[k, 29] * v5
+            w5 = ((((mount[k, 30] * v0 + mount[k, 31] * v1) + mount[k, 32] * v2) + mount[k, 33] * v3) + mount[k, 34] * v4) + mount[k, 35] * v5
+            t0 = w0 + (w4 * r2 - w5 * r1)
+            t1 = w1 + (w5 * r0 - w3 * r2)
+            t2 = w2 + (w3 * r1 - w4 * r0)
+            e0[t] += (minv[0, 0] * t0 + minv[0, 1] * t1) + minv[0, 2] * t2
+            e1[t] += (minv[1, 0] * t0 + minv[1, 1] * t1) + minv[1, 2] * t2
+            e2[t] += (minv[2, 0] * t0 + minv[2, 1] * t1) + minv[2, 2] * t2
+
+    @_jit
+    def _point_part(e0, e1, e2, base, xs, ys, zs, Li, p, fam, colkey, colkey2, n, tr, arms, mount, minv):
+        """Add the per-point terms of voxel p to e for the n hash bases (trials tr), column by column."""
         d = fam.shape[0]
         c = 0
         while c < d:
@@ -550,7 +597,7 @@ if nb is not None:
                     xs[t] = 1.0 if (_mix(base[t] ^ k) >> _S63) == _ONE else -1.0
                 _accumulate(e0, e1, e2, xs, Li[p, 0, c], Li[p, 1, c], Li[p, 2, c], n)
                 c += 1
-            else:  # SPHERE: three columns, a uniformly random unit vector
+            else:  # SPHERE, MOUNT: three columns, a uniformly random unit vector
                 k2 = colkey2[c]
                 for t in range(n):
                     z = _pm1(_mix(base[t] ^ k))
@@ -562,12 +609,14 @@ if nb is not None:
                 _accumulate(e0, e1, e2, xs, Li[p, 0, c], Li[p, 1, c], Li[p, 2, c], n)
                 _accumulate(e0, e1, e2, ys, Li[p, 0, c + 1], Li[p, 1, c + 1], Li[p, 2, c + 1], n)
                 _accumulate(e0, e1, e2, zs, Li[p, 0, c + 2], Li[p, 1, c + 2], Li[p, 2, c + 2], n)
+                if f == 4:
+                    _mount(e0, e1, e2, xs, ys, zs, tr, arms, mount, minv, p, n)
                 c += 3
 
     @nb.njit(cache=True, parallel=True)
     def _damage_numba(idx, vkey, Gi, thetaT, Li, fam, colkey, colkey2, trial0, thresh, cells, sd,
                       spacing, extrude, cand, cand_off, pair_ptr, job_p, job_k, job_n, block, all_zero,
-                      shortcut, bnn_v, normn_v, mode, out, job_count, union):
+                      shortcut, bnn_v, normn_v, mode, out, job_count, union, arms, mount, minv):
         m = thetaT.shape[0]
         d = fam.shape[0]
         n0, n1, n2 = sd.shape
@@ -600,6 +649,7 @@ if nb is not None:
             base = np.empty(block, dtype=np.uint64)
             b2 = np.empty(block, dtype=np.uint64)
             tr = np.empty(block, dtype=np.int64)
+            tr2 = np.empty(block, dtype=np.int64)
             amb = np.empty(block, dtype=np.int64)
             rad = np.empty(block)
             thr = np.empty(block)
@@ -718,13 +768,16 @@ if nb is not None:
                         f2[k] = e2[t]
                         b2[k] = base[t]
                         rad[k] = thr[t]
-                    _point_part(f0, f1, f2, b2, xs, ys, zs, Li, p, fam, colkey, colkey2, na)
+                        tr2[k] = tr[t]
+                    _point_part(f0, f1, f2, b2, xs, ys, zs, Li, p, fam, colkey, colkey2, na, tr2, arms,
+                                mount, minv)
                     _hits(f0, f1, f2, rad, res2, na, p0, p1, p2, hi0, hi1, hi2, h0, h1, h2, x0lo, x0hi,
                           x1lo, x1hi, x2lo, x2hi, s0, s1, cel, sdf, all_zero)
                     for k in range(na):
                         res[amb[k]] = res2[k]
                 else:
-                    _point_part(e0, e1, e2, base, xs, ys, zs, Li, p, fam, colkey, colkey2, n)
+                    _point_part(e0, e1, e2, base, xs, ys, zs, Li, p, fam, colkey, colkey2, n, tr, arms, mount,
+                                minv)
                     _hits(e0, e1, e2, thr, res, n, p0, p1, p2, hi0, hi1, hi2, h0, h1, h2, x0lo, x0hi,
                           x1lo, x1hi, x2lo, x2hi, s0, s1, cel, sdf, all_zero)
                 _emit(res, tr, n, mode, start, job, out, job_count, union)
@@ -774,7 +827,7 @@ PAIRS, COUNTS, UNION = 0, 1, 2     # what damage_kernel returns
 
 
 def damage_kernel(idx, vids, Gi, theta, Li, fam, colkey, skey, trial0, thresh, cells, sd, spacing,
-                  extrude, cands, mode: int = PAIRS, kernel: str | None = None, bounds=None):
+                  extrude, cands, mode: int = PAIRS, kernel: str | None = None, bounds=None, mount=None):
     """Damage of the candidate pairs `cands` (margins.engine.culling.Candidates).
 
     mode PAIRS: a boolean per pair (voxel by voxel, trials ascending); COUNTS: failing trials per
@@ -787,7 +840,9 @@ def damage_kernel(idx, vids, Gi, theta, Li, fam, colkey, skey, trial0, thresh, c
     MARGIN_KERNEL ('numba' or 'numpy'). `bounds` = (bounded, normal) per voxel from
     `culling.point_parts` (mm) lets the numba kernel decide pairs early where the per-point part
     cannot change the answer (exact; a voxel whose bounded part is negative is evaluated in full);
-    None evaluates every pair in full."""
+    None evaluates every pair in full. `mount` = (arms (P, 4) mm and N, S (T, 36), minv (3, 3) mm
+    to index) for a budget with a 'mount' term (errormodels.base), whose columns then add the
+    trial's compliance; the bounds must then cover it (ErrorModel.envelope_form)."""
     P, T = len(idx), len(theta)
     idx = np.ascontiguousarray(idx, dtype=np.float64)
     vkey = voxel_keys(vids, skey)
@@ -802,12 +857,20 @@ def damage_kernel(idx, vids, Gi, theta, Li, fam, colkey, skey, trial0, thresh, c
     spacing = np.ascontiguousarray(spacing, dtype=np.float64)
     extrude = np.ascontiguousarray(extrude, dtype=np.bool_)
     npairs = cands.pairs
+    mcols = np.flatnonzero(fam == MOUNT)
+    if len(mcols):
+        if mount is None:
+            raise ValueError("a 'mount' term needs the mount arms and the trials' compliances")
+        arms, mS, minv = (np.ascontiguousarray(a, dtype=np.float64) for a in mount)
+        mcol = int(mcols[0])
+    else:
+        arms, mS, minv, mcol = np.zeros((P, 4)), np.zeros((T, 36)), np.eye(3), -1
     if (kernel or backend()) == "numpy":
         trials = cands.trials()
         pairs = np.zeros(npairs, dtype=np.bool_)
         if npairs:
             _damage_numpy(idx, vkey, Gi, theta, Li, fam, colkey, int(trial0), thresh, cells, sd, spacing,
-                          extrude, cands.pair_ptr, trials, pairs)
+                          extrude, cands.pair_ptr, trials, pairs, mcol, arms, mS, minv)
         return _reduce(pairs, trials, cands, mode, T)
     nblk = (cands.count + BLOCK - 1) // BLOCK
     job_p = np.repeat(np.arange(P, dtype=np.int64), nblk)
@@ -824,7 +887,7 @@ def damage_kernel(idx, vids, Gi, theta, Li, fam, colkey, skey, trial0, thresh, c
                       cands.pair_ptr, job_p, job_k, job_n, np.int64(BLOCK),
                       np.int64(bool(np.all(thresh == 0.0))), np.int64(bounds is not None),
                       np.ascontiguousarray(bnn, dtype=np.float64), np.ascontiguousarray(normn, dtype=np.float64),
-                      np.int64(mode), out, job_count, union)
+                      np.int64(mode), out, job_count, union, arms, mS, minv)
     if mode == PAIRS:
         return out
     if mode == COUNTS:
@@ -858,4 +921,4 @@ def point_draws(vids, trials, fam, colkey, skey, kernel: str | None = None) -> n
 
 
 __all__ = ["damage_kernel", "point_draws", "backend", "voxel_keys", "BLOCK", "ENV", "PAIRS", "COUNTS", "UNION", "NORMAL",
-           "UNIFORM", "SIGN", "SPHERE"]
+           "UNIFORM", "SIGN", "SPHERE", "MOUNT"]

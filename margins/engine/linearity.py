@@ -26,28 +26,23 @@ PILOT_TRIALS = 200
 
 
 def source_differences(model: ErrorModel, grid, points: np.ndarray, n_trials: int = PILOT_TRIALS) -> list[float]:
-    """Per source: RMS |exact - linear| / RMS |exact| at `points` (P, 3) mm on pilot trials."""
-    stream = model.stream("pilot", n_trials)
+    """Per source: RMS |exact - linear| / RMS |exact| at `points` (P, 3) mm on pilot trials (the
+    source's own draws: those it has in the whole model)."""
     vids = grid.linear_ids(np.round(grid.physical_to_index(points)).astype(np.int64))
-    out, th0, col = [], 0, 0
-    for src in model.sources:
-        theta = stream.theta[:, th0:th0 + src.shared_dim]
-        th0 += src.shared_dim
+    out = []
+    for sid, src in zip(model.source_ids, model.sources):
         if type(src).exact_displacement is ErrorSource.exact_displacement:   # exactly linear
-            col += sum(t.L.shape[2] for t in src.point_terms(points[:1]))
             out.append(0.0)
             continue
-        G = src.shared_sensitivity(points)
-        lin = np.einsum("pim,tm->tpi", G, theta) if src.shared_dim else np.zeros((n_trials, len(points), 3))
-        xis = []
-        for term in src.point_terms(points):
-            d = term.L.shape[2]
-            xi = point_draws(vids, np.arange(n_trials), model.fam[col:col + d], model.colkey[col:col + d],
-                             stream.key)
+        one = ErrorModel([src], model.seed, model.burr, source_ids=[sid])
+        stream = one.stream("pilot", n_trials)
+        lin = one.displacements(points, stream, vids)
+        xis, col = [], 0
+        for _, d in src.point_layout():
+            xis.append(point_draws(vids, np.arange(n_trials), one.fam[col:col + d], one.colkey[col:col + d],
+                                   stream.key))
             col += d
-            xis.append(xi)
-            lin = lin + np.einsum("pid,tpd->tpi", term.L, xi)
-        exact = src.exact_displacement(points, theta, xis)
+        exact = src.exact_displacement(points, stream.theta, xis)
         scale = np.sqrt((exact ** 2).sum(-1).mean())
         out.append(float(np.sqrt(((exact - lin) ** 2).sum(-1).mean()) / scale) if scale > 0 else 0.0)
     return out

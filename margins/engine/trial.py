@@ -113,6 +113,8 @@ class TrialModel:
             G, L = self.form(rows, np.ravel_multi_index(tuple(rows.T), self.sd.shape))
             vids = self.voxel_ids(rows)
             Gi, Li = np.ascontiguousarray(self.minv @ G), np.ascontiguousarray(self.minv @ L)
+            arms = self.model.mount_arms(self.grid.index_to_physical(rows))
+            L = self.model.envelope_form(L, arms)      # bounds: the weakest trial's per-point reach
             bnn, normn, n_normal = culling.point_parts(L, self.model.fam)
             D = self.sd[tuple(rows.T)]
             # early decisions only where they can decide: not next to the structure, where most
@@ -138,7 +140,8 @@ class TrialModel:
                                                Li[p0:p1], self.model.fam, self.model.colkey, np.uint64(stream.key),
                                                stream.trial0 + a, thresh, self.cells, self.sd, self.spacing,
                                                self.crop.extrude, cands.subset(p0, p1), mode,
-                                               bounds=(bounds[0][p0:p1], bounds[1][p0:p1]) if self.cull else None))
+                                               bounds=(bounds[0][p0:p1], bounds[1][p0:p1]) if self.cull else None,
+                                               mount=(arms[p0:p1], stream.mount[a:b], self.model.mount_output(self.minv))))
                     p0 = p1
                 if mode == UNION:
                     yield v0, w, cands, np.logical_or.reduce(parts) if parts else np.zeros(b - a, bool)

@@ -59,6 +59,7 @@ class ScaledSource(ErrorSource):
         self.shared_dim = inner.shared_dim
         self.has_point_terms = inner.has_point_terms
         self.has_boundary_shift = inner.has_boundary_shift
+        self.has_mount = inner.has_mount
 
     def draw_shared(self, rng, n_trials):
         return self.factor * np.asarray(self.inner.draw_shared(rng, n_trials), dtype=float)
@@ -68,6 +69,27 @@ class ScaledSource(ErrorSource):
 
     def point_terms(self, points):
         return [PointTerm(t.family, t.L * self.factor) for t in self.inner.point_terms(points)]
+
+    def point_layout(self):
+        return self.inner.point_layout()
+
+    def mount_arms(self, points):
+        arms = np.array(self.inner.mount_arms(points), dtype=float)
+        arms[:, 3] *= self.factor          # the force scaled: the mount part scales with it
+        return arms
+
+    def mount_compliances(self, theta):
+        """The inner source's S_k, from its own (unscaled) draws."""
+        if self.factor == 0.0:
+            return np.zeros((np.shape(theta)[0], 6, 6))
+        return self.inner.mount_compliances(np.asarray(theta) / self.factor)
+
+    def envelope(self):
+        return self.inner.envelope()
+
+    @property
+    def mount_axes(self):
+        return self.inner.mount_axes
 
     def draw_boundary_shift(self, rng, n_trials):
         return self.factor * np.asarray(self.inner.draw_boundary_shift(rng, n_trials), dtype=float)

@@ -24,6 +24,8 @@ placement:
       - [0.0, 1.0, 0.0]            #   z = image -x (outward, away from the skull)
       - [0.0, 0.0, -1.0]
       - [-1.0, 0.0, 0.0]
+  gravity_direction: [0.866, 0.5, 0.0]   # supine, head turned 60 deg: the weight pushes mostly into
+                                         #   the skull (that part is dropped)
 errors: ../../configs/bone_attached_mastoidectomy.yaml
 simulation:
   trials: 20000
