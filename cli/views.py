@@ -141,3 +141,16 @@ def error_table(console: Console, table: list[dict]) -> None:
         console.print(t)
         console.print("share: the row's mean squared error over the total's (correlated parts need not add "
                       "up to 100 %)")
+        cal = entry.get("calibration")
+        if not entry["sources"]:
+            console.print(f"[yellow]{escape(entry['structure'])}[/]: outside the robot's workspace: no error figure")
+        if cal is not None:
+            lo, hi = cal["range_mm"]
+            if cal["mean_error_mm"] is None:
+                console.print(f"[yellow]calibration[/]: not evaluable (outside the workspace); calibrated {lo:g}-{hi:g} mm")
+            elif cal["within"]:
+                console.print(f"calibration: mean tip error {cal['mean_error_mm']:.3f} mm, within the budget's "
+                              f"calibrated {lo:g}-{hi:g} mm")
+            else:
+                console.print(f"[yellow]calibration[/]: mean tip error {cal['mean_error_mm']:.3f} mm, OUTSIDE the "
+                              f"budget's calibrated {lo:g}-{hi:g} mm: this geometry differs from the calibrated one")

@@ -17,6 +17,12 @@
 # the robot base pose; the robot and its positioning frame below are in the robot base frame
 # (z outward, away from the skull). The direction of gravity is the case's too
 # (placement.gravity_direction): this file holds no patient coordinates.
+calibration:                             # what the figures below reproduce (`margin plan` and
+                                         # `margin errors` say where a case falls outside it)
+  mean_error_mm: [0.30, 0.50]            # simulated mean free-space tip error at the structures
+  reference: "Dillon et al., J Med Devices 2015: <= 0.50 mm free space, 0.38 mm at the cavity border"
+  geometry: "mastoid targets 55-90 mm below the robot base within its 60 mm stage travel, inside the
+    convex hull of four fiducial screws about 60 mm apart around the ear"
 sources:
   - type: registration
     name: registration
@@ -82,7 +88,10 @@ sources:
         type: prismatic
         axis: [0.0, 0.0, 1.0]                # along base z (outward)
         origin_mm: [0.0, 0.0, 20.0]          # 20 mm carriage stack height
-        limits: [-30.0, 30.0]                # depth range of the mastoid cavity with reserve
+        limits: [-40.0, 40.0]                # 80 mm stroke: tip 35-115 mm below the mount, i.e. from
+                                             # 15 mm outside the bone to 65 mm deep with the frame's
+                                             # feet on the bone (structures reaching out of the
+                                             # skull, like the ear canal, stay reachable)
         backlash: 0.006                      # as x
         homing_std: 0.005                    # as x
         encoder_resolution: 0.001            # as x

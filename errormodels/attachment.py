@@ -234,6 +234,7 @@ class Attachment:
     """Frame + screws + interfaces + mount: the compliance seen at the tool tip (module docstring)."""
 
     FACTOR_MODES = ("per_screw", "per_kind", "single")
+    SOLVE_CHUNK = 8192                   # trials per batched solve (~50 MB of scratch for 3 screws)
 
     def __init__(self, nodes, beams: list[Beam], mount_node: int, screws: list[Screw],
                  factor_range=(0.75, 1.0), factor_mode: str = "per_screw",
@@ -339,16 +340,19 @@ class Attachment:
         """S(s) (T, 6, 6): mount displacement/rotation [u; omega] (mm, rad) per mount wrench
         [F; M] (N, N mm), exactly for each row of factors (T, n_f)."""
         f = np.atleast_2d(np.asarray(factors, dtype=float))
-        s = self.expand(f)                                             # (T, n, 3)
-        T = len(f)
-        K = np.broadcast_to(self._Kc0, (T,) + self._Kc0.shape).copy()
-        for k in range(len(self.screws)):
-            o = 6 * (k + 1)
-            K[:, o:o + 6, o:o + 6] += np.einsum("tc,cij->tij", s[:, k], self._springs[k])
-        E = np.zeros((T, K.shape[1], 6))
-        E[:, np.arange(6), np.arange(6)] = 1.0
-        S = np.linalg.solve(K, E)[:, :6, :]
-        return 0.5 * (S + np.swapaxes(S, 1, 2))
+        out = np.empty((len(f), 6, 6))
+        for a in range(0, len(f), self.SOLVE_CHUNK):              # bounded scratch for long streams
+            s = self.expand(f[a:a + self.SOLVE_CHUNK])                 # (T, n, 3)
+            T = len(s)
+            K = np.broadcast_to(self._Kc0, (T,) + self._Kc0.shape).copy()
+            for k in range(len(self.screws)):
+                o = 6 * (k + 1)
+                K[:, o:o + 6, o:o + 6] += np.einsum("tc,cij->tij", s[:, k], self._springs[k])
+            E = np.zeros((T, K.shape[1], 6))
+            E[:, np.arange(6), np.arange(6)] = 1.0
+            S = np.linalg.solve(K, E)[:, :6, :]
+            out[a:a + T] = 0.5 * (S + np.swapaxes(S, 1, 2))
+        return out
 
     def mount_compliance(self, factors) -> np.ndarray:
         return self.mount_compliances(np.asarray(factors, float).reshape(1, -1))[0]

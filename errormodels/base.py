@@ -156,6 +156,10 @@ class ErrorSource:
     def point_terms(self, points: np.ndarray) -> list[PointTerm]:
         return []
 
+    def evaluable(self, points: np.ndarray) -> np.ndarray:
+        """Bool (P,): where this source's model exists (a robot: inside its workspace)."""
+        return np.ones(len(points), dtype=bool)
+
     def point_layout(self) -> list[tuple[str, int]]:
         """(family, columns) of each point term, without a point (a robot need not reach one)."""
         return [(t.family, t.L.shape[2]) for t in self.point_terms(np.zeros((1, 3)))]

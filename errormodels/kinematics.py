@@ -365,8 +365,9 @@ class Chain:
         return out
 
     # -- inverse kinematics ------------------------------------------------------------------
-    def inverse(self, points: np.ndarray, rule: "RedundancyRule") -> np.ndarray:
-        """Joint values (P, n) that place the tip at `points` (P, 3) (see module docstring)."""
+    def inverse(self, points: np.ndarray, rule: "RedundancyRule", check: bool = True) -> np.ndarray:
+        """Joint values (P, n) that place the tip at `points` (P, 3) (see module docstring); with
+        `check` a point beyond a joint's limits is a ValueError naming it."""
         points = np.atleast_2d(np.asarray(points, dtype=float))
         if points.shape[1] != 3:
             raise ValueError("points must have shape (P, 3)")
@@ -390,17 +391,22 @@ class Chain:
             raise ValueError(f"point ({bad[0]:.3f}, {bad[1]:.3f}, {bad[2]:.3f}) mm: the prismatic axes are "
                              "singular (not spanning 3-D) in this configuration")
         q[:, prism] = np.linalg.solve(B, (points - base)[:, :, None])[:, :, 0]
-        self.check_limits(q, points)
+        if check:
+            self.check_limits(q, points)
         return q
 
-    def check_limits(self, q: np.ndarray, points: np.ndarray) -> None:
+    def within_limits(self, q: np.ndarray) -> np.ndarray:
+        """Bool (P, n): each joint value inside its limits."""
+        ok = np.ones(q.shape, dtype=bool)
         for i, j in enumerate(self.joints):
-            if j.limits is None:
-                continue
-            lo, hi = j.limits
-            bad = (q[:, i] < lo - 1e-9) | (q[:, i] > hi + 1e-9)
+            if j.limits is not None:
+                ok[:, i] = (q[:, i] >= j.limits[0] - 1e-9) & (q[:, i] <= j.limits[1] + 1e-9)
+        return ok
+
+    def check_limits(self, q: np.ndarray, points: np.ndarray) -> None:
+        for i, (j, bad) in enumerate(zip(self.joints, (~self.within_limits(q)).T)):
             if np.any(bad):
-                k = int(np.argmax(bad))
+                k, (lo, hi) = int(np.argmax(bad)), j.limits
                 p = points[k]
                 unit, f = ("mm", 1.0) if j.kind == PRISMATIC else ("deg", 180.0 / np.pi)
                 raise ValueError(

@@ -182,6 +182,14 @@ class Robot(ErrorSource):
         except ValueError as exc:
             raise ValueError(f"{self.name}: {exc}") from None
 
+    def evaluable(self, points):
+        """Inside the robot's workspace (every joint within its limits)."""
+        points = np.atleast_2d(np.asarray(points, dtype=float))
+        try:
+            return self.chain.within_limits(self.chain.inverse(points, self.rule, check=False)).all(axis=1)
+        except ValueError:                               # a singular configuration
+            return np.zeros(len(points), dtype=bool)
+
     def force_magnitude(self, points: np.ndarray) -> np.ndarray:
         """F(p) = tip_force_n * safety_factor * density factor (P,)."""
         points = np.atleast_2d(points)
@@ -264,7 +272,7 @@ class Robot(ErrorSource):
         return np.atleast_2d(theta)[:, self._slices["att"]]
 
     # the mount term along the CT's axes D (errormodels.base): arms D^T r, compliances T^T S T with
-    # T = diag(D, D); the engine turns the result back by `mount_axes`
+    # T = diag(D, det(D) D) (r x u turns with det D); the engine turns the result back by `mount_axes`
     def mount_arms(self, points):
         points = np.atleast_2d(np.asarray(points, dtype=float))
         r = points - self.attachment.mount
@@ -276,8 +284,8 @@ class Robot(ErrorSource):
         d = self.ct_axes
         if d is None:
             return S
-        T = np.zeros((6, 6))
-        T[:3, :3] = T[3:, 3:] = d
+        T = np.zeros((6, 6))            # the moment is a pseudo-vector: det D for an improper D
+        T[:3, :3], T[3:, 3:] = d, np.linalg.det(d) * d
         return T.T @ S @ T
 
     def mount_compliances(self, theta):

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from margins.case.model import Case, load_case
 from margins.case.placement import placement_report
-from margins.engine import linearity, memory
+from margins.engine import calibration, linearity, memory
 from margins.engine.plan import PlanResult, error_model, run_plan
 from margins.outputs.folder import check_output_folder
 from margins.outputs.write import write_outputs
@@ -31,6 +31,8 @@ def prepare(path: Path, output: Path | None = None, overrides: dict | None = Non
     model = error_model(case)
     memory.guard(case, model, str(path), workers)
     case.notes.extend(linearity.check_case(case, model, str(path)))
+    case.calibration = calibration.calibration_rows(case, model)
+    case.notes.extend(calibration.calibration_notes(case.calibration, case.budget.calibration, case.budget.source_file))
     return case
 
 

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import functools
+from pathlib import Path
+
 import numpy as np
 from scipy import ndimage
 
@@ -74,18 +77,33 @@ def drillable_shell(occupied: np.ndarray, connectivity: int = 26) -> np.ndarray:
     return ndimage.binary_dilation(occupied, structure=st) & ~occupied
 
 
+@functools.lru_cache(maxsize=1)
+def sample_placement() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The sample case's robot base (R, origin), as its case file derives it from the CT, and its
+    gravity direction."""
+    import yaml
+    from margins.case.placement import placement_robot_base
+    from margins.case.spec import PlacementSpec
+    from margins.io.images import read_image
+    here = Path(__file__).resolve().parents[1] / "sample_cases" / "temporal_bone"
+    place = PlacementSpec(**{k: v for k, v in yaml.safe_load((here / "case.yaml").read_text())["placement"].items()
+                             if k != "fiducials"})
+    ct, grid = read_image(here / "ct.nii.gz", "CT", "sample")
+    labels, _ = read_image(here / "labels.nii.gz", "labels", "sample")
+    (R, origin), _, _ = placement_robot_base(place, "sample", ct, grid, labels == 1)
+    return R, origin, np.asarray(place.gravity_direction, float)
+
+
 def preset_source(kind: str, preset: str = "bone_attached_mastoidectomy.yaml") -> dict:
     """The first source block of type `kind` in a budget preset of configs/; a robot gets the
     sample case's placement.robot_base and gravity_direction (presets hold no patient coordinates)
     as its own."""
     import yaml
-    from pathlib import Path
     root = Path(__file__).resolve().parents[1]
     block = next(s for s in yaml.safe_load((root / "configs" / preset).read_text())["sources"] if s["type"] == kind)
     if kind == "robot" and "base_translation_mm" not in block:
-        place = yaml.safe_load((root / "sample_cases" / "temporal_bone" / "case.yaml").read_text())["placement"]
-        base = place["robot_base"]
-        block = {**block, "base_translation_mm": base["origin_mm"], "base_axes": base["axes"]}
+        R, origin, gravity = sample_placement()
+        block = {**block, "base_translation_mm": origin.tolist(), "base_axes": R.T.tolist()}
         if "attachment" in block:
-            block["attachment"] = {**block["attachment"], "gravity_direction": place["gravity_direction"]}
+            block["attachment"] = {**block["attachment"], "gravity_direction": gravity.tolist()}
     return block

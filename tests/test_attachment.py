@@ -310,3 +310,59 @@ def test_screw_randomisation_changes_the_tip_error_distribution():
     ind1 = np.array([np.linalg.norm(F * np.einsum("pki,kl,plj,pj->pi", A, S1, A, u[k]), axis=1).mean()
                      for k in pick])
     assert np.allclose(ind1, b[pick], rtol=1e-9)
+
+
+def test_engine_counts_with_the_mount_term_match_a_brute_force_hit_test():
+    """TrialModel's failing trials (culled, numba) equal an independent hit test of the tips the
+    documented form gives (ErrorModel.displacements at each voxel's own position) on a crop whose
+    origin is far from the image's: the mount's arms are taken at the voxels themselves."""
+    from margins.core.geometry import Grid
+    from margins.engine.errormodel import ErrorModel
+    from margins.engine.region import make_crop
+    from margins.engine.trial import TrialModel
+    from tests import synth
+    src = attachment_only()
+    src.force *= 8.0                                   # a large force: the mount term decides
+    grid = Grid((60, 50, 44), (0.3, 0.3, 0.3), (-13.0, -7.0, -6.5), synth.IDENTITY)
+    pts = grid.index_to_physical(np.argwhere(np.ones(grid.size, bool)).astype(float)).reshape(grid.size + (3,))
+    mask = np.linalg.norm(pts - [-4.0, 1.0, 0.0], axis=-1) <= 1.0
+    crop = make_crop(mask, grid, 2.0)
+    assert np.asarray(crop.lo).min() > 5 and not crop.extrude.any()   # well inside the image
+    model = ErrorModel([src], seed=2)
+    S = mask[crop.slices]
+    tm = TrialModel(model, crop, S, grid)
+    stream = model.stream("rank", 300)
+    rows = np.argwhere((tm.sd > 0) & (tm.sd < 1.2))
+    counts = tm.counts(rows, stream)
+    phys = crop.grid.index_to_physical(rows.astype(float))
+    e = model.displacements(phys, stream, tm.voxel_ids(rows))
+    q = rows[None].astype(float) + np.einsum("ij,tpj->tpi", tm.minv, e)
+    hits = synth.in_cells(S, q.reshape(-1, 3)).reshape(len(stream.theta), len(rows))
+    assert counts.sum() > 50
+    assert np.abs(counts - hits.sum(axis=0)).sum() <= 2   # the einsum's and the kernel's rounding
+
+
+def test_mount_term_is_right_for_an_improper_ct_direction():
+    """A CT stored with one axis flipped (det D = -1): the moment r x u is a pseudo-vector; the
+    engine's mount part equals F A^T S A D u written out in image space."""
+    from margins.core.geometry import Grid
+    from margins.engine.errormodel import ErrorModel, mount_displacements
+    from margins.engine.kernel import point_draws
+    from errormodels.robot_config import base_rotation
+    D = base_rotation(rotation_deg=[10.0, -20.0, 15.0]) @ np.diag([1.0, 1.0, -1.0])
+    grid = Grid((40, 40, 40), (0.3, 0.3, 0.3), (-10.0, -6.0, 6.0), tuple(D.ravel()))
+    cfg = preset_source("robot")
+    cfg["attachment"] = {**cfg["attachment"], "robot_mass_kg": 0.0}
+    src = Robot(RobotConfig(**cfg), SourceContext(grid=grid))
+    assert np.linalg.det(src.ct_axes) < 0
+    model = ErrorModel([src], seed=4)
+    stream = model.stream("rank", 50)
+    vids = np.arange(len(PTS), dtype=np.uint64)
+    c = model.mount_col
+    u = point_draws(vids, np.arange(50), model.fam, model.colkey, stream.key)[:, :, c:c + 3]
+    got = mount_displacements(model.mount_arms(PTS), stream.mount, u) @ model.mount_axes.T
+    att, F = src.attachment, src.force
+    A = att.transfer(PTS)
+    S = att.mount_compliances(src.stiffness_factors(stream.theta))
+    want = F * np.einsum("pki,tkl,plj,tpj->tpi", A, S, A, u @ D.T)
+    assert np.abs(got - want).max() < 1e-12 * np.abs(want).max()

@@ -97,6 +97,9 @@ def mount_case(seed=7, T=900):
     minv = np.diag(1.0 / case["spacing"])
     case["mount"] = (arms, S.reshape(T, 36), minv)
     A = mount_transfer(arms[:, :3])
+    C = rng.normal(0, 0.5, (P, 3, 3))                  # the term's own scale: a compliance (PSD), as
+    L_own = C @ np.swapaxes(C, 1, 2)                   #   the envelope bound requires
+    case["Li"][:, :, 6:9] = L_own / case["spacing"][None, :, None]
     L_mm = case["Li"] * case["spacing"][None, :, None]
     env = L_mm.copy()
     env[:, :, 6:9] += arms[:, 3, None, None] * np.einsum("pki,kl,plj->pij", A, S0, A)

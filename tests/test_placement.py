@@ -133,11 +133,8 @@ def test_the_robot_and_its_frame_move_with_the_placed_base():
     """A base pose moved by a rigid motion (Q, s) moves every shared error of the robot, its
     positioning frame and screws included, with it: G at Q p + s is Q G(p), to rounding."""
     from errormodels.robot_config import base_rotation
-    import yaml
-    from pathlib import Path
-    base = yaml.safe_load((Path(__file__).resolve().parents[1] / "sample_cases" / "temporal_bone" /
-                           "case.yaml").read_text())["placement"]["robot_base"]
-    R, t = base_rotation(base["axes"]), np.asarray(base["origin_mm"], float)
+    from tests.synth import sample_placement
+    R, t, _ = sample_placement()
     Q, s = base_rotation(rotation_deg=[20.0, -35.0, 50.0]), np.array([40.0, -15.0, 120.0])
     a, b = _robot((R, t)), _robot((Q @ R, Q @ t + s))
     pts = np.array([[-10.0, 0.0, 0.0], [-6.0, 5.0, -4.0], [-12.0, -6.0, 7.0]])

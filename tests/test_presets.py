@@ -4,10 +4,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from errormodels.base import SourceContext
-from errormodels.robot_config import base_rotation
 from margins.case.budget import load_budget
 from margins.engine.errorstats import source_stats
 from margins.core.pointreg import predict_tre_rms
@@ -26,11 +24,8 @@ MASTOID = np.array([[x, y, z] for x in (-12.0, -8.0, -4.0) for y in (-8.0, 0.0, 
 FIDUCIALS = read_points(Path(__file__).resolve().parents[1] / "sample_cases" / "temporal_bone" / "fiducials.mrk.json")[1]
 
 
-SAMPLE_PLACE = yaml.safe_load((CONFIGS.parent / "sample_cases" / "temporal_bone" / "case.yaml").read_text())[
-    "placement"]
-SAMPLE_BASE = SAMPLE_PLACE["robot_base"]
-ROBOT_BASE = (base_rotation(SAMPLE_BASE["axes"]), np.asarray(SAMPLE_BASE["origin_mm"], float))
-GRAVITY = np.asarray(SAMPLE_PLACE["gravity_direction"], float) / np.linalg.norm(SAMPLE_PLACE["gravity_direction"])
+_R, _ORIGIN, GRAVITY = synth.sample_placement()
+ROBOT_BASE = (_R, _ORIGIN)
 
 
 def budget(name):

@@ -12,12 +12,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from errormodels.robot_config import base_rotation
 from margins.service import plan_case
 
 from .casekit import write_image, write_yaml
+from .synth import sample_placement as sample_placement_of_the_sample
 
 ROOT = Path(__file__).resolve().parents[1]
 PRESET = ROOT / "configs" / "bone_attached_mastoidectomy.yaml"
@@ -59,11 +59,8 @@ def sample_placement():
     """Case A: the sample's fiducials, robot base and gravity; the anatomy at its mastoid in an
     oblique CT (origin o, direction D)."""
     from margins.core.points import read_points
-    place = yaml.safe_load((ROOT / "sample_cases" / "temporal_bone" / "case.yaml").read_text())["placement"]
     fid = read_points(ROOT / "sample_cases" / "temporal_bone" / "fiducials.mrk.json")[1]
-    R = base_rotation(place["robot_base"]["axes"])
-    t = np.asarray(place["robot_base"]["origin_mm"], float)
-    g = np.asarray(place["gravity_direction"], float)
+    R, t, g = sample_placement_of_the_sample()
     D = base_rotation(rotation_deg=[8.0, -5.0, 12.0])
     centre_idx = (np.asarray(SHAPE) - 1) / 2 * np.asarray(SPACING)
     return fid, R, t, g, D, np.array([-8.0, 0.0, 0.0]) - D @ centre_idx

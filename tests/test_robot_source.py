@@ -1,6 +1,6 @@
 """The `robot` source: config, base-form layout, couplings, linear vs exact, density force."""
 
-from tests.synth import preset_source
+from tests.synth import preset_source, sample_placement
 import copy
 
 import numpy as np
@@ -109,7 +109,7 @@ def test_exact_is_zero_without_errors():
 
 
 def test_weight_alone_linear_and_exact_agree():
-    """Only the robot's weight (theta: screw factors + the constant): a few-um static sag, the same
+    """Only the robot's weight (theta: screw factors + the mount's motion): a 10-20 um static sag, the same
     in the linear and the exact model, and its into-skull component is dropped."""
     src = make(RAW)
     pts = cube(20)
@@ -119,7 +119,7 @@ def test_weight_alone_linear_and_exact_agree():
     exact = src.exact_displacement(pts, theta, xi)
     lin = linear(src, pts, theta, xi)
     size = np.linalg.norm(exact, axis=2)
-    assert size.mean() > 1e-3 and size.max() < 0.02
+    assert size.mean() > 1e-3 and size.max() < 0.04
     assert np.abs(exact - lin).max() < 0.02 * size.max()
     f = src.attachment.weight_force()
     assert abs(f @ src.attachment.skull_inward_normal) < 1e-12 and np.linalg.norm(f) > 1.0
@@ -157,13 +157,14 @@ def test_shared_homing_identical_for_all_points_per_point_backlash_differs():
 
 def test_mastoid_shared_columns_structure():
     """Prismatic homing and the tip calibration move all points alike (the tilt is held fixed);
-    the tilt's homing column is u x r = (+y) x (95 +x) = -95 z mm/rad, by hand."""
+    the tilt's homing column is u x r = x_base x (-95 z_base) = 95 y_base mm/rad, by hand."""
     src = make(RAW)
     pts = cube(30)
     G = src.shared_sensitivity(pts)
     home = G[:, :, :4]
     assert np.abs(home[:, :, :3] - home[0, :, :3]).max() < 1e-12
-    assert np.allclose(home[:, :, 3], [0.0, 0.0, -95.0], atol=1e-9)
+    R, _, _ = sample_placement()
+    assert np.allclose(home[:, :, 3], R @ [0.0, 95.0, 0.0], atol=1e-9)   # x_base x (-95 z_base) = 95 y_base
     tip = G[:, :, 4 + 12:4 + 15]
     assert np.abs(tip - tip[0]).max() < 1e-8
     # axis calibration columns of the prismatic stages grow with the stroke: point dependent

@@ -12,11 +12,31 @@ import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
+from pydantic import BaseModel, ConfigDict, field_validator
+
 import errormodels
 from errormodels.base import ErrorSource, SourceContext
 from margins.core.exceptions import InputError, suggest
 
 from .schema import load_yaml, validate
+
+
+class Calibration(BaseModel):
+    """What a budget preset was calibrated to (margins.engine.calibration): the simulated mean
+    free-space tip error [low, high] mm its figures reproduce, the reference, and the geometry the
+    calibration holds for (free text, printed when a case falls outside the range)."""
+
+    model_config = ConfigDict(extra="forbid")
+    mean_error_mm: tuple[float, float]
+    reference: str = ""
+    geometry: str = ""
+
+    @field_validator("mean_error_mm")
+    @classmethod
+    def _range(cls, v):
+        if not (0 <= v[0] <= v[1]):
+            raise ValueError("mean_error_mm must be [low, high] with 0 <= low <= high")
+        return v
 
 
 @dataclass
@@ -25,6 +45,7 @@ class Budget:
     source_file: str            # the file the budget came from (the case file when inline)
     base_dir: Path
     raw: dict
+    calibration: Calibration | None = None
 
     def describe(self) -> list[dict]:
         return [{"name": s.name, "type": s.type_name, "coupling": s.coupling, "detail": s.describe()}
@@ -47,9 +68,9 @@ def load_budget(spec, case_file: Path, context: SourceContext) -> Budget:
     pre = (prefix + ".") if prefix else ""
     if not isinstance(data, dict):
         raise InputError(source, "an error budget is a mapping with a 'sources' list", prefix or None)
-    extra = [k for k in data if k not in ("sources", "name", "description")]
+    extra = [k for k in data if k not in ("sources", "name", "description", "calibration")]
     if extra:
-        raise InputError(source, f"unknown key{suggest(extra[0], ['sources', 'name', 'description'])}",
+        raise InputError(source, f"unknown key{suggest(extra[0], ['sources', 'name', 'description', 'calibration'])}",
                          pre + str(extra[0]))
     items = data.get("sources")
     if not isinstance(items, list) or not items:
@@ -75,4 +96,6 @@ def load_budget(spec, case_file: Path, context: SourceContext) -> Budget:
             raise
         except (ValueError, OSError) as exc:
             raise InputError(source, str(exc), where) from None
-    return Budget(sources, source, base, data)
+    calibration = validate(Calibration, data["calibration"], source, pre + "calibration") \
+        if data.get("calibration") is not None else None
+    return Budget(sources, source, base, data, calibration)

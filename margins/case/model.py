@@ -63,6 +63,7 @@ class Case:
     robot_base: tuple | None = None               # placement.robot_base: (R, origin), if the case gives it
     gravity: np.ndarray | None = None             # placement.gravity_direction (image space)
     robot_base_info: dict | None = None           # an anchored base: the surface point, normal, anchor
+    calibration: list = field(default_factory=list)   # per structure: the budget's calibration check
 
 
 def _resolve(base: Path, value: str) -> Path:
@@ -157,6 +158,8 @@ def load_case(path: Path, output: Path | None = None, overrides: dict | None = N
                                                           fiducials_from=fiducials_from, robot_base=robot_base,
                                                           robot_base_from=robot_base_from, gravity=gravity,
                                                           gravity_from=gravity_from))
+    if gravity is not None and not any(getattr(s, "has_weight", False) for s in budget.sources):
+        notes.append(f"{src}: placement.gravity_direction: no source of the budget uses it (no robot weight)")
     if isinstance(spec.errors, str):
         inputs["errors"] = Path(budget.source_file)
     for i, source in enumerate(budget.sources):

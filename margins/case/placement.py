@@ -52,7 +52,7 @@ def placement_robot_base(spec: PlacementSpec | None, source: str, ct=None, grid=
     else:
         point = np.asarray(anchor, dtype=float)
     R, origin, info = surface_pose(ct, grid, point, base.standoff_mm, base.bone_hu, base.normal_radius_mm,
-                                   base.search_mm, base.outward, base.x_axis, source, field)
+                                   base.search_mm, base.outward, base.x_axis, source, field, base.normal_from)
     info["anchor"] = anchor if isinstance(anchor, str) else "point"
     info["standoff_mm"] = base.standoff_mm
     return (R, origin), f"{source}: {field} (anchored on the bone surface)", info

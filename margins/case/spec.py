@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import re
-from typing import Annotated, Union
+from typing import Annotated, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -102,6 +102,7 @@ class RobotBaseSpec(_Strict):
     normal_radius_mm: float = Field(default=10.0, gt=0)
     search_mm: float = Field(default=60.0, gt=0)
     outward: Vec3 | None = None
+    normal_from: Literal["surface", "outward"] = "surface"
     x_axis: Vec3 | None = None
 
     @model_validator(mode="after")
@@ -116,11 +117,12 @@ class RobotBaseSpec(_Strict):
                                  "(x_axis orients it)")
             if self.standoff_mm is None:
                 raise ValueError("an anchored base needs standoff_mm (the base origin's distance from the bone)")
+            if self.normal_from == "outward" and self.outward is None:
+                raise ValueError("normal_from: outward needs `outward` (the direction out of the bone)")
         elif any(v is not None for v in (self.standoff_mm, self.outward, self.x_axis)) or \
-                "bone_hu" in self.model_fields_set or "normal_radius_mm" in self.model_fields_set or \
-                "search_mm" in self.model_fields_set:
-            raise ValueError("standoff_mm, bone_hu, normal_radius_mm, search_mm, outward and x_axis belong to an "
-                             "anchored base (anchor: ...)")
+                bool({"bone_hu", "normal_radius_mm", "search_mm", "normal_from"} & self.model_fields_set):
+            raise ValueError("standoff_mm, bone_hu, normal_radius_mm, search_mm, outward, normal_from and x_axis "
+                             "belong to an anchored base (anchor: ...)")
         return self
 
 

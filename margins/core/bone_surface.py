@@ -4,13 +4,17 @@ a stand-off along it (issue 16: a preset placed on any patient's CT without hand
 * bone: voxels of HU >= `bone_hu`, in the box of half-width `search_mm` around the anchor;
 * outside: the non-bone voxels connected (6-neighbours) to the box's faces - air and soft tissue
   around the bone; closed cavities (marrow, air cells) are not outside;
-* surface: bone voxels with an outside 6-neighbour; with `outward` (a direction, image space)
-  only those on that side of the anchor, (s - a) . outward > 0;
-* the surface point s0 nearest the anchor; the normal: the direction of least spread (PCA) of the
-  surface points within `normal_radius_mm` of s0, turned to point to the outside (the mean
-  direction from those surface voxels to their outside neighbours);
+* surface: bone voxels with an outside 6-neighbour;
+* the surface point s0: the one nearest the anchor, or with `outward` (a direction, image space)
+  the outermost one along the ray from the anchor in that direction (within `normal_radius_mm` of
+  the ray: the bone surface above the anchor seen from outside); the normal: the direction of
+  least spread (PCA) of the
+  surface points within `normal_radius_mm` of s0, turned to point to the outside (along `outward`
+  where given, else the mean direction from those surface voxels to their outside neighbours);
 * the base: origin s0 + standoff n, z = n (outward, away from the bone), x = `x_axis` (or the CT
-  axis most perpendicular to n) projected onto the surface plane, y = z x x.
+  axis most perpendicular to n) projected onto the surface plane, y = z x x. With
+  `normal_from: outward`, n is the given `outward` direction itself (a ridge like a spinous
+  process, or coarse voxels, fit no plane); the fitted normal and its angle are reported.
 """
 
 from __future__ import annotations
@@ -25,7 +29,8 @@ _FACES = [np.array(v) for v in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0
 
 def surface_pose(ct: np.ndarray, grid, anchor_mm, standoff_mm: float, bone_hu: float = 300.0,
                  normal_radius_mm: float = 10.0, search_mm: float = 60.0, outward=None, x_axis=None,
-                 source: str = "", field: str = "placement.robot_base") -> tuple[np.ndarray, np.ndarray, dict]:
+                 source: str = "", field: str = "placement.robot_base",
+                 normal_from: str = "surface") -> tuple[np.ndarray, np.ndarray, dict]:
     """(R (columns = base x, y, z in image space), origin (mm), what was found) for the bone
     surface nearest `anchor_mm` (module docstring). InputError naming `field` where no surface is."""
     a = np.asarray(anchor_mm, dtype=float)
@@ -54,14 +59,20 @@ def surface_pose(ct: np.ndarray, grid, anchor_mm, standoff_mm: float, bone_hu: f
     pts = grid.index_to_physical(idx + lo)
     out_dir = towards[tuple(idx.T)] @ grid.direction_matrix.T           # index offsets -> image axes
     if outward is not None:
+        # the outermost bone surface the ray from the anchor along `outward` meets (within the
+        # normal's radius of the ray): the surface above the anchor as seen from outside
         h = np.asarray(outward, dtype=float)
-        keep = (pts - a) @ h > 0
+        h = h / np.linalg.norm(h)
+        along = (pts - a) @ h
+        across = np.linalg.norm((pts - a) - along[:, None] * h, axis=1)
+        keep = (along > 0) & (across <= normal_radius_mm)
         if not keep.any():
             raise InputError(source, f"no bone surface on the 'outward' side of the anchor within {search_mm:g} mm",
                              f"{field}.outward")
-        pts, out_dir = pts[keep], out_dir[keep]
+        s0 = pts[keep][np.argmax(along[keep] - 1e-6 * across[keep])]
+    else:
+        s0 = pts[np.argmin(np.linalg.norm(pts - a, axis=1))]
     d = np.linalg.norm(pts - a, axis=1)
-    s0 = pts[np.argmin(d)]
     near = np.linalg.norm(pts - s0, axis=1) <= normal_radius_mm
     if near.sum() < 3:
         raise InputError(source, f"fewer than 3 bone surface voxels within {normal_radius_mm:g} mm of the surface "
@@ -69,8 +80,12 @@ def surface_pose(ct: np.ndarray, grid, anchor_mm, standoff_mm: float, bone_hu: f
     q = pts[near] - pts[near].mean(axis=0)
     lam, vec = np.linalg.eigh(q.T @ q / len(q))
     normal = vec[:, 0]
-    if normal @ out_dir[near].sum(axis=0) < 0:
+    side = np.asarray(outward, dtype=float) if outward is not None else out_dir[near].sum(axis=0)
+    if normal @ side < 0:
         normal = -normal
+    fitted = normal
+    if normal_from == "outward":          # a ridge or coarse voxels: the stated direction, not the fit
+        normal = np.asarray(outward, dtype=float) / np.linalg.norm(outward)
     z = normal
     axes = np.asarray(grid.direction_matrix, dtype=float)
     ref = np.asarray(x_axis, dtype=float) if x_axis is not None else axes[:, int(np.argmin(np.abs(axes.T @ z)))]
@@ -81,6 +96,8 @@ def surface_pose(ct: np.ndarray, grid, anchor_mm, standoff_mm: float, bone_hu: f
     R = np.stack([x, np.cross(z, x), z], axis=1)
     origin = s0 + standoff_mm * z
     info = {"anchor_mm": a.tolist(), "surface_point_mm": s0.tolist(), "normal": z.tolist(),
-            "depth_mm": float(d.min()), "surface_voxels": int(near.sum()),
-            "flatness_mm": float(np.sqrt(max(lam[0], 0.0)))}
+            "depth_mm": float(np.linalg.norm(s0 - a)), "surface_voxels": int(near.sum()),
+            "flatness_mm": float(np.sqrt(max(lam[0], 0.0))), "normal_from": normal_from,
+            "fitted_normal": fitted.tolist(),
+            "fit_vs_base_deg": float(np.degrees(np.arccos(np.clip(fitted @ z, -1.0, 1.0))))}
     return R, origin, info

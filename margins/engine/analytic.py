@@ -236,7 +236,7 @@ class AnalyticScorer(BandScorer):
         budget's forms serve the certification's rounds too."""
         pts = self.grid.index_to_physical(rows)
         G, L = self.tm.form(rows, flat)
-        # a mount term at its envelope compliance (the weakest screws of every trial): an upper envelope
+        # a mount term at its envelope compliance (every screw at its weakest): a preview's stand-in
         L = self.tm.model.envelope_form(L, self.tm.model.mount_arms(pts))
         mu = G @ self.theta_mean if G.shape[2] else np.zeros((len(rows), 3))
         cov_s = (G @ self.theta_cov) @ np.swapaxes(G, 1, 2) if G.shape[2] else np.zeros((len(rows), 3, 3))

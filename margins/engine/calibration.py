@@ -29,7 +29,10 @@ def calibration_rows(case, model: ErrorModel, n_trials: int = PILOT_TRIALS) -> l
     lo, hi = cal.mean_error_mm
     rows = []
     for s in case.structures:
-        pts = structure_points(s.mask, case.grid)
+        pts = structure_points(s.mask, case.grid, model=model)
+        if not len(pts):                 # beyond the robot's reach: no figure, and not calibrated
+            rows.append({"structure": s.name, "mean_error_mm": None, "range_mm": [lo, hi], "within": False})
+            continue
         vids = case.grid.linear_ids(np.round(case.grid.physical_to_index(pts)).astype(np.int64))
         mean = float(np.linalg.norm(model.displacements(pts, stream, vids), axis=2).mean())
         rows.append({"structure": s.name, "mean_error_mm": round(mean, 4), "range_mm": [lo, hi],
@@ -44,6 +47,10 @@ def calibration_notes(rows: list[dict], cal, source: str) -> list[str]:
         if r["within"]:
             continue
         lo, hi = r["range_mm"]
+        if r["mean_error_mm"] is None:
+            notes.append(f"{source}: calibration: structure '{r['structure']}' lies outside the robot's workspace: "
+                         f"no error figure there, and the budget's calibration ({lo:g}-{hi:g} mm) does not cover it")
+            continue
         side = "above" if r["mean_error_mm"] > hi else "below"
         notes.append(f"{source}: calibration: at structure '{r['structure']}' the simulated mean tip error is "
                      f"{r['mean_error_mm']:.3f} mm, {side} the {lo:g}-{hi:g} mm the budget was calibrated for"

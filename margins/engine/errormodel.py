@@ -104,6 +104,13 @@ class ErrorModel:
         L = np.concatenate(ls, axis=2) if ls else np.zeros((len(points), 3, 0))
         return self.shared_form(points), L
 
+    def evaluable(self, points: np.ndarray) -> np.ndarray:
+        """Bool (P,): every source's model exists at the point (a robot reaches it)."""
+        ok = np.ones(len(points), dtype=bool)
+        for s in self.sources:
+            ok &= np.asarray(s.evaluable(points), dtype=bool)
+        return ok
+
     # --- the mount term -------------------------------------------------------------------
     def mount_arms(self, points: np.ndarray) -> np.ndarray:
         """(P, 4) the mount term's arm r (mm) and force F (N) per point; (P, 0) without one."""
@@ -112,15 +119,23 @@ class ErrorModel:
         return np.ascontiguousarray(self.mount_source.mount_arms(points), dtype=np.float64)
 
     def envelope_form(self, L: np.ndarray, arms: np.ndarray) -> np.ndarray:
-        """L with the mount columns' scale raised to L + F A^T S_env A: no trial's per-point part
-        reaches farther (S_k <= S_env, so the sum of PSD parts is below it; bounds, culling and the
-        analytic preview use it)."""
+        """L with the mount columns' scale raised to L + F D A^T S_env A: no trial's per-point part
+        reaches farther. Sound because the mount term's own L is D-turned symmetric PSD (the
+        robot's F C_robot D) and so is A^T S_k A <= A^T S_env A: the largest stretch of a sum of
+        PSD parts grows with each part (checked here; bounds, culling and the analytic preview
+        use it)."""
         if self.mount_source is None:
             return L
         r, F = arms[:, :3], arms[:, 3]
         A = mount_transfer(r)
         out = L.copy()
         c = self.mount_col
+        own = L[:, :, c:c + 3] if self.mount_axes is None else np.swapaxes(self.mount_axes, 0, 1) @ L[:, :, c:c + 3]
+        scale = np.abs(own).max() if own.size else 0.0
+        if scale > 0 and (np.abs(own - np.swapaxes(own, 1, 2)).max() > 1e-9 * scale
+                          or np.linalg.eigvalsh(0.5 * (own + np.swapaxes(own, 1, 2))).min() < -1e-9 * scale):
+            raise ValueError("a mount term's own scale must be D C with C symmetric positive semidefinite "
+                             "(a compliance): the envelope bound needs it")
         part = F[:, None, None] * np.einsum("pki,kl,plj->pij", A, self.mount_source.envelope(), A)
         out[:, :, c:c + 3] += part if self.mount_axes is None else self.mount_axes @ part
         return out

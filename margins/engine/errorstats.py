@@ -53,9 +53,24 @@ def source_stats(model: ErrorModel, grid, points: np.ndarray, n_trials: int = 40
     return rows
 
 
-def structure_points(mask: np.ndarray, grid, n: int = 16, seed: int = 0) -> np.ndarray:
-    """The centre of a structure and up to n - 1 of its voxels (fixed choice), physical mm."""
+def structure_points(mask: np.ndarray, grid, n: int = 16, seed: int = 0, model: ErrorModel | None = None) -> np.ndarray:
+    """The centre of a structure and up to n - 1 of its voxels (fixed choice), physical mm. With
+    `model`, only points where its every source exists (a robot reaches them): where some of those
+    do not, the structure's evaluable voxels nearest its centre stand in (P may be 0: none is)."""
     idx = np.argwhere(mask)
     pick = np.random.default_rng(seed).choice(len(idx), size=min(n - 1, len(idx)), replace=False)
-    pts = np.vstack([idx.mean(0, keepdims=True), idx[np.sort(pick)].astype(float)])
-    return grid.index_to_physical(pts)
+    pts = grid.index_to_physical(np.vstack([idx.mean(0, keepdims=True), idx[np.sort(pick)].astype(float)]))
+    if model is None:
+        return pts
+    ok = model.evaluable(pts)
+    if ok.all():
+        return pts
+    every = grid.index_to_physical(idx.astype(float))
+    good = every[model.evaluable(every)]
+    near = np.argsort(np.linalg.norm(good - pts[0], axis=1), kind="stable")[:n]
+    return good[near]
+
+
+def centre_point(mask: np.ndarray, grid, model: ErrorModel) -> np.ndarray:
+    """(1, 3) the structure's centre, or its evaluable voxel nearest it; (0, 3) when none is."""
+    return structure_points(mask, grid, model=model)[:1]

@@ -28,6 +28,7 @@ from margins.case.settings import Settings
 
 from . import shell as shell_mod
 from .errormodel import ErrorModel
+from .errorstats import structure_points
 from .montecarlo import Certification, MonteCarloScorer
 from .region import Crop, make_crop
 from .trial import TrialModel
@@ -119,15 +120,31 @@ class StructureResult:
         return sum(lv.certification_rounds for lv in self.level_results)
 
 
-def structure_reach(mask: np.ndarray, grid, model: ErrorModel, settings: Settings) -> float:
+def structure_reach(mask: np.ndarray, grid, model: ErrorModel, settings: Settings,
+                    drillable: np.ndarray | None = None) -> float:
     """Largest plausible error reach (mm) around a structure: the pilot reach at its bounding-box
-    corners and centre, plus the burr radius and two voxels. It sizes the crop."""
+    corners and centre (those the budget can evaluate - a robot's workspace - and the structure's
+    evaluable voxels nearest its centre where some cannot), plus the burr radius and two voxels.
+    Where none of the structure is (a robot that cannot reach it), the evaluable voxels of
+    `drillable` (the target, with `region: target`) nearest it stand in. It sizes the crop."""
     idx = np.argwhere(mask)
     lo, hi = idx.min(0), idx.max(0)
     corners = np.array([[a, b, c] for a in (lo[0], hi[0]) for b in (lo[1], hi[1]) for c in (lo[2], hi[2])],
                        dtype=float)
-    probe = np.vstack([corners, idx.mean(0, keepdims=True)])
-    return model.reach_mm(grid.index_to_physical(probe)) + settings.burr_radius_mm + 2 * max(grid.spacing)
+    probe = grid.index_to_physical(np.vstack([corners, idx.mean(0, keepdims=True)]))
+    ok = model.evaluable(probe)
+    if not ok.all():
+        probe = np.vstack([probe[ok], structure_points(mask, grid, model=model)])
+        if not len(probe) and drillable is not None and drillable.any():
+            near = np.argwhere(drillable)
+            pts = grid.index_to_physical(near.astype(float))
+            pts = pts[model.evaluable(pts)]
+            centre = grid.index_to_physical(idx.mean(0, keepdims=True))[0]
+            probe = pts[np.argsort(np.linalg.norm(pts - centre, axis=1), kind="stable")[:16]]
+        if not len(probe):
+            raise ValueError("it lies wholly outside the workspace of the budget's robot, and so does every "
+                             "drillable voxel near it (use region: target with a reachable target)")
+    return model.reach_mm(probe) + settings.burr_radius_mm + 2 * max(grid.spacing)
 
 
 def validation_band(scorer) -> int:
@@ -152,7 +169,7 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, levels: list[floa
     levels = sorted(float(p) for p in levels)
     t0 = time.perf_counter()
     timings = {}
-    reach = structure_reach(mask, grid, model, settings)
+    reach = structure_reach(mask, grid, model, settings, target if settings.region == "target" else None)
     crop = make_crop(mask, grid, reach)
     S = np.ascontiguousarray(mask[crop.slices])
     tm = TrialModel(model, crop, S, grid)

@@ -840,9 +840,10 @@ def damage_kernel(idx, vids, Gi, theta, Li, fam, colkey, skey, trial0, thresh, c
     MARGIN_KERNEL ('numba' or 'numpy'). `bounds` = (bounded, normal) per voxel from
     `culling.point_parts` (mm) lets the numba kernel decide pairs early where the per-point part
     cannot change the answer (exact; a voxel whose bounded part is negative is evaluated in full);
-    None evaluates every pair in full. `mount` = (arms (P, 4) mm and N, S (T, 36), minv (3, 3) mm
-    to index) for a budget with a 'mount' term (errormodels.base), whose columns then add the
-    trial's compliance; the bounds must then cover it (ErrorModel.envelope_form)."""
+    None evaluates every pair in full. `mount` = (arms (P, 4) mm and N, S (T, 36), the 3 x 3 map
+    from the term's axes to index units: minv @ mount_axes, ErrorModel.mount_output) for a budget
+    with a 'mount' term (errormodels.base), whose columns then add the trial's compliance; the
+    bounds must then cover it (ErrorModel.envelope_form)."""
     P, T = len(idx), len(theta)
     idx = np.ascontiguousarray(idx, dtype=np.float64)
     vkey = voxel_keys(vids, skey)

@@ -53,7 +53,11 @@ def check_case(case: Case, model: ErrorModel, source: str) -> list[str]:
     the structure)."""
     notes = []
     for s in case.structures:
-        pts = structure_points(s.mask, case.grid)
+        pts = structure_points(s.mask, case.grid, model=model)
+        if not len(pts):
+            notes.append(f"structure '{s.name}' lies outside the workspace of the budget's robot: the "
+                         f"linearisation is not checked there (drillable voxels must be reachable)")
+            continue
         for i, (src, rel) in enumerate(zip(model.sources, source_differences(model, case.grid, pts))):
             where = f"errors.sources[{i}] ({src.name})"
             if rel > REFUSE:

@@ -50,6 +50,17 @@ def available_bytes() -> int:
 
 
 def estimate(case: Case, model, workers: int = 1) -> dict:
+    """See `_estimate`; a structure whose error reach cannot be evaluated (beyond a robot's reach)
+    is an InputError naming it."""
+    try:
+        return _estimate(case, model, workers)
+    except ValueError as exc:
+        name = getattr(exc, "structure", None)
+        i = next(i for i, s in enumerate(case.structures) if s.name == name) if name else 0
+        raise InputError(str(case.path), f"structure '{name}': {exc}", f"structures[{i}]") from None
+
+
+def _estimate(case: Case, model, workers: int = 1) -> dict:
     """Estimated peak bytes of the plan, with each structure's share. With `workers` > 1 the
     largest structures grow at once, each in its own process."""
     st = case.settings
@@ -59,7 +70,11 @@ def estimate(case: Case, model, workers: int = 1) -> dict:
     m = model.shared_dim
     per_structure = {}
     for s in case.structures:
-        reach = structure_reach(s.mask, case.grid, model, st)
+        try:
+            reach = structure_reach(s.mask, case.grid, model, st, case.target if st.region == "target" else None)
+        except ValueError as exc:
+            exc.structure = s.name
+            raise
         crop = make_crop(s.mask, case.grid, reach)
         n_crop = int(np.prod(crop.shape))
         sub = s.mask[crop.slices]

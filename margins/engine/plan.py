@@ -20,7 +20,7 @@ from margins.case.settings import Settings
 
 from .distribute import grow_all
 from .errormodel import ErrorModel
-from .errorstats import source_stats
+from .errorstats import centre_point, source_stats
 from .growth import StructureResult, thickness
 
 
@@ -67,9 +67,10 @@ class StructurePlan:
 
     @cached_property
     def error_sources(self) -> list[dict]:
-        """Each source's and the total error at the structure's centre (pilot trials)."""
-        centre = self.grid.index_to_physical(np.argwhere(self.structure.mask).mean(0, keepdims=True))
-        return source_stats(self.model, self.grid, centre)
+        """Each source's and the total error at the structure's centre (pilot trials), or at its
+        voxel nearest the centre that the budget can evaluate (a robot's workspace); [] if none."""
+        centre = centre_point(self.structure.mask, self.grid, self.model)
+        return source_stats(self.model, self.grid, centre) if len(centre) else []
 
     @cached_property
     def level_map(self) -> np.ndarray | None:

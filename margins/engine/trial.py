@@ -113,7 +113,7 @@ class TrialModel:
             G, L = self.form(rows, np.ravel_multi_index(tuple(rows.T), self.sd.shape))
             vids = self.voxel_ids(rows)
             Gi, Li = np.ascontiguousarray(self.minv @ G), np.ascontiguousarray(self.minv @ L)
-            arms = self.model.mount_arms(self.grid.index_to_physical(rows))
+            arms = self.model.mount_arms(self.crop.grid.index_to_physical(rows))   # rows: crop indices
             L = self.model.envelope_form(L, arms)      # bounds: the weakest trial's per-point reach
             bnn, normn, n_normal = culling.point_parts(L, self.model.fam)
             D = self.sd[tuple(rows.T)]

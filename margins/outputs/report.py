@@ -66,6 +66,7 @@ def structure_entry(plan, case, settings) -> dict:
         "reach_mm": _r(r.reach_mm, 4),
         "shell_voxels": int(len(r.shell)),
         "error_sources": [_rounded(row) for row in plan.error_sources],
+        "calibration": next((c for c in case.calibration if c["structure"] == s.name), None),
         "history": [_rounded(h, 6) for h in r.history],
     }
     if len(s.levels) > 1:
@@ -142,7 +143,14 @@ def markdown(rep: dict) -> str:
                       f"{t['removed_voxels']} voxels ({t['removed_mm3']:.2f} mm³) removed by the margins."]
     lines += ["", "## Error sources at each structure (RMS displacement, mm)", ""]
     for s in rep["structures"]:
-        cells = ", ".join(f"{e['name']} {e['rms_mm']:.3f}" for e in s["error_sources"])
+        cells = ", ".join(f"{e['name']} {e['rms_mm']:.3f}" for e in s["error_sources"]) or \
+            "not evaluated: the structure lies outside the robot's workspace"
+        cal = s.get("calibration")
+        if cal is not None and cal["mean_error_mm"] is not None:
+            lo, hi = cal["range_mm"]
+            cells += (f"; mean tip error {cal['mean_error_mm']:.3f} mm, "
+                      + (f"within the budget's calibrated {lo:g}-{hi:g} mm" if cal["within"] else
+                         f"**outside the budget's calibrated {lo:g}-{hi:g} mm** (see the notes)"))
         lines.append(f"- **{s['name']}**: {cells}")
     lines += ["", "## Per structure", ""]
     for s in rep["structures"]:

@@ -60,6 +60,7 @@ class ScaledSource(ErrorSource):
         self.has_point_terms = inner.has_point_terms
         self.has_boundary_shift = inner.has_boundary_shift
         self.has_mount = inner.has_mount
+        self.costly_form = inner.costly_form
 
     def draw_shared(self, rng, n_trials):
         return self.factor * np.asarray(self.inner.draw_shared(rng, n_trials), dtype=float)
@@ -72,6 +73,12 @@ class ScaledSource(ErrorSource):
 
     def point_layout(self):
         return self.inner.point_layout()
+
+    def components(self):
+        return self.inner.components()
+
+    def evaluable(self, points):
+        return self.inner.evaluable(points)
 
     def mount_arms(self, points):
         arms = np.array(self.inner.mount_arms(points), dtype=float)

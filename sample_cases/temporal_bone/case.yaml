@@ -18,12 +18,10 @@ target:
   label: 1
 placement:
   fiducials: fiducials.mrk.json    # the registration's fiducial screws (a 3D Slicer point list, LPS)
-  robot_base:                      # the robot base (= frame mount) in image space, 50 mm above the
-    origin_mm: [-75.0, 0.0, 0.0]   #   skull surface (x = -25), lateral of the mastoid
-    axes:                          # base x = image +y (posterior), y = image -z (inferior),
-      - [0.0, 1.0, 0.0]            #   z = image -x (outward, away from the skull)
-      - [0.0, 0.0, -1.0]
-      - [-1.0, 0.0, 0.0]
+  robot_base:                      # found on this CT: the lateral cortex nearest the target's
+    anchor: target                 #   centroid, its outward normal = base z, the base origin (the
+    standoff_mm: 50.0              #   frame's mount) 50 mm out along it, so the frame's feet stand
+    x_axis: [0.0, 1.0, 0.0]        #   on the bone; base x along image +y (posterior)
   gravity_direction: [0.866, 0.5, 0.0]   # supine, head turned 60 deg: the weight pushes mostly into
                                          #   the skull (that part is dropped)
 errors: ../../configs/bone_attached_mastoidectomy.yaml
