@@ -17,7 +17,7 @@ from . import characterise, planning, sensitivity, studies
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Statistically safe margins around vital anatomy for image-guided robotic surgery.")
 
-for command in (planning.plan, planning.check, planning.errors, characterise.tre, characterise.scanner,
+for command in (planning.plan, planning.check, planning.errors, planning.verify, characterise.tre, characterise.scanner,
                 characterise.phantom, characterise.fiducials, sensitivity.sensitivity, studies.batch, studies.sweep):
     app.command()(command)
 

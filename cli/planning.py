@@ -1,4 +1,5 @@
-"""`margin plan`, `margin check` and `margin errors`: parse, call the plan service, print."""
+"""`margin plan`, `margin check`, `margin errors` and `margin verify`: parse, call the plan
+service, print."""
 
 from __future__ import annotations
 
@@ -70,3 +71,31 @@ def errors(case: Path = CASE,
         out.print_json(json.dumps(table))
     else:
         views.error_table(out, table)
+
+
+def verify(case: Path = CASE,
+           plan: Optional[Path] = typer.Option(None, "--plan", help="The plan: a 0/1 mask on the CT's grid of the "
+                                                                   "voxels that will be drilled."),
+           plan_label: Optional[int] = typer.Option(None, "--plan-label", min=1,
+                                                    help="The plan as a label of the case's label map."),
+           uniform_margin: Optional[float] = typer.Option(None, "--uniform-margin", metavar="MM",
+                                                         help="The plan: the case's target trimmed by a uniform "
+                                                              "margin of MM mm around every structure."),
+           output: Optional[Path] = typer.Option(None, "--output", "-o",
+                                                 help="Output folder (default: <case output>-verify)."),
+           seed: Optional[int] = SEED,
+           force: bool = typer.Option(False, "--force", help="Replace a non-empty output folder."),
+           as_json: bool = typer.Option(False, "--json", help="Print the report as JSON.")):
+    """Certify a plan made elsewhere: per structure, the probability that drilling every plan voxel
+    preserves it (estimate, trials, one-sided lower bound, pass/fail), the plan's closest approach
+    and a risk map per structure. Exit 0 when every structure passes, 3 when one does not."""
+    from margins.studies.verify import verify_plan
+    with guarded():
+        report = verify_plan(case, plan, plan_label, output, {"seed": seed}, force, uniform_margin)
+    if as_json:
+        out.print_json(json.dumps(report))
+    else:
+        for note in report["notes"]:
+            err.print(f"note: {escape(note)}")
+        views.verify_table(out, report)
+    raise typer.Exit(0 if report["all_passed"] else 3)

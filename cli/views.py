@@ -49,6 +49,14 @@ def summary(console: Console, report: dict, out: Path) -> None:
         tg = report["target"]
         console.print(f"target: {tg['voxels_before']} -> {tg['voxels_after']} voxels "
                       f"({tg['removed_mm3']:.2f} mm³ removed)")
+    for s in report["structures"]:
+        u = s.get("uniform_margin")
+        if u and u["same_preservation"]:
+            same, eq = u["same_preservation"], u["equal_volume"]
+            console.print(f"{escape(s['name'])}: a uniform margin needs {same['thickness_mm']:.2f} mm "
+                          f"({same['volume_mm3']:.1f} mm³, {same['target_removed_beyond_ours_mm3']:.1f} mm³ more of the "
+                          f"target); one of this margin's volume ({eq['thickness_mm']:.2f} mm) gives "
+                          f"{eq['estimate']:.5f}")
     ok = report["all_reached"]
     console.print(("[green]every structure reached its preservation[/]" if ok else
                    "[bold red]at least one structure did NOT reach its preservation (exit 3)[/]"))
@@ -123,6 +131,22 @@ def check_summary(console: Console, case, work: dict, mem: dict, place: dict | N
             console.print(f"[yellow]warning[/]: {s.name}: {w['validation_trials']} validation trials cannot "
                           f"certify {s.strictest} (at least {w['validation_trials_floor']} needed)")
     console.print("[green]case is valid[/]; nothing was simulated")
+
+
+def verify_table(console: Console, report: dict) -> None:
+    t = Table(title=f"plan verified: {escape(report['case'])} ({report['plan_voxels']} voxels, "
+                    f"{report['plan_volume_mm3']:.1f} mm³)")
+    t.add_column("structure", no_wrap=True)
+    for col in ("wanted", "estimate", "lower bound", "pass", "trials", "closest mm", "voxels inside"):
+        t.add_column(col, justify="right")
+    for s in report["structures"]:
+        t.add_row(escape(s["name"]), f"{s['preservation_target']}", f"{s['estimate']:.5f}",
+                  f"{s['lower_bound']:.5f}", "[green]yes[/]" if s["passed"] else "[bold red]NO[/]",
+                  f"{s['trials']}", f"{s['closest_mm']:.2f}", f"{s['plan_voxels_inside']}")
+    console.print(t)
+    console.print(("[green]every structure is preserved as wanted[/]" if report["all_passed"] else
+                   "[bold red]at least one structure is NOT preserved as wanted (exit 3)[/]"))
+    console.print(f"outputs: {escape(report['output'])} (verify.json, risk_<structure>.nii.gz)", soft_wrap=True)
 
 
 def error_table(console: Console, table: list[dict]) -> None:

@@ -56,3 +56,4 @@ def plan_case(case: Case | Path | str, output: Path | None = None, overrides: di
     result = run_plan(case, progress=progress, workers=workers, scheduler=scheduler)
     write_outputs(result, case.output)
     return result
+

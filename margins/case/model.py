@@ -84,6 +84,22 @@ def _on_ct_grid(array: np.ndarray, grid: Grid, ct: Grid, what: str, source: str,
                              f"  {what}: {grid.describe()}", fieldname)
 
 
+def read_on_grid(fpath: Path, ct_grid: Grid, what: str, source: str, field: str, notes: list[str]) -> np.ndarray:
+    """An image file's array on the CT's grid (reordered exactly if stored with permuted or flipped
+    axes); InputError naming `field` when it lies elsewhere."""
+    arr, grid = read_image(fpath, what, f"{source}: {field}")
+    return _on_ct_grid(arr, grid, ct_grid, what, source, field, notes)
+
+
+def read_mask(fpath: Path, ct_grid: Grid, what: str, source: str, field: str, notes: list[str]) -> np.ndarray:
+    """A 0/1 (non-zero) mask file on the CT's grid; InputError naming `field` when it is off the
+    grid or empty."""
+    m = read_on_grid(fpath, ct_grid, f"{what} mask", source, field, notes) != 0
+    if not m.any():
+        raise InputError(source, f"mask {fpath} is empty (no non-zero voxel)", field)
+    return m
+
+
 def load_case(path: Path, output: Path | None = None, overrides: dict | None = None) -> Case:
     """Validate the case file and everything it names; load images. Writes nothing.
 
@@ -128,13 +144,8 @@ def load_case(path: Path, output: Path | None = None, overrides: dict | None = N
                                       f"(present: {present})", f"{where}.label")
             return m
         fpath = _resolve(base, item.file)
-        arr, grid = read_image(fpath, f"{what} mask", f"{src}: {where}.file")
         inputs[f"{where}.file"] = fpath
-        arr = _on_ct_grid(arr, grid, ct_grid, f"{what} mask", src, f"{where}.file", notes)
-        m = arr != 0
-        if not m.any():
-            raise InputError(src, f"mask {fpath} is empty (no non-zero voxel)", f"{where}.file")
-        return m
+        return read_mask(fpath, ct_grid, what, src, f"{where}.file", notes)
 
     structures = []
     used = {s.label for s in spec.structures if s.label is not None}

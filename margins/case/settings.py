@@ -35,6 +35,7 @@ class Settings(BaseModel):
     region: Literal["structure", "target"] = "structure"
     confidence: float = Field(default=0.95, ge=0.5, lt=1.0)   # of the certification's lower bound
     method: Literal["monte_carlo", "analytic"] = "monte_carlo"
+    compare_uniform: bool = True           # the report's uniform-margin comparison (margins.engine.uniform)
 
     def validation_count(self, level: float) -> int:
         """Independent trials for certification. Default: 50 / (1 - P*), which certifies a margin

@@ -27,6 +27,7 @@ from scipy import ndimage
 from margins.case.settings import Settings
 
 from . import shell as shell_mod
+from . import uniform
 from .errormodel import ErrorModel
 from .errorstats import structure_points
 from .montecarlo import Certification, MonteCarloScorer
@@ -72,6 +73,7 @@ class StructureResult:
     timings: dict = field(default_factory=dict)
     evaluations: int = 0          # voxel-trial pairs run through the kernel
     culled: int = 0               # voxel-trial pairs left out as provably safe (exact culling)
+    uniform: dict | None = None   # the uniform-margin comparison of the outer level (engine.uniform)
 
     @property
     def last(self) -> LevelResult:
@@ -267,11 +269,21 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, levels: list[floa
         if not converged:
             break          # an outer level cannot be grown from an inner one that failed
     timings["growth_s"] = time.perf_counter() - t1 - timings.get("certification_s", 0.0)
+    uniform_cmp = None
+    last = results[-1] if results else None
+    if settings.compare_uniform and last is not None and last.validation is not None:
+        tu = time.perf_counter()      # on the trials of the outer level's last certification round
+        stream = model.stream("certify", last.validation.trials, (len(results) - 1) * 1000 + last.certification_rounds)
+        uniform_cmp = uniform.comparison(tm, np.argwhere(scorer.band & ~S), last.margin, S,
+                                         None if target is None else target[crop.slices], stream, last.level,
+                                         last.validation.confidence, grid.voxel_volume_mm3)
+        tm.forget(stream)
+        timings["uniform_s"] = time.perf_counter() - tu
     timings["total_s"] = time.perf_counter() - t0
     return StructureResult(name=name, levels=levels, crop=crop, structure=S, sdf=sdf, level_results=results,
                            iterations=iteration, history=history, reach_mm=reach, region=region_note,
                            method=scorer.method, timings=timings, evaluations=scorer.evaluations,
-                           culled=tm.culled)
+                           culled=tm.culled, uniform=uniform_cmp)
 
 
 def thickness(result: StructureResult, level: LevelResult | None = None) -> tuple[np.ndarray, np.ndarray]:

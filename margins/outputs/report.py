@@ -67,6 +67,7 @@ def structure_entry(plan, case, settings) -> dict:
         "shell_voxels": int(len(r.shell)),
         "error_sources": [_rounded(row) for row in plan.error_sources],
         "calibration": next((c for c in case.calibration if c["structure"] == s.name), None),
+        "uniform_margin": r.uniform,
         "history": [_rounded(h, 6) for h in r.history],
     }
     if len(s.levels) > 1:
@@ -152,6 +153,25 @@ def markdown(rep: dict) -> str:
                       + (f"within the budget's calibrated {lo:g}-{hi:g} mm" if cal["within"] else
                          f"**outside the budget's calibrated {lo:g}-{hi:g} mm** (see the notes)"))
         lines.append(f"- **{s['name']}**: {cells}")
+    if any(s.get("uniform_margin") for s in rep["structures"]):
+        lines += ["", "## Against a uniform margin", "",
+                  "The same certification trials, a uniform margin (every drillable voxel within a Euclidean "
+                  "distance of the structure kept):", "",
+                  "| structure | this margin mm³ | uniform margin for the same certified preservation | "
+                  "target it removes beyond this margin mm³ | a uniform margin of this margin's volume |",
+                  "|---|---|---|---|---|"]
+        for s in rep["structures"]:
+            u = s.get("uniform_margin")
+            if not u:
+                continue
+            same, eq = u["same_preservation"], u["equal_volume"]
+            same_txt = (f"{same['thickness_mm']:.2f} mm, {same['volume_mm3']:.1f} mm³ (lower bound "
+                        f"{same['lower_bound']:.5f})" if same else "none within the error reach")
+            beyond = f"{same['target_removed_beyond_ours_mm3']:.1f}" if same else "-"
+            lines.append(f"| {s['name']} | {s['margin_volume_mm3']:.1f} | {same_txt} | {beyond} | "
+                         f"{eq['thickness_mm']:.2f} mm: preservation {eq['estimate']:.5f} (lower bound "
+                         f"{eq['lower_bound']:.5f}, {'reaches' if eq['reaches'] else 'does NOT reach'} "
+                         f"{s['preservation_target']}) |")
     lines += ["", "## Per structure", ""]
     for s in rep["structures"]:
         lines.append(f"- **{s['name']}**: stopped because `{s['stop_reason']}` after {s['iterations']} iterations, "

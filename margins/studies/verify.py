@@ -1,0 +1,164 @@
+"""`margin verify`: the certified risk of a plan `margin plan` did not make (issue 17, item 1).
+
+A plan is a 0/1 mask on the CT's grid of the voxels that will be drilled (a surgeon's segmented
+cavity, another planner's output), a label of the case's label map, or the case's target trimmed
+by a uniform margin of MM mm (`uniform_plan`: the structures dilated by a Euclidean distance in
+physical space). For every structure, with the case's own budget and engine:
+
+* drilling every plan voxel preserves it in a trial when no plan voxel's displaced tip lands in it
+  (the planner's hit test, docs/method.md section 3); over the fresh `verify` stream of as many
+  trials as the structure's certification uses (`simulation.validation_trials`), independent of
+  every decision of `margin plan`, so verifying the plan's own trimmed target is an independent
+  check of it. The estimate, the trials, the one-sided Clopper-Pearson lower bound at the case's
+  confidence, and pass when that bound reaches the structure's (strictest) preservation;
+* plan voxels inside the structure drill it: preservation 0, fail, with their count;
+* plan voxels beyond the structure's error reach (the planner's crop, docs/method.md 2.8) cannot
+  reach it and count as safe, as in the planner's certification; the exact culling leaves out the
+  pairs that provably cannot fail, nothing else;
+* the plan's closest voxel centre to the structure's voxels (mm);
+* the risk map: per plan voxel, the share of the trials in which drilling that voxel alone damages
+  the structure (`risk_<structure>.nii.gz`, float32 on the CT grid, 0 elsewhere).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+from margins.core.binomial import lower_bound
+from margins.engine.growth import structure_reach
+from margins.engine.plan import error_model
+from margins.engine.region import make_crop
+from margins.engine.trial import TrialModel
+
+STREAM = "verify"
+
+
+def verify_structure(case, model, structure, plan: np.ndarray, n_trials: int) -> tuple[dict, np.ndarray]:
+    """(figures, risk map on the CT grid) of one structure against the plan mask."""
+    st = case.settings
+    level = structure.strictest
+    conf = st.confidence
+    mask = structure.mask
+    risk = np.zeros(case.grid.size, dtype=np.float32)
+    dist = ndimage.distance_transform_edt(~mask, sampling=case.grid.spacing)
+    closest = float(dist[plan].min()) if plan.any() else float("inf")
+    inside = int((plan & mask).sum())
+    row = {"name": structure.name, "preservation_target": level, "trials": n_trials,
+           "plan_voxels_inside": inside, "closest_mm": round(closest, 4), "confidence": conf}
+    if inside:
+        risk[plan & mask] = 1.0
+        row.update(preserved=0, estimate=0.0, lower_bound=0.0, passed=False, evaluated_voxels=0)
+        return row, risk
+    reach = structure_reach(mask, case.grid, model, st, plan if st.region == "target" else None)
+    crop = make_crop(mask, case.grid, reach)
+    S = np.ascontiguousarray(mask[crop.slices])
+    tm = TrialModel(model, crop, S, case.grid)
+    near = plan[crop.slices] & ~S & (tm.sd < reach)
+    idx = np.argwhere(near)
+    stream = model.stream(STREAM, n_trials)
+    failed = tm.union_failures(idx, stream) if len(idx) else np.zeros(n_trials, dtype=bool)
+    counts = tm.counts(idx, stream) if len(idx) else np.zeros(0, dtype=np.int64)
+    sub = np.zeros(S.shape, dtype=np.float32)
+    sub[tuple(idx.T)] = counts / n_trials
+    risk[crop.slices] = sub
+    preserved = int(n_trials - np.count_nonzero(failed))
+    lb = lower_bound(preserved, n_trials, conf)
+    row.update(preserved=preserved, estimate=round(preserved / n_trials, 6), lower_bound=round(lb, 6),
+               passed=bool(lb >= level), evaluated_voxels=int(len(idx)),
+               max_voxel_risk=round(float(sub.max()) if len(idx) else 0.0, 6))
+    return row, risk
+
+
+def verify_case(case, plan: np.ndarray, plan_from: str) -> tuple[dict, dict[str, np.ndarray]]:
+    """(report, risk maps by structure name) of the plan against every structure of the case."""
+    model = error_model(case)
+    rows, maps = [], {}
+    for s in case.structures:
+        row, risk = verify_structure(case, model, s, plan, case.settings.validation_count(s.strictest))
+        rows.append(row)
+        maps[s.name] = risk
+    report = {"case": case.name, "plan": plan_from, "plan_voxels": int(plan.sum()),
+              "plan_volume_mm3": round(float(plan.sum() * case.grid.voxel_volume_mm3), 3),
+              "seed": case.settings.seed, "stream": STREAM, "structures": rows,
+              "all_passed": all(r["passed"] for r in rows), "notes": list(case.notes)}
+    return report, maps
+
+
+def uniform_plan(case, mm: float) -> np.ndarray:
+    """The plan a uniform margin of `mm` gives: the case's target without every voxel whose centre
+    lies within `mm` (Euclidean, physical) of a structure's voxel centres."""
+    keep = case.target.copy()
+    for s in case.structures:
+        keep &= ndimage.distance_transform_edt(~s.mask, sampling=case.grid.spacing) > mm
+    return keep
+
+
+def read_plan(case, plan_file, plan_label, source: str, uniform_mm: float | None = None) -> tuple[np.ndarray, str]:
+    """The plan mask on the CT's grid and where it came from: a 0/1 mask file, a label of the
+    case's label map, or the target trimmed by a uniform margin. InputError (file, field, what)
+    before any work."""
+    from pathlib import Path
+
+    from margins.case.model import read_mask, read_on_grid
+    from margins.core.exceptions import InputError
+    if sum(v is not None for v in (plan_file, plan_label, uniform_mm)) != 1:
+        raise InputError(source, "give the plan as --plan FILE (a 0/1 mask on the CT's grid), --plan-label N "
+                                 "(a label of the case's label map) or --uniform-margin MM, one of them", "--plan")
+    if uniform_mm is not None:
+        if not (np.isfinite(uniform_mm) and uniform_mm >= 0):
+            raise InputError(source, f"--uniform-margin must be a distance >= 0 mm, not {uniform_mm}", "--uniform-margin")
+        if case.target is None:
+            raise InputError(source, "--uniform-margin trims the case's target: the case has none", "target")
+        plan = uniform_plan(case, uniform_mm)
+        if not plan.any():
+            raise InputError(source, f"a uniform margin of {uniform_mm:g} mm leaves nothing of the target",
+                             "--uniform-margin")
+        return plan, f"the target trimmed by a uniform margin of {uniform_mm:g} mm"
+    if plan_file is not None:
+        path = Path(plan_file)
+        if not path.exists():
+            raise InputError(str(path), "plan file not found", "--plan")
+        return read_mask(path, case.grid, "plan", str(path), "--plan", case.notes), str(path.resolve())
+    labels = case.inputs.get("labels")
+    if labels is None:
+        raise InputError(source, "--plan-label needs the case's 'labels' map", "--plan-label")
+    arr = read_on_grid(labels, case.grid, "label map", source, "labels", [])
+    plan = arr == plan_label
+    if not plan.any():
+        raise InputError(source, f"label {plan_label} does not occur in the label map {labels}", "--plan-label")
+    return plan, f"label {plan_label} of {labels}"
+
+
+def write_verification(report: dict, maps: dict, out, grid) -> None:
+    """verify.json and one risk map per structure into `out` (atomically, as the plan's outputs)."""
+    import json
+
+    from margins.io.images import write_image
+    from margins.outputs.folder import atomic_folder
+    with atomic_folder(out) as tmp:
+        for name, risk in maps.items():
+            write_image(tmp / f"risk_{name}.nii.gz", risk, grid,
+                        f"share of trials drilling the voxel alone damages {name}")
+        (tmp / "verify.json").write_text(json.dumps(report, indent=2))
+
+
+def verify_plan(path, plan_file=None, plan_label: int | None = None, output=None, overrides: dict | None = None,
+                force: bool = False, uniform_mm: float | None = None) -> dict:
+    """`margin verify`: the case checked as for planning (its output folder: `output`, default
+    `<case output>-verify`), the plan read and checked, every structure verified, verify.json and
+    the risk maps written; returns the report."""
+    from pathlib import Path
+
+    from margins.case.model import load_case
+    from margins.service import prepare
+    path = Path(path)
+    if output is None:
+        base = load_case(path, overrides=overrides).output
+        output = base.parent / f"{base.name}-verify"
+    case = prepare(path, Path(output), overrides, force)
+    plan, plan_from = read_plan(case, plan_file, plan_label, str(path), uniform_mm)
+    report, maps = verify_case(case, plan, plan_from)
+    report["output"] = str(case.output)
+    write_verification(report, maps, case.output, case.grid)
+    return report
