@@ -51,6 +51,8 @@ def summary(console: Console, report: dict, out: Path) -> None:
                       f"({tg['removed_mm3']:.2f} mm³ removed)")
     for s in report["structures"]:
         u = s.get("uniform_margin")
+        if u and not u["same_preservation"]:
+            console.print(f"{escape(s['name'])}: no uniform margin within the error reach certifies {u['level']}")
         if u and u["same_preservation"]:
             same, eq = u["same_preservation"], u["equal_volume"]
             console.print(f"{escape(s['name'])}: a uniform margin needs {same['thickness_mm']:.2f} mm "

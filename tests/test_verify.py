@@ -70,7 +70,12 @@ def test_uniform_margin_around_a_sphere_hits_the_chi_square_form_and_a_brute_for
     lo, hi = (stats.chi2.cdf(((M + d) / SIGMA) ** 2, 3) for d in (-h, h))
     se = np.sqrt(0.25 / n)
     assert lo - 3 * se <= row["estimate"] <= hi + 3 * se, (lo, row["estimate"], hi)
-    assert row["closest_mm"] >= M and row["passed"] is (row["lower_bound"] >= 0.5)
+    assert row["closest_mm"] >= M
+    # the risk map: non-zero only on the plan, largest on the plan's voxels nearest the ball
+    risk = np.transpose(sitk.GetArrayFromImage(sitk.ReadImage(str(tmp_path / "out" / "risk_ball.nii.gz"))), (2, 1, 0))
+    dist = ndimage.distance_transform_edt(~S, sampling=SPACING)
+    assert risk.max() > 0.01 and not risk[~plan].any()
+    assert dist[np.unravel_index(np.argmax(risk), risk.shape)] <= dist[plan].min() + SPACING[0]
 
 
 def test_a_plan_through_the_structure_preserves_it_never_and_exits_3(tmp_path):
@@ -165,16 +170,19 @@ def test_the_uniform_margin_curve_is_the_union_of_the_band_beyond_each_thickness
     mine = uniform.comparison(tm, band, res.last.margin, res.structure, None, stream, 0.5,
                               res.last.validation.confidence, case.grid.voxel_volume_mm3)
     curve = {mm: p for mm, p in mine["curve"]}
-    for mm in (0.2, 0.3, 0.4):
+    assert min(curve) <= 0.3 and max(curve) >= 0.9        # scanned from the whole band down past the level
+    for mm in (0.3, 0.4, 0.6):
         key = min(curve, key=lambda k: abs(k - mm))
-        direct = 3000 - tm.union_failures(band[dist > key + 1e-6 * uniform.STEP_MM], stream).sum()
+        beyond = np.ceil(dist / uniform.STEP_MM * (1 - uniform.TOL)) * uniform.STEP_MM > key + 1e-12
+        direct = 3000 - tm.union_failures(band[beyond], stream).sum()
         assert curve[key] == direct, (key, curve[key], direct)
         h = np.sqrt(3) * SPACING[0] / 2
         lo, hi = (stats.chi2.cdf(((key + d) / SIGMA) ** 2, 3) for d in (-h, h))
         assert lo - 0.03 <= curve[key] / 3000 <= hi + 0.03
     same = u["same_preservation"]
     assert same is not None and same["lower_bound"] >= 0.5
-    assert abs(u["curve"][-1][1] - mine["curve"][-1][1]) <= 30       # the engine's band: a few more voxels
+    ref = {mm: p for mm, p in u["curve"]}
+    assert abs(ref[0.4] - curve[0.4]) <= 30                # the engine's band: a few more voxels
 
 
 def test_uniform_margin_plan_is_the_target_trimmed_by_the_dilated_structures(tmp_path):
@@ -192,3 +200,29 @@ def test_uniform_margin_plan_is_the_target_trimmed_by_the_dilated_structures(tmp
     assert ra["structures"] == rb["structures"]
     r = run(case_file, "--uniform-margin", -1, "-o", tmp_path / "c")
     assert r.exit_code == 1 and "--uniform-margin" in r.output and not (tmp_path / "c").exists()
+
+
+def test_force_never_replaces_the_folder_holding_the_plan(tmp_path):
+    case_file = casekit.write_case(tmp_path / "case")
+    (tmp_path / "out").mkdir()
+    casekit.write_image(tmp_path / "out" / "plan.nii.gz", (casekit.label_array() == casekit.TARGET_LABEL).astype(np.uint8))
+    r = run(case_file, "--plan", tmp_path / "out" / "plan.nii.gz", "-o", tmp_path / "out", "--force")
+    assert r.exit_code == 1 and "holds input '--plan'" in r.output
+    assert (tmp_path / "out" / "plan.nii.gz").exists()
+
+
+def test_uniform_comparison_is_against_the_outer_level_only_when_it_was_grown(tmp_path):
+    """Nested levels: the comparison names the level it judged (the outer one); when an inner
+    level fails and the outer is never grown, there is none."""
+    sim = {**casekit.DEFAULT_SIMULATION, "trials": 400, "validation_trials": 2000}
+    ok = casekit.write_case(tmp_path / "a", simulation=sim,
+                            structures=[{"name": "nerve", "label": 2, "preservation": [0.5, 0.9]}])
+    r = CliRunner().invoke(app, ["plan", str(ok), "-o", str(tmp_path / "a" / "out"), "-q"])
+    u = json.loads((tmp_path / "a" / "out" / "report.json").read_text())["structures"][0]["uniform_margin"]
+    assert r.exit_code == 0 and u["level"] == 0.9
+    stuck = casekit.write_case(tmp_path / "b", simulation={**sim, "max_iterations": 1},
+                               structures=[{"name": "nerve", "label": 2, "preservation": [0.5, 0.99]}])
+    CliRunner().invoke(app, ["plan", str(stuck), "-o", str(tmp_path / "b" / "out"), "-q"])
+    rep = json.loads((tmp_path / "b" / "out" / "report.json").read_text())["structures"][0]
+    assert len(rep.get("levels", [])) < 2 or not rep["levels"][-1]["certified"]
+    assert rep["uniform_margin"] is None

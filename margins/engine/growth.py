@@ -271,7 +271,8 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, levels: list[floa
     timings["growth_s"] = time.perf_counter() - t1 - timings.get("certification_s", 0.0)
     uniform_cmp = None
     last = results[-1] if results else None
-    if settings.compare_uniform and last is not None and last.validation is not None:
+    if settings.compare_uniform and len(results) == len(levels) and last.validation is not None:
+        # the outer level only, when it was grown (an inner level that failed stops the growth)
         tu = time.perf_counter()      # on the trials of the outer level's last certification round
         stream = model.stream("certify", last.validation.trials, (len(results) - 1) * 1000 + last.certification_rounds)
         uniform_cmp = uniform.comparison(tm, np.argwhere(scorer.band & ~S), last.margin, S,

@@ -6,8 +6,8 @@ makes it); the rest of the drillable band is drilled. On the trials of a structu
 certification (the same stream, so the comparison is on equal terms), a trial fails a uniform
 margin of MM when some band voxel farther than MM fails in it. With d_k the largest distance of a
 failing voxel in trial k (0 when none fails), the preservation of every MM at once is the share
-of trials with d_k <= MM; d_k is found by evaluating the band's distance shells from the outside
-in (each voxel once per trial, as one certification), at the resolution `STEP_MM`.
+of trials with d_k <= MM; it is found by evaluating the band's distance shells from the outside
+in, at the resolution `STEP_MM`, down to where it no longer matters (`comparison`).
 
 From that curve, per structure: the thinnest uniform margin whose one-sided lower bound reaches
 the wanted preservation (at the certification's confidence), its volume and the target volume it
@@ -23,58 +23,59 @@ from scipy import ndimage
 from margins.core.binomial import lower_bound
 
 STEP_MM = 0.02          # distance shells of the band (the uniform thickness is reported to it)
-TOL = 1e-6              # in steps: a distance on a bin edge stays on it (float32 header spacings)
-
-
-def largest_failing_distance(tm, band_idx: np.ndarray, dist: np.ndarray, stream) -> np.ndarray:
-    """d_k (T,): per trial the largest distance bin (mm, upper edge) of a band voxel failing in it."""
-    bins = np.ceil(dist / STEP_MM - TOL).astype(np.int64)
-    out = np.zeros(stream.n_trials)
-    open_ = np.ones(stream.n_trials, dtype=bool)
-    for b in np.unique(bins)[::-1]:                      # outside in: the first failure is the largest
-        if not open_.any():
-            break
-        rows = band_idx[bins == b]
-        failed = tm.union_failures(rows, stream) & open_
-        out[failed] = b * STEP_MM
-        open_ &= ~failed
-    return out
+TOL = 1e-6              # relative: a distance on a bin edge stays on it (float32 header spacings)
 
 
 def comparison(tm, band_idx: np.ndarray, margin: np.ndarray, structure: np.ndarray, target, stream,
                level: float, confidence: float, voxel_mm3: float) -> dict:
     """The uniform-margin comparison of one structure (module docstring); `band_idx` the drillable
-    band's crop indices (the variable margin's voxels included), `margin` and `target` crop masks."""
-    dist_map = ndimage.distance_transform_edt(~structure, sampling=tm.crop.grid.spacing)
-    dist = dist_map[tuple(band_idx.T)]
-    d = largest_failing_distance(tm, band_idx, dist, stream)
+    band's crop indices (the variable margin's voxels included), `margin` and `target` crop masks.
+
+    The band's distance shells are evaluated from the outside in: after the shells beyond MM, the
+    trials with no failure yet are those a uniform margin of MM preserves. The scan stops once the
+    lower bound has fallen below the wanted preservation at a thickness no larger than the uniform
+    margin of this margin's volume: every thinner uniform margin preserves fewer trials (the curve
+    only falls inwards), and the inner shells, next to the structure, are the costly ones."""
+    dist = ndimage.distance_transform_edt(~structure, sampling=tm.crop.grid.spacing)[tuple(band_idx.T)]
+    bins = np.ceil(dist / STEP_MM * (1.0 - TOL)).astype(np.int64)
     n = stream.n_trials
-    grid_mm = np.unique(np.concatenate([[0.0], np.ceil(dist / STEP_MM - TOL) * STEP_MM]))
-    d_sorted = np.sort(d)
-    preserved = np.searchsorted(d_sorted, grid_mm + 1e-12, side="right")      # trials with d_k <= MM
-    lbs = np.array([lower_bound(int(p), n, confidence) for p in preserved])
-    ok = np.flatnonzero(lbs >= level)
     ours = int(margin.sum())
-    within = np.sort(np.ceil(dist / STEP_MM - TOL) * STEP_MM)          # each voxel at its bin's edge
-    vol_at = np.searchsorted(within, grid_mm + 1e-12, side="right")          # band voxels kept at MM
-    eq = int(np.argmin(np.abs(vol_at - ours)))
-    out = {"trials": n, "confidence": confidence, "step_mm": STEP_MM,
-           "variable_margin_voxels": ours,
-           "curve": [[round(float(m), 4), int(p)] for m, p in zip(grid_mm, preserved)],   # MM, preserved
-           "equal_volume": {"thickness_mm": round(float(grid_mm[eq]), 4), "voxels": int(vol_at[eq]),
-                            "estimate": round(float(preserved[eq] / n), 6), "lower_bound": round(float(lbs[eq]), 6),
-                            "reaches": bool(lbs[eq] >= level)}}
-    if not len(ok):
-        out["same_preservation"] = None           # no uniform margin within the error reach reaches it
+    sorted_bins = np.sort(bins)
+    levels = np.unique(np.concatenate([[0], bins]))                  # candidate thicknesses, in steps
+    kept = np.searchsorted(sorted_bins, levels, side="right")         # band voxels a uniform margin keeps
+    eq_bin = int(levels[np.argmin(np.abs(kept - ours))])
+    open_ = np.ones(n, dtype=bool)
+    curve = [(int(levels[-1]), n)]                                    # the whole band kept: nothing drilled
+    outer = levels[::-1]
+    for i, b in enumerate(outer[:-1]):
+        failed = tm.union_failures(band_idx[bins == b], stream) & open_
+        open_ &= ~failed
+        nxt = int(outer[i + 1])
+        p = int(open_.sum())
+        curve.append((nxt, p))
+        if nxt <= eq_bin and lower_bound(p, n, confidence) < level:
+            break
+    curve_mm = [(round(b * STEP_MM, 4), p) for b, p in curve]
+    by_bin = dict(curve)
+    lbs = {b: lower_bound(p, n, confidence) for b, p in curve}
+    reach = [b for b, _ in curve if lbs[b] >= level]
+    out = {"level": level, "trials": n, "confidence": confidence, "step_mm": STEP_MM, "variable_margin_voxels": ours,
+           "curve": [[m, p] for m, p in curve_mm]}               # [MM, trials preserved], MM descending
+    p_eq = by_bin[eq_bin]
+    out["equal_volume"] = {"thickness_mm": round(eq_bin * STEP_MM, 4),
+                           "voxels": int(kept[np.searchsorted(levels, eq_bin)]),
+                           "estimate": round(p_eq / n, 6), "lower_bound": round(float(lbs[eq_bin]), 6),
+                           "reaches": bool(lbs[eq_bin] >= level)}
+    if not reach:
+        out["same_preservation"] = None          # no uniform margin within the error reach reaches it
         return out
-    k = int(ok[0])
-    mm = float(grid_mm[k])
+    b = min(reach)
     uniform = np.zeros(structure.shape, dtype=bool)
-    uniform[tuple(band_idx[np.ceil(dist / STEP_MM - TOL) * STEP_MM <= mm + 1e-12].T)] = True
+    uniform[tuple(band_idx[bins <= b].T)] = True
     extra = int((uniform & ~margin & target).sum()) if target is not None else 0
-    out["same_preservation"] = {"thickness_mm": round(mm, 4), "voxels": int(uniform.sum()),
+    out["same_preservation"] = {"thickness_mm": round(b * STEP_MM, 4), "voxels": int(uniform.sum()),
                                 "volume_mm3": round(float(uniform.sum() * voxel_mm3), 3),
-                                "estimate": round(float(preserved[k] / n), 6), "lower_bound": round(float(lbs[k]), 6),
+                                "estimate": round(by_bin[b] / n, 6), "lower_bound": round(float(lbs[b]), 6),
                                 "target_removed_beyond_ours_voxels": extra,
                                 "target_removed_beyond_ours_mm3": round(extra * voxel_mm3, 3)}
     return out

@@ -171,7 +171,7 @@ def markdown(rep: dict) -> str:
             lines.append(f"| {s['name']} | {s['margin_volume_mm3']:.1f} | {same_txt} | {beyond} | "
                          f"{eq['thickness_mm']:.2f} mm: preservation {eq['estimate']:.5f} (lower bound "
                          f"{eq['lower_bound']:.5f}, {'reaches' if eq['reaches'] else 'does NOT reach'} "
-                         f"{s['preservation_target']}) |")
+                         f"{u['level']}) |")
     lines += ["", "## Per structure", ""]
     for s in rep["structures"]:
         lines.append(f"- **{s['name']}**: stopped because `{s['stop_reason']}` after {s['iterations']} iterations, "

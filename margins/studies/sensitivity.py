@@ -187,7 +187,7 @@ def run_sensitivity(case, scales: dict[int, float] | None = None, trials: int | 
     scaled_src = [ScaledSource(s, scales[i]) if i in scales else s for i, s in enumerate(base)]
     names = [s.name for s in base]
     n_trials = int(trials) if trials else min(case.settings.trials, DEFAULT_TRIALS)
-    settings = case.settings.merged(str(case.path), trials=n_trials)
+    settings = case.settings.merged(str(case.path), trials=n_trials, compare_uniform=False)   # not reported here
     t_all = time.perf_counter()
     out_variants = []
     todo = variants(names, bool(scales))

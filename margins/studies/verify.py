@@ -12,9 +12,10 @@ physical space). For every structure, with the case's own budget and engine:
   check of it. The estimate, the trials, the one-sided Clopper-Pearson lower bound at the case's
   confidence, and pass when that bound reaches the structure's (strictest) preservation;
 * plan voxels inside the structure drill it: preservation 0, fail, with their count;
-* plan voxels beyond the structure's error reach (the planner's crop, docs/method.md 2.8) cannot
-  reach it and count as safe, as in the planner's certification; the exact culling leaves out the
-  pairs that provably cannot fail, nothing else;
+* plan voxels beyond the structure's error reach (1.5 x the largest pilot displacement at the
+  structure plus the burr and two voxels, docs/method.md 2.8) count as safe, the very assumption of
+  the planner's own certification; within it, the exact culling leaves out only the pairs that
+  provably cannot fail;
 * the plan's closest voxel centre to the structure's voxels (mm);
 * the risk map: per plan voxel, the share of the trials in which drilling that voxel alone damages
   the structure (`risk_<structure>.nii.gz`, float32 on the CT grid, 0 elsewhere).
@@ -34,23 +35,40 @@ from margins.engine.trial import TrialModel
 STREAM = "verify"
 
 
-def verify_structure(case, model, structure, plan: np.ndarray, n_trials: int) -> tuple[dict, np.ndarray]:
-    """(figures, risk map on the CT grid) of one structure against the plan mask."""
+def _closest_mm(mask: np.ndarray, plan: np.ndarray, grid) -> float:
+    """The smallest distance (mm) between a plan voxel centre and a structure voxel centre: a
+    KD-tree over the structure's boundary voxels (no whole-grid distance transform)."""
+    from scipy.spatial import cKDTree
+    if not plan.any():
+        return float("inf")
+    edge = mask & ~ndimage.binary_erosion(mask)
+    tree = cKDTree(grid.index_to_physical(np.argwhere(edge).astype(float)))
+    d = np.inf
+    idx = np.argwhere(plan)
+    for a in range(0, len(idx), 1 << 20):
+        d = min(d, float(tree.query(grid.index_to_physical(idx[a:a + (1 << 20)].astype(float)))[0].min()))
+    return d
+
+
+def verify_structure(case, model, structure, plan: np.ndarray, n_trials: int) -> tuple[dict, tuple]:
+    """(figures, risk map as (crop slices, crop-shaped float32 array)) of one structure."""
     st = case.settings
     level = structure.strictest
     conf = st.confidence
     mask = structure.mask
-    risk = np.zeros(case.grid.size, dtype=np.float32)
-    dist = ndimage.distance_transform_edt(~mask, sampling=case.grid.spacing)
-    closest = float(dist[plan].min()) if plan.any() else float("inf")
     inside = int((plan & mask).sum())
     row = {"name": structure.name, "preservation_target": level, "trials": n_trials,
-           "plan_voxels_inside": inside, "closest_mm": round(closest, 4), "confidence": conf}
+           "plan_voxels_inside": inside, "closest_mm": 0.0 if inside else round(_closest_mm(mask, plan, case.grid), 4),
+           "confidence": conf}
     if inside:
-        risk[plan & mask] = 1.0
-        row.update(preserved=0, estimate=0.0, lower_bound=0.0, passed=False, evaluated_voxels=0)
-        return row, risk
-    reach = structure_reach(mask, case.grid, model, st, plan if st.region == "target" else None)
+        box = tuple(slice(int(a), int(b) + 1) for a, b in zip(np.argwhere(mask).min(0), np.argwhere(mask).max(0)))
+        row.update(preserved=0, estimate=0.0, lower_bound=0.0, passed=False, evaluated_voxels=0, max_voxel_risk=1.0)
+        return row, (box, (plan & mask)[box].astype(np.float32))
+    try:
+        reach = structure_reach(mask, case.grid, model, st, plan if st.region == "target" else None)
+    except ValueError as exc:
+        from margins.core.exceptions import InputError
+        raise InputError(str(case.path), f"structure '{structure.name}': {exc}", "structures") from None
     crop = make_crop(mask, case.grid, reach)
     S = np.ascontiguousarray(mask[crop.slices])
     tm = TrialModel(model, crop, S, case.grid)
@@ -61,17 +79,16 @@ def verify_structure(case, model, structure, plan: np.ndarray, n_trials: int) ->
     counts = tm.counts(idx, stream) if len(idx) else np.zeros(0, dtype=np.int64)
     sub = np.zeros(S.shape, dtype=np.float32)
     sub[tuple(idx.T)] = counts / n_trials
-    risk[crop.slices] = sub
     preserved = int(n_trials - np.count_nonzero(failed))
     lb = lower_bound(preserved, n_trials, conf)
     row.update(preserved=preserved, estimate=round(preserved / n_trials, 6), lower_bound=round(lb, 6),
                passed=bool(lb >= level), evaluated_voxels=int(len(idx)),
                max_voxel_risk=round(float(sub.max()) if len(idx) else 0.0, 6))
-    return row, risk
+    return row, (crop.slices, sub)
 
 
 def verify_case(case, plan: np.ndarray, plan_from: str) -> tuple[dict, dict[str, np.ndarray]]:
-    """(report, risk maps by structure name) of the plan against every structure of the case."""
+    """(report, risk maps by structure name: (slices, crop array)) of the plan against every structure."""
     model = error_model(case)
     rows, maps = [], {}
     for s in case.structures:
@@ -89,8 +106,12 @@ def uniform_plan(case, mm: float) -> np.ndarray:
     """The plan a uniform margin of `mm` gives: the case's target without every voxel whose centre
     lies within `mm` (Euclidean, physical) of a structure's voxel centres."""
     keep = case.target.copy()
-    for s in case.structures:
-        keep &= ndimage.distance_transform_edt(~s.mask, sampling=case.grid.spacing) > mm
+    pad = np.ceil(mm / np.asarray(case.grid.spacing)).astype(int) + 1
+    for s in case.structures:                       # each on its box grown by mm (no whole-grid transform)
+        idx = np.argwhere(s.mask)
+        lo, hi = np.maximum(idx.min(0) - pad, 0), np.minimum(idx.max(0) + 1 + pad, case.grid.size)
+        box = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))
+        keep[box] &= ndimage.distance_transform_edt(~s.mask[box], sampling=case.grid.spacing) > mm
     return keep
 
 
@@ -137,7 +158,9 @@ def write_verification(report: dict, maps: dict, out, grid) -> None:
     from margins.io.images import write_image
     from margins.outputs.folder import atomic_folder
     with atomic_folder(out) as tmp:
-        for name, risk in maps.items():
+        for name, (box, sub) in maps.items():            # one whole-grid map at a time
+            risk = np.zeros(grid.size, dtype=np.float32)
+            risk[box] = sub
             write_image(tmp / f"risk_{name}.nii.gz", risk, grid,
                         f"share of trials drilling the voxel alone damages {name}")
         (tmp / "verify.json").write_text(json.dumps(report, indent=2))
@@ -151,11 +174,14 @@ def verify_plan(path, plan_file=None, plan_label: int | None = None, output=None
     from pathlib import Path
 
     from margins.case.model import load_case
+    from margins.outputs.folder import check_output_folder
     from margins.service import prepare
     path = Path(path)
     if output is None:
         base = load_case(path, overrides=overrides).output
         output = base.parent / f"{base.name}-verify"
+    if plan_file is not None:            # --force must not replace the folder that holds the plan
+        check_output_folder(Path(output), {"--plan": Path(plan_file)}, True, str(path))
     case = prepare(path, Path(output), overrides, force)
     plan, plan_from = read_plan(case, plan_file, plan_label, str(path), uniform_mm)
     report, maps = verify_case(case, plan, plan_from)
