@@ -91,3 +91,15 @@ def test_lps_view_reorders_exactly_onto_increasing_l_p_s():
         assert lps.shape == (6, 4, 5) == view.shape
         coord = np.moveaxis(lps, b, 0)                   # physical coordinate b along LPS axis b
         assert np.allclose(coord, view.coord(b, np.arange(lps.shape[b]))[:, None, None])
+
+
+def test_page_shows_the_uniform_margin_comparison_of_each_structure(rendered):
+    """report.html says what report.json holds of the uniform-margin comparison (issue 17)."""
+    plan, report, text = rendered
+    for s in report["structures"]:
+        u = s["uniform_margin"]
+        assert u is not None
+        eq = u["equal_volume"]
+        assert f"({eq['thickness_mm']:.2f} mm) preserves {eq['estimate']:.5f}" in text
+        if u["same_preservation"]:
+            assert f"is {u['same_preservation']['thickness_mm']:.2f} mm" in text

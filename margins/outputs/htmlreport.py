@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from . import viewers
+from .paragraphs import structure_paragraphs
 
 FIG_DPI = 90
 VIEW_PAD_MM = 3.0
@@ -417,6 +418,8 @@ def render_html(plan, report: dict) -> str:
              "margins.itksnap.txt, margins.ctbl and plan.seg.nrrd."
              + (" The CT is oblique: views follow the image axes nearest to L, P, S." if view.oblique else "")
              + "</p>"]
+    if report.get("notes"):
+        parts.append("<h2>Notes</h2><ul>" + "".join(f"<li>{e(n)}</li>" for n in report["notes"]) + "</ul>")
     by_name = {s["name"]: s for s in report["structures"]}
     for p in plan.structures:
         s = p.structure
@@ -429,6 +432,7 @@ def render_html(plan, report: dict) -> str:
                      f"{'certified' if rs['certified'] else '<span class=no>not certified</span>'}; "
                      f"stopped: {e(rs['stop_reason'])} after {rs['iterations']} iterations; margin "
                      f"{rs['margin_voxels']} voxels ({rs['margin_volume_mm3']:.2f} mm³).</p>")
+        parts.append(structure_paragraphs(rs))
         parts.append(_img(slices_figure(plan, p, view, ct_l, masks_l, window), s.name, "slices",
                           f"{s.name}: axial, coronal and sagittal slices"))
         parts.append("<div class='row'>"
