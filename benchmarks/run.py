@@ -25,6 +25,8 @@ Sections
 * ``versus``: `margin plan` as a user runs it (whole process) on issue 15's small sphere (1 mm,
   0.1 mm voxels, 10 000 trials), with the numba kernels and with the numpy fallback
   (MARGIN_KERNEL=numpy), side by side (benchmarks/versus.py).
+* ``trajectory``: `margin trajectory` as the README runs it on the 0.1 mm cochlear-access phantom,
+  one path and the search, each a fresh process (benchmarks/trajectory.py).
 * ``scaling``: failing-trial sets of a shell (`TrialModel.failing`) with the voxels doubled at
   fixed trials and the trials doubled at fixed voxels (up to 10^5 trials), with time, evaluations
   per second and the peak of traced (numpy) memory.
@@ -136,6 +138,9 @@ def table(result: dict) -> str:
                                [[str(r["voxels"]), str(r["trials"]), f"{r['seconds']:.3f}",
                                  _fmt_rate(r["evals_per_s"]), f"{r['traced_peak_mb']:.1f}",
                                  f"{r['rss_mb']:.0f}"] for r in s[key]]))
+    if result.get("trajectory"):
+        from benchmarks.trajectory import table as trajectory_table
+        lines.extend(trajectory_table(result["trajectory"]))
     return "\n".join(lines)
 
 
@@ -154,7 +159,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.split("\n\n")[0])
     ap.add_argument("--cases", default=",".join(c for c in CASES if c not in FINE),
                     help="comma-separated cases (%(default)s; also: " + ", ".join(FINE) + ", at 0.1 mm)")
-    ap.add_argument("--only", choices=("cases", "kernel", "scaling", "versus"), action="append",
+    ap.add_argument("--only", choices=("cases", "kernel", "scaling", "versus", "trajectory"), action="append",
                     help="run only these sections (repeatable); default all")
     ap.add_argument("--repeat", type=int, default=3, help="runs per case, the best is reported")
     ap.add_argument("--trials", type=int, default=None, help="override the cases' trial count")
@@ -193,6 +198,11 @@ def main(argv=None) -> int:
         result["versus"] = run_versus()
         print(f"  versus: numba {result['versus']['runs'][0]['wall_s']} s, numpy "
               f"{result['versus']['runs'][1]['wall_s']} s wall: {result['versus']['speedup_wall']}x", file=sys.stderr)
+    if "trajectory" in sections:
+        from benchmarks.trajectory import run_trajectory
+        result["trajectory"] = run_trajectory()
+        print(f"  trajectory: {result['trajectory']['single']['wall_s']} s one path, "
+              f"{result['trajectory']['search']['wall_s']} s the search", file=sys.stderr)
     text = json.dumps(result, indent=1)
     if args.json:
         args.json.write_text(text)

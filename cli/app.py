@@ -12,12 +12,30 @@ import sys
 
 import typer
 
-from . import characterise, planning, sensitivity, studies
+from . import characterise, planning, sensitivity, studies, trajectory
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Statistically safe margins around vital anatomy for image-guided robotic surgery.")
 
-for command in (planning.plan, planning.check, planning.errors, planning.verify, characterise.tre, characterise.scanner,
+
+
+def _version(value: bool) -> None:
+    if value:
+        from margins import __version__
+        from margins.outputs.report import library_versions
+        print(f"margin {__version__}")
+        print(", ".join(f"{k} {v or 'not installed'}" for k, v in library_versions().items()))
+        raise typer.Exit()
+
+
+@app.callback()
+def options(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                         help="Print margin's version and its libraries' and exit.")) -> None:
+    pass
+
+
+for command in (planning.plan, planning.check, planning.errors, planning.verify, trajectory.trajectory,
+                characterise.tre, characterise.scanner,
                 characterise.phantom, characterise.fiducials, sensitivity.sensitivity, studies.batch, studies.sweep):
     app.command()(command)
 

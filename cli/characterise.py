@@ -9,11 +9,12 @@ from typing import List, Optional
 
 import numpy as np
 import typer
+from rich.markup import escape
 from rich.table import Table
 
 from margins.core.exceptions import InputError
 
-from .console import guarded, out
+from .console import err, guarded, out
 
 
 def _num(v: float, digits: int = 4) -> str:
@@ -39,6 +40,8 @@ def tre(
         rep = tre_report(fiducials, fle_rms, targets, simulate, seed)
         if map_case is not None:
             write_tre_map(map_case, fiducials, fle_rms, map_output)
+            err.print(f"TRE map written to {escape(str(map_output))} (RMS TRE in mm on the CT grid of {escape(str(map_case))})",
+                      soft_wrap=True)
     if as_json:
         typer.echo(json.dumps(rep, indent=2))
         return
@@ -80,14 +83,16 @@ def scanner(
     for p, s in zip(scans, rep["scans"]):
         t.add_row(str(p), f"{100 * s['p_d']:.4f}", _num(s["fre_rms_mm"]))
     out.print(t)
-    m = Table(title="characteristic A_c (mean) +- entrywise std")
+    spread = rep["A_std"] is not None
+    m = Table(title="characteristic A_c (mean) +- entrywise std" if spread else
+              "characteristic A_c (one scan: no spread)")
     for j in range(3):
         m.add_column(f"col {j + 1}", justify="right")
-    for a_row, s_row in zip(rep["characteristic_A"], rep["A_std"]):
-        m.add_row(*(f"{a:.6f} +- {s:.6f}" for a, s in zip(a_row, s_row)))
+    for i, a_row in enumerate(rep["characteristic_A"]):
+        m.add_row(*(f"{a:.6f}" + (f" +- {rep['A_std'][i][j]:.6f}" if spread else "") for j, a in enumerate(a_row)))
     out.print(m)
-    out.print(f"p_d mean {100 * rep['p_d_mean']:.4f} %, std {100 * rep['p_d_std']:.4f} %; "
-              f"FLE {rep['fle_rms_mm']:.4f} mm RMS")
+    std = "-" if rep["p_d_std"] is None else f"{100 * rep['p_d_std']:.4f} %"
+    out.print(f"p_d mean {100 * rep['p_d_mean']:.4f} %, std {std}; FLE {rep['fle_rms_mm']:.4f} mm RMS")
     if budget_out is not None:
         out.print(f"budget snippet written to {budget_out}")
 

@@ -53,10 +53,14 @@ def plan(case: Path = CASE,
 
 
 def check(case: Path = CASE):
-    """Validate a case and its inputs; print geometry, structures, budget and estimated work."""
+    """Validate a case and its inputs; print geometry, structures, budget and estimated work. Exit 1
+    also when the plan would be refused for its memory."""
     from margins.service import check_case
     with guarded():
-        views.check_summary(out, *check_case(case))
+        checked = check_case(case)
+    views.check_summary(out, *checked)
+    if checked[2].get("refusal"):
+        raise typer.Exit(1)
 
 
 def errors(case: Path = CASE,
@@ -92,10 +96,16 @@ def verify(case: Path = CASE,
     from margins.studies.verify import verify_plan
     with guarded():
         report = verify_plan(case, plan, plan_label, output, {"seed": seed}, force, uniform_margin)
+    finish(report, as_json, views.verify_table)
+
+
+def finish(report: dict, as_json: bool, show) -> None:
+    """Print a check's report (JSON, or its notes and `show(console, report)`) and exit 0 when every
+    structure passed, 3 otherwise."""
     if as_json:
         out.print_json(json.dumps(report))
     else:
         for note in report["notes"]:
             err.print(f"note: {escape(note)}")
-        views.verify_table(out, report)
+        show(out, report)
     raise typer.Exit(0 if report["all_passed"] else 3)

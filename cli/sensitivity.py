@@ -45,7 +45,8 @@ def sensitivity(case: Path = typer.Argument(..., help="The case file (YAML)."),
                 as_json: bool = typer.Option(False, "--json", help="Print JSON instead of tables."),
                 output: Optional[Path] = typer.Option(None, "--output", "-o",
                                                       help="Folder of sensitivity.html "
-                                                           "(default <case output>/sensitivity)."),
+                                                           "(default: <case output>-sensitivity, beside the "
+                                                           "plan's folder)."),
                 trials: Optional[int] = typer.Option(None, "--trials",
                                                      help="Decision trials per variant (default: the case's, "
                                                           "at most 5000)."),
@@ -57,11 +58,12 @@ def sensitivity(case: Path = typer.Argument(..., help="The case file (YAML)."),
                 quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress.")):
     """Re-plan with each error source removed and alone; rank the sources by their effect on the margins."""
     from margins.case.model import load_case
-    from margins.studies.sensitivity import check_sensitivity_folder, parse_scales, run_sensitivity, write_sensitivity
+    from margins.studies.sensitivity import (check_sensitivity_folder, default_output, parse_scales,
+                                             run_sensitivity, write_sensitivity)
     with guarded():
         c = load_case(case, overrides={"seed": seed})
         scales = parse_scales(scale, c.budget.sources, str(case))
-        folder = output if output is not None else c.output.with_name(c.output.name + "-sensitivity")
+        folder = output if output is not None else default_output(c)
         check_sensitivity_folder(folder, c.inputs, force, str(case))
 
         def tick(k, n, label, dt):

@@ -127,28 +127,73 @@ def check_summary(console: Console, case, work: dict, mem: dict, place: dict | N
                   "voxel-trial evaluations per margin layer of all structures (plus certification)")
     console.print(f"[bold]memory[/] about {mem['bytes'] / 2**30:.2f} GB at peak "
                   f"({mem['available'] / 2**30:.1f} GB available)")
+    if mem.get("refusal"):
+        console.print(f"[bold red]margin plan would refuse this case[/] (exit 1): {escape(mem['refusal'])}")
     for s in case.structures:
         w = work[s.name]
         if w["validation_trials"] < w["validation_trials_floor"]:
             console.print(f"[yellow]warning[/]: {s.name}: {w['validation_trials']} validation trials cannot "
                           f"certify {s.strictest} (at least {w['validation_trials_floor']} needed)")
-    console.print("[green]case is valid[/]; nothing was simulated")
+    console.print("[green]case is valid[/]; nothing was simulated" if not mem.get("refusal") else
+                  "[yellow]case is valid but too large for this machine's memory[/]; nothing was simulated")
+
+
+def preservation_table(title: str, rows: list[dict], near: tuple[str, str], inside: tuple[str, str]) -> Table:
+    """Per structure: wanted, estimate, bound, pass, trials, a distance column and an inside count
+    (`near`, `inside`: (column heading, row key))."""
+    t = Table(title=title)
+    t.add_column("structure", no_wrap=True)
+    for col in ("wanted", "estimate", "lower bound", "pass", "trials", near[0], inside[0]):
+        t.add_column(col, justify="right")
+    for s in rows:
+        t.add_row(escape(s["name"]), f"{s['preservation_target']}", f"{s['estimate']:.5f}",
+                  f"{s['lower_bound']:.5f}", "[green]yes[/]" if s["passed"] else "[bold red]NO[/]",
+                  f"{s['trials']}", f"{s[near[1]]:.2f}", f"{s[inside[1]]}")
+    return t
 
 
 def verify_table(console: Console, report: dict) -> None:
-    t = Table(title=f"plan verified: {escape(report['case'])} ({report['plan_voxels']} voxels, "
-                    f"{report['plan_volume_mm3']:.1f} mm³)")
-    t.add_column("structure", no_wrap=True)
-    for col in ("wanted", "estimate", "lower bound", "pass", "trials", "closest mm", "voxels inside"):
-        t.add_column(col, justify="right")
-    for s in report["structures"]:
-        t.add_row(escape(s["name"]), f"{s['preservation_target']}", f"{s['estimate']:.5f}",
-                  f"{s['lower_bound']:.5f}", "[green]yes[/]" if s["passed"] else "[bold red]NO[/]",
-                  f"{s['trials']}", f"{s['closest_mm']:.2f}", f"{s['plan_voxels_inside']}")
-    console.print(t)
+    console.print(preservation_table(f"plan verified: {escape(report['case'])} ({report['plan_voxels']} voxels, "
+                                     f"{report['plan_volume_mm3']:.1f} mm³)", report["structures"],
+                                     ("closest mm", "closest_mm"), ("voxels inside", "plan_voxels_inside")))
     console.print(("[green]every structure is preserved as wanted[/]" if report["all_passed"] else
                    "[bold red]at least one structure is NOT preserved as wanted (exit 3)[/]"))
     console.print(f"outputs: {escape(report['output'])} (verify.json, risk_<structure>.nii.gz)", soft_wrap=True)
+
+
+def _xyz(p) -> str:
+    return ", ".join(f"{v:.2f}" for v in p)
+
+
+def trajectory_tables(console: Console, report: dict) -> None:
+    """The search's finalists (if any), then the trajectory's figures per structure."""
+    t0 = report["trajectory"]
+    sr = report.get("search")
+    if sr:
+        t = Table(title=f"search: {sr['candidates']} entries within {sr['radius_mm']:g} mm "
+                        f"(step {sr['step_mm']:g} mm) ranked on {sr['rank_trials']} trials; the best compared "
+                        "on fresh trials (below: the chosen one, certified on trials of its own)")
+        for col in ("rank", "entry (mm, LPS)", "risk share", "pass", "worst structure", "lower bound",
+                    "clearance mm"):
+            t.add_column(col, justify="left" if col.startswith(("entry", "worst")) else "right", no_wrap=True)
+        for d in sr["finalists_ranked"]:
+            worst = max(d["structures"], key=lambda r: (1 - r["lower_bound"]) / (1 - r["preservation_target"]))
+            t.add_row(str(d["rank"]), _xyz(d["entry_mm"]) + (" (given)" if d["given_entry"] else ""),
+                      f"{d['risk_share']:.3f}", "[green]yes[/]" if d["all_passed"] else "[bold red]NO[/]",
+                      escape(worst["name"]), f"{worst['lower_bound']:.5f}", f"{d['min_clearance_mm']:.2f}")
+        console.print(t)
+    console.print(preservation_table(
+        f"trajectory: {escape(report['case'])}, {report['diameter_mm']:g} mm drill, {t0['length_mm']:.1f} mm from "
+        f"({_xyz(t0['entry_mm'])}) to ({_xyz(t0['target_mm'])})",
+        [{**r, "inside": f"{r['tunnel_voxels_inside']}" + (f" + {r['shaft_voxels_inside']} on the line outside"
+                                                           if r["shaft_voxels_inside"] else "")}
+         for r in t0["structures"]], ("clearance mm", "wall_clearance_mm"), ("voxels inside", "inside")))
+    console.print(f"risk share {t0['risk_share']:.3f} (worst structure's 1 - lower bound over its allowed risk; "
+                  "<= 1 passes)")
+    console.print(("[green]the trajectory preserves every structure as wanted[/]" if report["all_passed"] else
+                   "[bold red]the trajectory does NOT preserve every structure as wanted (exit 3)[/]"))
+    console.print(f"outputs: {escape(report['output'])} (trajectory.json, tunnel.nii.gz, trajectory.mrk.json, "
+                  "risk_<structure>.nii.gz)", soft_wrap=True)
 
 
 def error_table(console: Console, table: list[dict]) -> None:

@@ -40,7 +40,9 @@ def check_case(path: Path) -> tuple[Case, dict, dict, dict | None]:
     """`margin check`: the loaded case, its work figures, its memory estimate and its placement
     (fiducials against the structures); simulates nothing."""
     case = load_case(path)
-    return case, memory.work_estimate(case), memory.estimate(case, error_model(case)), placement_report(case)
+    mem = memory.estimate(case, error_model(case))
+    mem["refusal"] = memory.refusal(mem)
+    return case, memory.work_estimate(case), mem, placement_report(case)
 
 
 def plan_case(case: Case | Path | str, output: Path | None = None, overrides: dict | None = None,

@@ -74,6 +74,19 @@ def write_yaml(path: Path, data) -> Path:
     return path
 
 
+def shared_gaussian_case(tmp_path: Path, lab: np.ndarray, geometry: dict, structures: list[dict], sigma: float,
+                         simulation: dict, ct: np.ndarray | None = None) -> Path:
+    """ct.nii.gz (1000 HU unless given), labels.nii.gz and case.yaml under one shared isotropic
+    Gaussian of `sigma` mm, for closed-form tests; returns the case file."""
+    tmp_path = Path(tmp_path)
+    write_image(tmp_path / "ct.nii.gz", np.full(lab.shape, 1000, np.int16) if ct is None else ct, **geometry)
+    write_image(tmp_path / "labels.nii.gz", lab, **geometry)
+    return write_yaml(tmp_path / "case.yaml", {
+        "image": "ct.nii.gz", "labels": "labels.nii.gz", "structures": structures,
+        "errors": {"sources": [{"type": "gaussian", "sigma_mm": sigma, "coupling": "shared"}]},
+        "simulation": simulation})
+
+
 class _Delete:
     def __repr__(self):
         return "DELETE"

@@ -270,15 +270,16 @@ def test_label_map_with_flipped_axis_is_reordered(tmp_path):
     assert any("reordered exactly" in n for n in rep["notes"])
 
 
-def test_structure_label_absent_from_map(tmp_path):
+def test_item_11_structure_label_absent_from_map_names_the_structure(tmp_path):
+    """Issue 18, item 11: the message names the structure, not only its index."""
     case = ck.write_case(tmp_path, structures=nerve(label=7))
-    plan_fails(case, "structures[0].label", "label 7 does not occur", "present: [1, 2]")
+    plan_fails(case, "structures[0] (nerve).label", "label 7 does not occur", "present: [1, 2]")
 
 
-def test_empty_structure_mask_file(tmp_path):
+def test_item_11_empty_structure_mask_file_names_the_structure(tmp_path):
     case = ck.write_case(tmp_path, structures=nerve(label=DELETE, file="nerve_mask.nii.gz"))
     ck.write_image(tmp_path / "nerve_mask.nii.gz", np.zeros(ck.SIZE, np.uint8))
-    plan_fails(case, "structures[0].file", "is empty", str(tmp_path / "nerve_mask.nii.gz"))
+    plan_fails(case, "structures[0] (nerve).file", "is empty", str(tmp_path / "nerve_mask.nii.gz"))
 
 
 @pytest.mark.parametrize("suffix", [".mha", ".nrrd"])

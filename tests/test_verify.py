@@ -28,17 +28,12 @@ def sphere_case(tmp_path, plan_margin_mm=M, trials=4000):
     r = np.sqrt(((i - c[0]) ** 2 + (j - c[1]) ** 2 + (k - c[2]) ** 2)) * SPACING[0]
     lab = (r <= R).astype(np.uint8) * 2
     geo = dict(spacing=SPACING, origin=(3.0, -2.0, 7.5), direction=casekit.DIRECTION)
-    casekit.write_image(tmp_path / "ct.nii.gz", np.full(SHAPE, 1000, np.int16), **geo)
-    casekit.write_image(tmp_path / "labels.nii.gz", lab, **geo)
     dist = ndimage.distance_transform_edt(lab == 0, sampling=SPACING)
     plan = (dist > plan_margin_mm).astype(np.uint8)
     casekit.write_image(tmp_path / "plan.nii.gz", plan, **geo)
-    casekit.write_yaml(tmp_path / "case.yaml", {
-        "image": "ct.nii.gz", "labels": "labels.nii.gz",
-        "structures": [{"name": "ball", "label": 2, "preservation": 0.5}],
-        "errors": {"sources": [{"type": "gaussian", "sigma_mm": SIGMA, "coupling": "shared"}]},
-        "simulation": {"trials": 200, "validation_trials": trials, "seed": 3}})
-    return tmp_path / "case.yaml", lab == 2, plan.astype(bool)
+    case_file = casekit.shared_gaussian_case(tmp_path, lab, geo, [{"name": "ball", "label": 2, "preservation": 0.5}],
+                                             SIGMA, {"trials": 200, "validation_trials": trials, "seed": 3})
+    return case_file, lab == 2, plan.astype(bool)
 
 
 def run(*args):

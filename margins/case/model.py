@@ -133,25 +133,27 @@ def load_case(path: Path, output: Path | None = None, overrides: dict | None = N
                 raise InputError(src, f"label map {labels_path} holds non-integer values", "labels")
         labels = _on_ct_grid(arr, grid, ct_grid, "label map", src, "labels", notes)
 
-    def mask_of(item, where: str, what: str) -> np.ndarray:
+    def mask_of(item, where: str, what: str, named: str | None = None) -> np.ndarray:
+        """The item's mask; messages name the field as `where` (with the structure's name: `named`)."""
+        said = f"{where} ({named})" if named else where
         if item.label is not None:
             if labels is None:
-                raise InputError(src, "a 'label' needs the case's 'labels' map", f"{where}.label")
+                raise InputError(src, "a 'label' needs the case's 'labels' map", f"{said}.label")
             m = labels == item.label
             if not m.any():
                 present = [int(v) for v in np.unique(labels) if v != 0][:30]
                 raise InputError(src, f"label {item.label} does not occur in the label map "
-                                      f"(present: {present})", f"{where}.label")
+                                      f"(present: {present})", f"{said}.label")
             return m
         fpath = _resolve(base, item.file)
         inputs[f"{where}.file"] = fpath
-        return read_mask(fpath, ct_grid, what, src, f"{where}.file", notes)
+        return read_mask(fpath, ct_grid, what, src, f"{said}.file", notes)
 
     structures = []
     used = {s.label for s in spec.structures if s.label is not None}
     next_label = max(used, default=0) + 1
     for i, s in enumerate(spec.structures):
-        m = mask_of(s, f"structures[{i}]", f"structure '{s.name}'")
+        m = mask_of(s, f"structures[{i}]", f"structure '{s.name}'", s.name)
         if s.label is not None:
             lab = s.label
         else:

@@ -93,7 +93,8 @@ def scanner_report(phantom, scans, sources=None, phantom_source: str = "phantom"
     """JSON-ready scanner statistics of phantom scans.
 
     Keys: scans (each A, p_d, fre_rms_mm after rectification), characteristic_A, A_std (entrywise,
-    ddof 1; zeros for a single scan), p_d_mean, p_d_std, fle_rms_mm (pooled over the scans).
+    ddof 1; None for a single scan: one scan shows no spread), p_d_mean, p_d_std (None likewise),
+    fle_rms_mm (pooled over the scans).
     sources / phantom_source: names of the scans / phantom for error messages."""
     x = np.asarray(phantom, dtype=float)
     sources = list(sources) if sources is not None else [f"scan {i + 1}" for i in range(len(scans))]
@@ -105,8 +106,7 @@ def scanner_report(phantom, scans, sources=None, phantom_source: str = "phantom"
     fits = [fit_scan(x, y, src) for y, src in zip(scans, sources)]
     a_all = np.stack([f.A for f in fits])
     a_c = a_all.mean(axis=0)
-    ddof = 1 if len(fits) > 1 else 0
-    a_std = a_all.std(axis=0, ddof=ddof)
+    spread = len(fits) > 1
     pd = np.array([f.p_d for f in fits])
     xt = x - x.mean(0)
     a_inv = np.linalg.inv(a_c)
@@ -118,9 +118,9 @@ def scanner_report(phantom, scans, sources=None, phantom_source: str = "phantom"
     return {
         "scans": [{"A": f.A.tolist(), "p_d": f.p_d, "fre_rms_mm": e} for f, e in zip(fits, fre)],
         "characteristic_A": a_c.tolist(),
-        "A_std": a_std.tolist(),
+        "A_std": a_all.std(axis=0, ddof=1).tolist() if spread else None,
         "p_d_mean": float(pd.mean()),
-        "p_d_std": float(pd.std(ddof=ddof)),
+        "p_d_std": float(pd.std(ddof=1)) if spread else None,
         "fle_rms_mm": fle_from_fre_rms(fre_pooled, len(x)),
     }
 
@@ -149,7 +149,11 @@ def budget_snippet(rep: dict, phantom: Path, scans: list[Path]) -> str:
 
 
 def write_budget_snippet(rep: dict, phantom: Path, scans: list[Path], path: Path) -> None:
-    """Write `budget_snippet` to `path`; a write error is an InputError naming the file."""
+    """Write `budget_snippet` to `path`; a write error is an InputError naming the file. Refused
+    (nothing written) without a spread: a rectified budget's A_std needs two scans or more."""
+    if rep["A_std"] is None:
+        raise InputError(str(path), f"the scan-to-scan spread (A_std) needs at least 2 scans, {len(scans)} given: "
+                                    "nothing written", "--budget-out")
     try:
         Path(path).write_text(budget_snippet(rep, phantom, scans), encoding="utf-8")
     except OSError as exc:

@@ -101,17 +101,23 @@ def _estimate(case: Case, model, workers: int = 1) -> dict:
     return {"bytes": int(peak), "per_structure": per_structure, "available": available_bytes()}
 
 
+def refusal(est: dict, workers: int = 1) -> str | None:
+    """Why a plan of this estimate is refused (its peak above 90 % of the available memory), with
+    what to do about it; None when it fits."""
+    if est["bytes"] <= 0.9 * est["available"]:
+        return None
+    worst = max(est["per_structure"], key=est["per_structure"].get)
+    return (f"the plan needs about {est['bytes'] / 2**30:.2f} GB of memory but {est['available'] / 2**30:.2f} GB "
+            f"are available (largest: structure '{worst}'); use fewer trials (--trials), fewer validation_trials, "
+            "crop the images to the region of surgery, or `region: target`" + (", or fewer --jobs" if workers > 1 else ""))
+
+
 def guard(case: Case, model, source: str, workers: int = 1) -> dict:
     """Raise InputError with a hint when the estimated peak exceeds 90 % of what is available."""
     est = estimate(case, model, workers)
-    if est["bytes"] > 0.9 * est["available"]:
-        worst = max(est["per_structure"], key=est["per_structure"].get)
-        raise InputError(source, f"the plan needs about {est['bytes'] / 2**30:.2f} GB of memory but "
-                                 f"{est['available'] / 2**30:.2f} GB are available (largest: structure "
-                                 f"'{worst}'); use fewer trials (--trials), fewer validation_trials, "
-                                 "crop the images to the region of surgery, or `region: target`"
-                                 + (", or fewer --jobs" if workers > 1 else ""),
-                         "simulation.trials")
+    why = refusal(est, workers)
+    if why:
+        raise InputError(source, why, "simulation.trials")
     return est
 
 

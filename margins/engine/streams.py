@@ -8,7 +8,9 @@
 
 Stream names: ``rank`` (A, orders the shell by risk), ``stop`` (B, decides stopping),
 ``certify`` round r (C_r, certification; fresh for each round), ``pilot`` (error reach),
-``verify`` (`margin verify`: a plan made elsewhere, independent of every planning decision).
+``verify`` (`margin verify`: a plan made elsewhere, independent of every planning decision;
+`margin trajectory` certifies tunnels on it), ``trajectory-rank`` (ranks a search's entries),
+``trajectory-select`` (compares its finalists).
 """
 
 from __future__ import annotations
@@ -20,7 +22,8 @@ GOLDEN = 0x9E3779B97F4A7C15
 M1 = 0xBF58476D1CE4E5B9
 M2 = 0x94D049BB133111EB
 
-STREAM_CODES = {"rank": 1, "stop": 2, "pilot": 3, "verify": 4, "certify": 1000}
+STREAM_CODES = {"rank": 1, "stop": 2, "pilot": 3, "verify": 4, "trajectory-rank": 5, "trajectory-select": 6,
+                "certify": 1000}
 
 
 def mix64(x: int) -> int:

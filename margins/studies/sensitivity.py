@@ -110,6 +110,11 @@ class ScaledSource(ErrorSource):
         return f"{self.inner.describe()} (x {self.factor:g})"
 
 
+def default_output(case) -> Path:
+    """Where `margin sensitivity` writes without --output: beside the plan's folder, `<name>-sensitivity`."""
+    return case.output.with_name(case.output.name + "-sensitivity")
+
+
 def parse_scales(items: list[str] | None, sources: list[ErrorSource], where: str) -> dict[int, float]:
     """`SOURCE=FACTOR` items -> {budget index: factor}. SOURCE is a source's name, else its type
     (every source of that type)."""

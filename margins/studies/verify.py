@@ -50,11 +50,54 @@ def _closest_mm(mask: np.ndarray, plan: np.ndarray, grid) -> float:
     return d
 
 
+class StructureCheck:
+    """One structure made ready to check plans against: its error reach, crop, trial model and the
+    band of crop voxels (outside it) within the reach - built once for any number of plans (a
+    trajectory search checks hundreds). `drillable` stands in for the structure's own voxels where
+    a robot cannot reach them (`structure_reach`, with `region: target`)."""
+
+    def __init__(self, case, model, structure, drillable: np.ndarray | None = None):
+        st = case.settings
+        self.structure = structure
+        try:
+            self.reach = structure_reach(structure.mask, case.grid, model, st,
+                                         drillable if st.region == "target" else None)
+        except ValueError as exc:
+            from margins.core.exceptions import InputError
+            raise InputError(str(case.path), f"structure '{structure.name}': {exc}", "structures") from None
+        self.crop = make_crop(structure.mask, case.grid, self.reach)
+        self.S = np.ascontiguousarray(structure.mask[self.crop.slices])
+        self.tm = TrialModel(model, self.crop, self.S, case.grid)
+        self.band = ~self.S & (self.tm.sd < self.reach)
+
+    def figures(self, idx: np.ndarray, stream, conf: float, risk: bool = True) -> tuple[dict, np.ndarray | None]:
+        """Preservation figures of drilling the crop voxels `idx` (all in the band) on `stream`, and
+        (with `risk`) the crop-shaped map of each voxel's own share of damaging trials."""
+        n = stream.n_trials
+        failed = self.tm.union_failures(idx, stream) if len(idx) else np.zeros(n, dtype=bool)
+        preserved = int(n - np.count_nonzero(failed))
+        row = preservation_row(preserved, n, self.structure.strictest, conf)
+        row["evaluated_voxels"] = int(len(idx))
+        if not risk:
+            return row, None
+        sub = np.zeros(self.S.shape, dtype=np.float32)
+        if len(idx):
+            sub[tuple(idx.T)] = self.tm.counts(idx, stream) / n
+        row["max_voxel_risk"] = round(float(sub.max()) if len(idx) else 0.0, 6)
+        return row, sub
+
+
+def preservation_row(preserved: int, n: int, level: float, conf: float) -> dict:
+    """Estimate, one-sided lower bound at `conf` and pass against `level` of `preserved` of `n`."""
+    lb = lower_bound(preserved, n, conf)
+    return {"preserved": preserved, "estimate": round(preserved / n, 6), "lower_bound": round(lb, 6),
+            "passed": bool(lb >= level)}
+
+
 def verify_structure(case, model, structure, plan: np.ndarray, n_trials: int) -> tuple[dict, tuple]:
     """(figures, risk map as (crop slices, crop-shaped float32 array)) of one structure."""
-    st = case.settings
     level = structure.strictest
-    conf = st.confidence
+    conf = case.settings.confidence
     mask = structure.mask
     inside = int((plan & mask).sum())
     row = {"name": structure.name, "preservation_target": level, "trials": n_trials,
@@ -64,27 +107,11 @@ def verify_structure(case, model, structure, plan: np.ndarray, n_trials: int) ->
         box = tuple(slice(int(a), int(b) + 1) for a, b in zip(np.argwhere(mask).min(0), np.argwhere(mask).max(0)))
         row.update(preserved=0, estimate=0.0, lower_bound=0.0, passed=False, evaluated_voxels=0, max_voxel_risk=1.0)
         return row, (box, (plan & mask)[box].astype(np.float32))
-    try:
-        reach = structure_reach(mask, case.grid, model, st, plan if st.region == "target" else None)
-    except ValueError as exc:
-        from margins.core.exceptions import InputError
-        raise InputError(str(case.path), f"structure '{structure.name}': {exc}", "structures") from None
-    crop = make_crop(mask, case.grid, reach)
-    S = np.ascontiguousarray(mask[crop.slices])
-    tm = TrialModel(model, crop, S, case.grid)
-    near = plan[crop.slices] & ~S & (tm.sd < reach)
-    idx = np.argwhere(near)
-    stream = model.stream(STREAM, n_trials)
-    failed = tm.union_failures(idx, stream) if len(idx) else np.zeros(n_trials, dtype=bool)
-    counts = tm.counts(idx, stream) if len(idx) else np.zeros(0, dtype=np.int64)
-    sub = np.zeros(S.shape, dtype=np.float32)
-    sub[tuple(idx.T)] = counts / n_trials
-    preserved = int(n_trials - np.count_nonzero(failed))
-    lb = lower_bound(preserved, n_trials, conf)
-    row.update(preserved=preserved, estimate=round(preserved / n_trials, 6), lower_bound=round(lb, 6),
-               passed=bool(lb >= level), evaluated_voxels=int(len(idx)),
-               max_voxel_risk=round(float(sub.max()) if len(idx) else 0.0, 6))
-    return row, (crop.slices, sub)
+    check = StructureCheck(case, model, structure, plan)
+    idx = np.argwhere(plan[check.crop.slices] & check.band)
+    figures, sub = check.figures(idx, model.stream(STREAM, n_trials), conf)
+    row.update(figures)
+    return row, (check.crop.slices, sub)
 
 
 def verify_case(case, plan: np.ndarray, plan_from: str) -> tuple[dict, dict[str, np.ndarray]]:
@@ -151,8 +178,9 @@ def read_plan(case, plan_file, plan_label, source: str, uniform_mm: float | None
     return plan, f"label {plan_label} of {labels}"
 
 
-def write_verification(report: dict, maps: dict, out, grid) -> None:
-    """verify.json and one risk map per structure into `out` (atomically, as the plan's outputs)."""
+def write_verification(report: dict, maps: dict, out, grid, report_name: str = "verify.json", extra=None) -> None:
+    """The report (`report_name`) and one risk map per structure into `out` (atomically, as the plan's
+    outputs); `extra(folder)` writes more files into the same folder first."""
     import json
 
     from margins.io.images import write_image
@@ -163,7 +191,9 @@ def write_verification(report: dict, maps: dict, out, grid) -> None:
             risk[box] = sub
             write_image(tmp / f"risk_{name}.nii.gz", risk, grid,
                         f"share of trials drilling the voxel alone damages {name}")
-        (tmp / "verify.json").write_text(json.dumps(report, indent=2))
+        if extra is not None:
+            extra(tmp)
+        (tmp / report_name).write_text(json.dumps(report, indent=2))
 
 
 def verify_plan(path, plan_file=None, plan_label: int | None = None, output=None, overrides: dict | None = None,
