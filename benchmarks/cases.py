@@ -56,7 +56,6 @@ def _write_image(path: Path, array, spacing, origin) -> None:
 def build_case(name: str, folder: Path) -> tuple[Path | None, str]:
     """Write the case into `folder`; (case file, note) or (None, why it is skipped)."""
     import numpy as np
-    import yaml
     if name == "sphere":
         n, h, radius = 72, 0.25, 3.0
         i = np.indices((n, n, n)) - (n - 1) / 2.0

@@ -42,12 +42,16 @@ def plan(case: Path = CASE,
         parse_scheduler(scheduler)                      # a bad local:N is refused before any work
         c = prepare(case, output, {"trials": trials, "seed": seed, "method": method}, force,
                     1 if scheduler else jobs)
-        for note in c.notes:
+        printed = list(c.notes)
+        for note in printed:
             if not quiet:
                 err.print(f"note: {escape(note)}")
-        with views.progress(out, quiet) as tick:
+        with views.progress(out, quiet, len(c.structures), jobs == 1 and not scheduler, jobs) as tick:
             report = plan_case(c, progress=tick, workers=jobs, scheduler=scheduler).report
         if not quiet:
+            for note in report["notes"]:            # what planning found (a structure at an image face)
+                if note not in printed:
+                    err.print(f"note: {escape(note)}")
             views.summary(out, report, c.output)
     raise typer.Exit(0 if report["all_reached"] else 3)
 

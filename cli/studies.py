@@ -38,7 +38,7 @@ def results_table(title: str, rows: list[dict], params: list[str] | None = None)
                      min_width=min(12, max([len(str(r.get(p, ""))) for r in rows] + [3])))
     t.add_column("status", no_wrap=True, min_width=max(len(r["status"]) for r in rows) if rows else 6)
     t.add_column("structure", no_wrap=True, min_width=min(16, max([len(r.get("structure") or "-") for r in rows] + [5])))
-    for col in ("estimate", "lower\nbound", "ok", "margin\nmm³", "removed\nmm³", "run\ns"):
+    for col in ("estimate", "lower\nbound", "ok", "margin\nmm³", "target\nspared mm³", "run\ns"):
         t.add_column(col, justify="right", no_wrap=True)
     for r in rows:
         cert = r.get("certified")
@@ -46,7 +46,7 @@ def results_table(title: str, rows: list[dict], params: list[str] | None = None)
                  STATUS_STYLE.get(r["status"], r["status"]), escape(r.get("structure") or "-"),
                  _f(r.get("validation_estimate"), ".5f"), _f(r.get("lower_bound"), ".5f"),
                  "-" if cert is None else ("[green]yes[/]" if cert else "[bold red]NO[/]"),
-                 _f(r.get("margin_volume_mm3"), ".2f"), _f(r.get("target_removed_mm3"), ".2f"),
+                 _f(r.get("margin_volume_mm3"), ".2f"), _f(r.get("target_spared_mm3"), ".2f"),
                  _f(r.get("runtime_s"), ".1f")]
         t.add_row(*cells)
     return t

@@ -12,43 +12,68 @@ from rich.table import Table
 
 
 @contextmanager
-def progress(console: Console, quiet: bool):
-    """Yield tick(name, iteration, preservation, level); shows one line per structure."""
+def progress(console: Console, quiet: bool, n_structures: int = 1, sequential: bool = True, workers: int = 1):
+    """Yield tick(name, iteration, preservation, level); shows one line per structure with the time
+    it has taken and about how long it has left, and a line for the whole case
+    (margins.engine.eta)."""
     if quiet:
         yield None
         return
+    from margins.engine.eta import CaseEta, say
+    eta = CaseEta(n_structures, sequential, workers=workers)
     with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[status]}"),
-                  TimeElapsedColumn(), console=console, transient=False) as prog:
+                  TimeElapsedColumn(), TextColumn("{task.fields[left]}"), console=console, transient=False) as prog:
+        case = prog.add_task("case", total=n_structures, status=f"0 of {n_structures} structures done", left="")
         tasks = {}
 
         def tick(name, iteration, preservation, level):
             if name not in tasks:
-                tasks[name] = prog.add_task(name, total=1.0, status="")
-            frac = min(1.0, max(0.0, preservation / level))
-            prog.update(tasks[name], completed=frac,
+                tasks[name] = prog.add_task(name, total=1.0, status="", left="")
+            left, case_left = eta.update(name, preservation, level)
+            for other, t in tasks.items():
+                if other in eta.finished:
+                    prog.update(t, completed=1.0, left="done")
+            prog.update(tasks[name], completed=min(1.0, max(0.0, preservation / level)), left=say(left),
                         status=f"iteration {iteration}: preservation {preservation:.5f} / {level}")
+            prog.update(case, completed=len(eta.finished), left=say(case_left),
+                        status=f"{len(eta.finished)} of {n_structures} structures done")
         yield tick
+        for name in tasks:
+            eta.done(name)
+            prog.update(tasks[name], completed=1.0, left="done")
+        prog.update(case, completed=n_structures, left="done", status=f"{n_structures} of {n_structures} "
+                    "structures done")
+
+
+def figure_table(console: Console, title: str, heads: list[str], rows: list[list[str]]) -> None:
+    """A table whose figures are never cut: side by side when it fits the console, else one
+    stacked block per row (heading: value)."""
+    widths = [max([len(w) for w in heads[i].split()] + [len(r[i]) for r in rows]) for i in range(len(heads))]
+    if sum(w + 3 for w in widths) + 1 <= console.width:
+        t = Table(title=title)
+        for i, (h, w) in enumerate(zip(heads, widths)):
+            t.add_column(h, justify="left" if i == 0 else "right", overflow="fold", width=w)
+        for r in rows:
+            t.add_row(*[escape(c) if c != "NO" else "[bold red]NO[/]" for c in r])
+        console.print(t)
+        return
+    console.print(f"[bold]{title}[/]")
+    for r in rows:
+        console.print(f"[bold]{escape(r[0])}[/]")
+        for h, c in zip(heads[1:], r[1:]):
+            console.print(f"  {escape(h)}: " + ("[bold red]NO[/]" if c == "NO" else escape(c)), soft_wrap=True)
 
 
 def summary(console: Console, report: dict, out: Path) -> None:
-    t = Table(title=f"margin plan: {escape(report['case'])}")
-    t.add_column("structure", no_wrap=True)
-    for col in ("wanted", "certified est.", "lower bound", "ok", "margin mm³", "thickness mm min/med/max",
-                "target vox removed"):
-        t.add_column(col, justify="right")
-    for s in report["structures"]:
-        v = s["validation"] or {}
-        th = s["thickness_mm"]
-        t.add_row(escape(s["name"]), f"{s['preservation_target']}", f"{v.get('estimate', float('nan')):.5f}",
-                  f"{v.get('lower_bound', float('nan')):.5f}",
-                  "[green]yes[/]" if s["certified"] else "[bold red]NO[/]",
-                  f"{s['margin_volume_mm3']:.1f}", f"{th['min']:.2f}/{th['median']:.2f}/{th['max']:.2f}",
-                  f"{s['target_overlap_voxels']}")
-    console.print(t)
-    if "target" in report:
-        tg = report["target"]
-        console.print(f"target: {tg['voxels_before']} -> {tg['voxels_after']} voxels "
-                      f"({tg['removed_mm3']:.2f} mm³ removed)")
+    from margins.outputs import tables
+    figure_table(console, f"margin plan: {escape(report['case'])}", tables.SUMMARY, tables.summary_rows(report))
+    console.print(escape(tables.thickness_note(report)), soft_wrap=True)
+    if tables.target_line(report):
+        console.print(escape(tables.target_line(report)), soft_wrap=True)
+    if tables.level_rows(report):
+        figure_table(console, "nested levels", tables.LEVELS, tables.level_rows(report))
+        for line in tables.penalty_lines(report):
+            console.print(escape(line), soft_wrap=True)
     for s in report["structures"]:
         u = s.get("uniform_margin")
         if u and not u["same_preservation"]:
@@ -57,7 +82,7 @@ def summary(console: Console, report: dict, out: Path) -> None:
             same, eq = u["same_preservation"], u["equal_volume"]
             console.print(f"{escape(s['name'])}: a uniform margin needs {same['thickness_mm']:.2f} mm "
                           f"({same['volume_mm3']:.1f} mm³, {same['target_removed_beyond_ours_mm3']:.1f} mm³ more of the "
-                          f"target); one of this margin's volume ({eq['thickness_mm']:.2f} mm) gives "
+                          f"target left undrilled); one of this margin's volume ({eq['thickness_mm']:.2f} mm) gives "
                           f"{eq['estimate']:.5f}")
     ok = report["all_reached"]
     console.print(("[green]every structure reached its preservation[/]" if ok else

@@ -31,6 +31,11 @@ def prepare(path: Path, output: Path | None = None, overrides: dict | None = Non
     model = error_model(case)
     memory.guard(case, model, str(path), workers)
     case.notes.extend(linearity.check_case(case, model, str(path)))
+    if Path(case.inputs["image"]).is_dir():          # a DICOM series: margins.seg.dcm will reference it
+        from margins.io.dicomseg import series_notes
+        notes, ok = series_notes(Path(case.inputs["image"]), case.grid, str(path))
+        case.notes.extend(notes)
+        case.dicom_series = Path(case.inputs["image"]) if ok else None
     case.calibration = calibration.calibration_rows(case, model)
     case.notes.extend(calibration.calibration_notes(case.calibration, case.budget.calibration, case.budget.source_file))
     return case

@@ -245,15 +245,14 @@ def test_resume_skips_complete_and_replans_partial(tmp_path):
 
 
 def test_tasks_names_and_unit_of_work(tmp_path):
-    a = ck.write_case(tmp_path / "a")          # both named "tiny"
-    b = ck.write_case(tmp_path / "b")
+    a = ck.write_case(tmp_path / "a", extra={"name": ck.DELETE})     # both */case.yaml without a name
+    b = ck.write_case(tmp_path / "b", extra={"name": ck.DELETE})
     c = ck.write_case(tmp_path / "x", extra={"name": "odd name/with slash"})
     tasks, notes = mb.make_tasks([a, b, a, c], tmp_path / "root", trials=500, seed=3)
     assert len(tasks) == 3 and len(notes) == 1 and "more than once" in notes[0]
     names = [t.name for t in tasks]
-    assert len(set(names)) == 3 and all(n.startswith("tiny-") for n in names[:2])
-    assert names[2] == "odd_name_with_slash"
-    assert mb.make_tasks([a, b], tmp_path / "root")[0][0].name == names[0]      # stable across runs
+    assert names == ["a", "b", "odd_name_with_slash"]
+    assert mb.make_tasks([a], tmp_path / "root")[0][0].name == names[0]      # whatever else is in the batch
     t = tasks[0]
     assert t.args() == (str(a.resolve()), str((tmp_path / "root").resolve() / names[0]), 500, 3, False)
     assert all(isinstance(v, (str, int, bool)) for v in t.args())    # only paths and small settings

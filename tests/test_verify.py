@@ -149,7 +149,6 @@ def test_the_uniform_margin_curve_is_the_union_of_the_band_beyond_each_thickness
     comparison on its own band (which also holds the shell's voxels beyond the reach)."""
     from margins.engine.growth import grow
     from margins.engine.trial import TrialModel
-    from margins.engine.region import make_crop
     case_file, S_full, _ = sphere_case(tmp_path, trials=3000)
     case = load_case(case_file)
     model = error_model(case)

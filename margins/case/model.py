@@ -64,6 +64,7 @@ class Case:
     gravity: np.ndarray | None = None             # placement.gravity_direction (image space)
     robot_base_info: dict | None = None           # an anchored base: the surface point, normal, anchor
     calibration: list = field(default_factory=list)   # per structure: the budget's calibration check
+    dicom_series: Path | None = None              # the CT's DICOM series, when margins.seg.dcm can reference it
 
 
 def _resolve(base: Path, value: str) -> Path:
@@ -82,6 +83,44 @@ def _on_ct_grid(array: np.ndarray, grid: Grid, ct: Grid, what: str, source: str,
         return moved
     raise InputError(source, f"{what} is not on the CT's physical grid.\n  CT:    {ct.describe()}\n"
                              f"  {what}: {grid.describe()}", fieldname)
+
+
+def read_labels(path: Path, ct_grid: Grid, source: str, notes: list[str], wanted: set | None = None,
+                ct_frame_of_reference: str = ""):
+    """(the label map on the CT's grid, the DICOM SEG's segments or None) of the case's `labels`:
+    a label image, or a DICOM SEG (margins.io.dicomseg; only the `wanted` segments, by number or
+    label) placed exactly on the CT's grid, its segment numbers the label map's values (the lowest
+    number where segments overlap; each segment keeps its own mask)."""
+    from margins.core.geometry import embed_on_grid
+    from margins.io.dicomseg import SegLabels, is_dicom_seg, read_seg
+    if is_dicom_seg(path):
+        grid, arrays, names = read_seg(path, source, "labels", wanted, ct_frame_of_reference)
+        masks = {}
+        for n, a in arrays.items():
+            m = embed_on_grid(a, grid, ct_grid)
+            if m is None:
+                raise InputError(source, f"DICOM SEG {path} is not on the CT's physical grid.\n  CT:  "
+                                         f"{ct_grid.describe()}\n  SEG: {grid.describe()}", "labels")
+            masks[n] = m
+        label_map = np.zeros(ct_grid.size, dtype=np.uint16)
+        for n in sorted(masks, reverse=True):            # the lowest number wins where segments overlap
+            label_map[masks[n]] = n
+        return label_map, SegLabels(masks, names, Path(path))
+    arr, grid = read_image(path, "label map", f"{source}: labels")
+    if np.issubdtype(arr.dtype, np.floating):
+        if not np.all(np.isfinite(arr)) or np.any(arr != np.round(arr)):
+            raise InputError(source, f"label map {path} holds non-integer values", "labels")
+    return _on_ct_grid(arr, grid, ct_grid, "label map", source, "labels", notes), None
+
+
+def _wanted_segments(spec) -> set:
+    """The label values and segment labels a case names (a DICOM SEG reads only those)."""
+    items = list(spec.structures) + ([spec.target] if spec.target is not None else [])
+    out = {v for it in items for v in (it.label, it.segment) if v is not None}
+    fid = getattr(spec.placement, "fiducials", None) if spec.placement is not None else None
+    if getattr(fid, "label", None) is not None:
+        out.add(fid.label)
+    return out
 
 
 def read_on_grid(fpath: Path, ct_grid: Grid, what: str, source: str, field: str, notes: list[str]) -> np.ndarray:
@@ -123,19 +162,38 @@ def load_case(path: Path, output: Path | None = None, overrides: dict | None = N
             raise InputError(src, f"CT {image_path} has {int(bad.sum())} NaN or infinite voxels "
                                   f"(first at index {tuple(int(v) for v in first)})", "image")
 
-    labels = None
+    labels, seg = None, None
     if spec.labels is not None:
         labels_path = _resolve(base, spec.labels)
-        arr, grid = read_image(labels_path, "label map", f"{src}: labels")
         inputs["labels"] = labels_path
-        if np.issubdtype(arr.dtype, np.floating):
-            if not np.all(np.isfinite(arr)) or np.any(arr != np.round(arr)):
-                raise InputError(src, f"label map {labels_path} holds non-integer values", "labels")
-        labels = _on_ct_grid(arr, grid, ct_grid, "label map", src, "labels", notes)
+        from margins.io.dicomseg import frame_of_reference
+        labels, seg = read_labels(labels_path, ct_grid, src, notes, _wanted_segments(spec),
+                                  frame_of_reference(image_path) if image_path.is_dir() else "")
 
     def mask_of(item, where: str, what: str, named: str | None = None) -> np.ndarray:
         """The item's mask; messages name the field as `where` (with the structure's name: `named`)."""
         said = f"{where} ({named})" if named else where
+        if item.segment is not None:
+            if seg is None:
+                raise InputError(src, "a 'segment' needs a DICOM SEG as the case's 'labels'", f"{said}.segment")
+            if item.segment not in seg.labels:
+                raise InputError(src, f"segment '{item.segment}' is not in the DICOM SEG {seg.path} "
+                                      f"(segments: {', '.join(seg.present())})", f"{said}.segment")
+            numbers = seg.labels[item.segment]
+            if len(numbers) > 1:
+                raise InputError(src, f"segment label '{item.segment}' names segments {numbers} of the DICOM SEG "
+                                      f"{seg.path}: give the one meant as label: N", f"{said}.segment")
+            if not seg.masks[numbers[0]].any():
+                raise InputError(src, f"segment '{item.segment}' of the DICOM SEG {seg.path} is empty",
+                                 f"{said}.segment")
+            return seg.masks[numbers[0]]
+        if item.label is not None and seg is not None:
+            if item.label not in seg.masks:           # (every wanted segment is read: it has none)
+                raise InputError(src, f"segment {item.label} is not in the DICOM SEG {seg.path} "
+                                      f"(segments: {', '.join(seg.present())})", f"{said}.label")
+            if not seg.masks[item.label].any():
+                raise InputError(src, f"segment {item.label} of the DICOM SEG {seg.path} is empty", f"{said}.label")
+            return seg.masks[item.label]
         if item.label is not None:
             if labels is None:
                 raise InputError(src, "a 'label' needs the case's 'labels' map", f"{said}.label")

@@ -26,15 +26,18 @@ Probability = Annotated[float, Field(gt=0.0, lt=1.0)]
 
 
 class VoxelSet(_Strict):
-    """A set of voxels: a value of the case's label map, or a 0/1 mask file on the CT grid."""
+    """A set of voxels: a value of the case's label map (with a DICOM SEG as `labels`: a segment
+    number), a segment of that SEG by its label (`segment`), or a 0/1 mask file on the CT grid."""
 
     label: int | None = Field(default=None, ge=1)
+    segment: str | None = Field(default=None, min_length=1)
     file: str | None = None
 
     @model_validator(mode="after")
     def _one_source(self):
-        if (self.label is None) == (self.file is None):
-            raise ValueError("give exactly one of 'label' (a value of the label map) or 'file' (a 0/1 mask)")
+        if sum(v is not None for v in (self.label, self.segment, self.file)) != 1:
+            raise ValueError("give exactly one of 'label' (a value of the label map, or a DICOM SEG's segment "
+                             "number), 'segment' (a DICOM SEG's segment label) or 'file' (a 0/1 mask)")
         return self
 
 

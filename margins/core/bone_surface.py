@@ -72,7 +72,6 @@ def surface_pose(ct: np.ndarray, grid, anchor_mm, standoff_mm: float, bone_hu: f
         s0 = pts[keep][np.argmax(along[keep] - 1e-6 * across[keep])]
     else:
         s0 = pts[np.argmin(np.linalg.norm(pts - a, axis=1))]
-    d = np.linalg.norm(pts - a, axis=1)
     near = np.linalg.norm(pts - s0, axis=1) <= normal_radius_mm
     if near.sum() < 3:
         raise InputError(source, f"fewer than 3 bone surface voxels within {normal_radius_mm:g} mm of the surface "

@@ -120,3 +120,25 @@ def reorient_to(array: np.ndarray, source: Grid, target: Grid, tol: float = 1e-4
                      tuple(float(source.spacing[perm[b]]) for b in range(3)),
                      tuple(float(v) for v in origin), tuple(float(v) for v in new_dir.ravel()))
     return out if candidate.matches(target, tol) else None
+
+
+def embed_on_grid(array: np.ndarray, source: Grid, target: Grid, tol: float = 1e-4):
+    """`array` on `source`, a box of `target`'s voxels stored in any axis order and direction (a
+    DICOM SEG that holds only the slices with segment voxels), placed exactly on the whole
+    `target` grid (zeros elsewhere); None when `source` is not such a box."""
+    n = np.asarray(source.size)
+    corners = np.array([[a, b, c] for a in (0, n[0] - 1) for b in (0, n[1] - 1) for c in (0, n[2] - 1)], float)
+    idx = target.physical_to_index(source.index_to_physical(corners))
+    if not np.allclose(idx, np.rint(idx), atol=tol * 10):
+        return None
+    idx = np.rint(idx).astype(int)
+    lo, hi = idx.min(0), idx.max(0) + 1
+    if np.any(lo < 0) or np.any(hi > np.asarray(target.size)):
+        return None
+    sub = target.sub_grid(lo, hi)
+    moved = array if source.matches(sub, tol) else reorient_to(array, source, sub, tol)
+    if moved is None:
+        return None
+    out = np.zeros(target.size, dtype=array.dtype)
+    out[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] = moved
+    return out

@@ -89,9 +89,18 @@ class StructurePlan:
 
     @property
     def penalty(self) -> float:
-        """Haidegger's penalty eta = sum_k w_k P(level k violated), from the independent estimates."""
-        return float(sum(w * (1.0 - lv.validation.estimate)
-                         for w, lv in zip(self.structure.weights, self.result.level_results) if lv.validation))
+        """Haidegger's penalty eta = sum_k w_k P(level k violated), from the independent estimates.
+        A level not grown (an inner level failed) has the margin of the last one grown, so it is
+        violated at least as often: it counts with that level's estimate (eta then a lower bound;
+        the report says so)."""
+        est = [lv.validation.estimate if lv.validation else None for lv in self.result.level_results]
+        last = next((e for e in reversed(est) if e is not None), None)
+        eta = 0.0
+        for k, w in enumerate(self.structure.weights):
+            e = est[k] if k < len(est) and est[k] is not None else last
+            if e is not None:
+                eta += w * (1.0 - e)
+        return float(eta)
 
 
 @dataclass(eq=False)

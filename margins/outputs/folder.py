@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import shutil
 import signal
+import tempfile
 import uuid
 from contextlib import contextmanager
 from pathlib import Path
@@ -29,6 +30,25 @@ def check_output_folder(out: Path, inputs: dict, force: bool, source: str) -> No
         raise InputError(source, f"output {out} exists and is not a folder", "output")
     if out.exists() and any(out.iterdir()) and not force:
         raise InputError(source, f"output folder {out} is not empty (use --force to replace it)", "output")
+    check_writable(out, source)
+
+
+def check_writable(out: Path, source: str) -> None:
+    """Refuse, before any work, an output folder that cannot be made: its nearest existing
+    ancestor is not a folder, or a probe folder cannot be created in it (permissions, a read-only
+    file system)."""
+    out = Path(os.path.abspath(out))            # not resolved: atomic_folder writes beside a symlink, not its target
+    anc = out.parent
+    while not anc.exists() and anc != anc.parent:
+        anc = anc.parent
+    if not anc.is_dir():
+        raise InputError(source, f"cannot write the outputs to {out}: {anc} is a file, not a folder", "output")
+    try:
+        probe = Path(tempfile.mkdtemp(prefix=".margin-probe-", dir=anc))
+    except OSError as exc:
+        raise InputError(source, f"cannot write the outputs to {out}: {anc} is not writable "
+                                 f"({exc.strerror or exc})", "output") from None
+    probe.rmdir()
 
 
 def temp_folder(out: Path) -> Path:

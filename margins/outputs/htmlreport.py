@@ -22,17 +22,15 @@ structure:
 
 from __future__ import annotations
 
-import base64
 import html
-import io
 from pathlib import Path
 
 import numpy as np
 
-from . import viewers
+from . import tables, viewers
+from .figures import img_tag, new_figure, png_bytes
 from .paragraphs import structure_paragraphs
 
-FIG_DPI = 90
 VIEW_PAD_MM = 3.0
 
 
@@ -100,17 +98,6 @@ class LPSView:
 
 # --- figures ---------------------------------------------------------------------------------
 
-def _figure(w, h):
-    from matplotlib.figure import Figure
-    return Figure(figsize=(w, h), dpi=FIG_DPI)
-
-
-def png_bytes(fig) -> bytes:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=FIG_DPI)
-    return buf.getvalue()
-
-
 def _rgba_overlay(layers: list[tuple[np.ndarray, tuple, float]]) -> np.ndarray:
     """Compose (mask 2-D, rgb, alpha) layers, later ones on top, into one RGBA image."""
     shape = layers[0][0].shape
@@ -124,7 +111,7 @@ def _rgba_overlay(layers: list[tuple[np.ndarray, tuple, float]]) -> np.ndarray:
     return out
 
 
-def slices_figure(plan, sp, view: LPSView, ct_l: np.ndarray, masks_l: list, window) -> bytes:
+def slices_figure(plan, sp, view: LPSView, ct_l: np.ndarray, masks_l: list, window):
     """Axial, coronal and sagittal slices through structure `sp` (arrays already in LPS order)."""
     s = sp.structure
     mine = view(s.mask)
@@ -145,7 +132,7 @@ def slices_figure(plan, sp, view: LPSView, ct_l: np.ndarray, masks_l: list, wind
              ("sagittal", lambda v: v[cx, lo[1]:hi[1], lo[2]:hi[2]].T, 1, 2, False)]
     letters = {0: ("R", "L"), 1: ("A", "P"), 2: ("I", "S")}
     names = {0: "x", 1: "y", 2: "z"}
-    fig = _figure(13.5, 5.0)
+    fig = new_figure(13.5, 5.0)
     shown: set[str] = {s.name, viewers.margin_name(s.name)}
     widths = [(hi[h] - lo[h]) * view.spacing[h] for _, _, h, _, _ in views]
     heights = [(hi[v] - lo[v]) * view.spacing[v] for _, _, _, v, _ in views]
@@ -185,11 +172,11 @@ def slices_figure(plan, sp, view: LPSView, ct_l: np.ndarray, masks_l: list, wind
     handles = [Patch(color=rgb, label=name) for _, rgb, _, name in masks_l[::-1] if name in shown]
     fig.legend(handles=handles, loc="upper center", ncol=min(len(handles), 6), fontsize=8, frameon=False,
                bbox_to_anchor=(0.5, 1.0))
-    return png_bytes(fig)
+    return fig
 
 
-def thickness_figure(sp) -> bytes:
-    fig = _figure(5.2, 3.4)
+def thickness_figure(sp):
+    fig = new_figure(5.2, 3.4)
     ax = fig.add_subplot(1, 1, 1)
     t = np.asarray(sp.thickness_values, dtype=float)
     colour = viewers.margin_colour(sp.structure.index)
@@ -206,10 +193,10 @@ def thickness_figure(sp) -> bytes:
     ax.set_title(f"{sp.structure.name}: thickness ({len(t)} shell voxels)", fontsize=10)
     ax.tick_params(labelsize=8)
     fig.subplots_adjust(left=0.14, right=0.97, bottom=0.15, top=0.9)   # fixed: no second draw
-    return png_bytes(fig)
+    return fig
 
 
-def convergence_figure(sp, trials: int) -> bytes:
+def convergence_figure(sp, trials: int):
     r = sp.result
     hist = r.history
     eps = 0.5 / max(trials, 1)
@@ -217,7 +204,7 @@ def convergence_figure(sp, trials: int) -> bytes:
     def clip(v):
         return float(np.clip(v, eps, 1 - eps))
 
-    fig = _figure(5.8, 3.4)
+    fig = new_figure(5.8, 4.4)
     ax = fig.add_subplot(1, 1, 1)
     it = [h["iteration"] for h in hist]
     analytic = r.method == "analytic"
@@ -265,9 +252,10 @@ def convergence_figure(sp, trials: int) -> bytes:
     ax.set_ylabel("preservation", fontsize=9)
     ax.set_title(f"{sp.structure.name}: convergence ({r.stop_reason})", fontsize=10)
     ax.tick_params(labelsize=7)
-    ax.legend(fontsize=7, loc="lower right")
-    fig.subplots_adjust(left=0.17, right=0.97, bottom=0.15, top=0.9)   # fixed: no second draw
-    return png_bytes(fig)
+    # below the axes, never over the curve (issue 18, item 7)
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.4, -0.16), ncol=1, frameon=False)
+    fig.subplots_adjust(left=0.17, right=0.97, bottom=0.4, top=0.92)   # fixed: no second draw
+    return fig
 
 
 def _cov(row) -> np.ndarray:
@@ -276,9 +264,9 @@ def _cov(row) -> np.ndarray:
     return (axes.T * std ** 2) @ axes
 
 
-def error_figure(sp) -> bytes:
+def error_figure(sp):
     rows = sp.error_sources
-    fig = _figure(13.5, 3.4)
+    fig = new_figure(13.5, 3.4)
     gs = fig.add_gridspec(1, 4, width_ratios=[1.6, 1, 1, 1], left=0.05, right=0.99, bottom=0.16,
                           top=0.86, wspace=0.35)
     ax = fig.add_subplot(gs[0, 0])
@@ -320,7 +308,7 @@ def error_figure(sp) -> bytes:
         ax.tick_params(labelsize=7)
         if j == 2:
             ax.legend(fontsize=6, loc="upper right")
-    return png_bytes(fig)
+    return fig
 
 
 # --- page ------------------------------------------------------------------------------------
@@ -332,10 +320,8 @@ border:1px solid #555;vertical-align:middle;margin-right:0.3em}.no{color:#b00;fo
 .row{display:flex;flex-wrap:wrap;gap:1em}.note{color:#555;font-size:0.9em}section{margin-top:2em}"""
 
 
-def _img(data: bytes, structure: str, kind: str, alt: str) -> str:
-    b64 = base64.b64encode(data).decode("ascii")
-    return (f'<img data-structure="{html.escape(structure)}" data-kind="{kind}" alt="{html.escape(alt)}" '
-            f'src="data:image/png;base64,{b64}">')
+def _img(fig, structure: str, kind: str, alt: str) -> str:
+    return img_tag(png_bytes(fig), alt, f'data-structure="{html.escape(structure)}" data-kind="{kind}" ')
 
 
 def _swatch(rgb) -> str:
@@ -348,28 +334,24 @@ def _f(v, fmt="{:.5f}"):
 
 
 def summary_table(report: dict, plan) -> str:
+    """The summary (and the nested levels, with their penalties) of margins.outputs.tables, each
+    structure with its viewer colour."""
     e = html.escape
-    rows = ["<table><tr><th>structure</th><th>wanted</th><th>certified estimate</th><th>lower bound</th>"
-            "<th>certified</th><th>margin mm³</th><th>thickness min / median / max mm</th>"
-            "<th>target removed mm³</th><th>iterations</th></tr>"]
-    by_name = {p.structure.name: p for p in plan.structures}
-    for s in report["structures"]:
-        v = s["validation"] or {}
-        t = s["thickness_mm"]
-        idx = by_name[s["name"]].structure.index
-        ok = "yes" if s["certified"] else '<span class="no">NO</span>'
-        rows.append(f"<tr><td>{_swatch(viewers.structure_colour(idx))}{e(s['name'])}</td>"
-                    f"<td>{s['preservation_target']}</td><td>{_f(v.get('estimate'))}</td>"
-                    f"<td>{_f(v.get('lower_bound'))}</td><td>{ok}</td><td>{s['margin_volume_mm3']:.2f}</td>"
-                    f"<td>{t['min']:.2f} / {t['median']:.2f} / {t['max']:.2f}</td>"
-                    f"<td>{s['target_overlap_mm3']:.2f}</td><td>{s['iterations']}</td></tr>")
-    rows.append("</table>")
-    out = "\n".join(rows)
-    if "target" in report:
-        t = report["target"]
-        out += (f"<p>{_swatch(viewers.TARGET_COLOUR)}Target: {t['voxels_before']} voxels before, "
-                f"{t['voxels_after']} after; {t['removed_voxels']} voxels ({t['removed_mm3']:.2f} mm³) "
-                "removed by the structures and margins.</p>")
+    colour = {p.structure.name: viewers.structure_colour(p.structure.index) for p in plan.structures}
+
+    def table(heads, rows):
+        out = ["<table><tr>" + "".join(f"<th>{e(h)}</th>" for h in heads) + "</tr>"]
+        for r in rows:
+            cells = [f"{_swatch(colour[r[0]])}{e(r[0])}"] + [
+                '<span class="no">NO</span>' if c == "NO" else e(c) for c in r[1:]]
+            out.append("<tr>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
+        return "\n".join(out + ["</table>"])
+    out = table(tables.SUMMARY, tables.summary_rows(report)) + f"<p>{e(tables.thickness_note(report))}</p>"
+    if tables.target_line(report):
+        out += f"<p>{_swatch(viewers.TARGET_COLOUR)}{e(tables.target_line(report))}</p>"
+    if tables.level_rows(report):
+        out += "<h3>Nested levels</h3>" + table(tables.LEVELS, tables.level_rows(report))
+        out += "".join(f"<p>{e(line)}</p>" for line in tables.penalty_lines(report))
     return out
 
 

@@ -11,7 +11,9 @@ from margins import __version__
 from margins.engine.plan import PlanResult
 from margins.io.digest import sha256_of
 
-LIBRARIES = ("numpy", "scipy", "SimpleITK", "nibabel", "numba", "pydantic", "typer", "PyYAML")
+from . import tables
+
+LIBRARIES = ("numpy", "scipy", "SimpleITK", "nibabel", "numba", "pydantic", "typer", "PyYAML", "pydicom", "highdicom")
 
 
 def library_versions() -> dict:
@@ -57,6 +59,7 @@ def structure_entry(plan, case, settings) -> dict:
         "margin_voxels": margin_voxels,
         "margin_volume_mm3": _r(margin_voxels * vv, 3),
         "thickness_mm": _thickness(plan.thickness_values),
+        "thickness_map_mm": _thickness(plan.thickness_map[plan.margin]),
         "target_overlap_voxels": overlap,
         "target_overlap_mm3": _r(overlap * vv, 3),
         "iterations": r.iterations,
@@ -68,13 +71,46 @@ def structure_entry(plan, case, settings) -> dict:
         "error_sources": [_rounded(row) for row in plan.error_sources],
         "calibration": next((c for c in case.calibration if c["structure"] == s.name), None),
         "uniform_margin": r.uniform,
+        "extruded_faces": extruded_faces(s.mask, case.grid),
         "history": [_rounded(h, 6) for h in r.history],
     }
     if len(s.levels) > 1:
-        entry["levels"] = [_level_entry(lv, plan, k, vv) for k, lv in enumerate(r.level_results)]
+        grown = len(r.level_results)
+        entry["levels"] = [_level_entry(lv, plan, k, vv) for k, lv in enumerate(r.level_results)] + [
+            {"level": k + 1, "preservation_target": lvl, "grown": False, "certified": False}
+            for k, lvl in enumerate(s.levels) if k >= grown]
+        entry["shown_level"] = r.last.level            # the level the structure's summary figures are of
         entry["penalty"] = {"weights": list(s.weights), "eta": _r(plan.penalty, 8),
-                            "definition": "sum_k w_k (1 - independent estimate of level k)  (H 25)"}
+                            "definition": "sum_k w_k (1 - independent estimate of level k)  (Haidegger 2019, eq. 25)",
+                            "levels_not_grown": [k + 1 for k in range(grown, len(s.levels))]}
     return entry
+
+
+FACE_NAMES = {(0, 1): "left", (0, -1): "right", (1, 1): "posterior", (1, -1): "anterior", (2, 1): "superior",
+              (2, -1): "inferior"}
+
+
+def extruded_faces(mask: np.ndarray, grid) -> list[str]:
+    """The image faces a structure touches (issue 18, item 15): the planner takes it to continue
+    straight beyond them (docs/method.md 2.9). Each named by its outward direction in the patient
+    (LPS: +x left, +y posterior, +z superior) and its index plane."""
+    out = []
+    D = grid.direction_matrix
+    for a, ax in enumerate("ijk"):
+        for end, sign in ((0, -1), (mask.shape[a] - 1, 1)):
+            if np.take(mask, end, axis=a).any():
+                n = sign * D[:, a]
+                b = int(np.argmax(np.abs(n)))
+                out.append(f"{FACE_NAMES[(b, 1 if n[b] > 0 else -1)]} ({ax} = {end})")
+    return out
+
+
+def extrusion_notes(rep: dict) -> list[str]:
+    """One note per structure that touches an image face."""
+    return [f"{s['name']} touches the image's {' and '.join(s['extruded_faces'])} face"
+            f"{'s' if len(s['extruded_faces']) > 1 else ''}: the plan takes it to continue straight beyond the field "
+            "of view there (the label map extruded); check that the anatomy does" for s in rep["structures"]
+            if s.get("extruded_faces")]
 
 
 def _validation(v) -> dict | None:
@@ -92,7 +128,7 @@ def _thickness(t) -> dict:
 
 def _level_entry(lv, plan, k: int, vv: float) -> dict:
     n = int(lv.margin.sum())
-    return {"level": k + 1, "preservation_target": lv.level, "preservation_estimate": _r(lv.in_sample_stop),
+    return {"level": k + 1, "grown": True, "preservation_target": lv.level, "preservation_estimate": _r(lv.in_sample_stop),
             "validation": _validation(lv.validation), "certified": lv.certified,
             "certification_rounds": lv.certification_rounds, "margin_voxels": n,
             "margin_volume_mm3": _r(n * vv, 3), "thickness_mm": _thickness(plan.level_thickness[k]),
@@ -115,6 +151,7 @@ def build_report(plan: PlanResult) -> dict:
         "libraries": library_versions(),
         "runtime_s": round(plan.runtime_s, 3),
     }
+    rep["notes"] += extrusion_notes(rep)
     if plan.target_trimmed is not None:
         before = int(case.target.sum())
         after = int(plan.target_trimmed.sum())
@@ -126,22 +163,14 @@ def build_report(plan: PlanResult) -> dict:
 def markdown(rep: dict) -> str:
     lines = [f"# Margin plan: {rep['case']}", "",
              f"margin {rep['version']}, seed {rep['seed']}, {rep['trials']} trials per decision stream. "
-             f"Every structure reached its preservation: **{'yes' if rep['all_reached'] else 'NO'}**.", "",
-             "| structure | wanted | in-sample | independent (lower bound) | certified | margin mm³ "
-             "| thickness min / median / max mm | target removed mm³ | iterations |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    for s in rep["structures"]:
-        v = s["validation"]
-        ind = f"{v['estimate']:.5f} ({v['lower_bound']:.5f}, n={v['trials']})" if v else "-"
-        t = s["thickness_mm"]
-        lines.append(f"| {s['name']} | {s['preservation_target']} | {s['preservation_estimate']:.5f} | {ind} | "
-                     f"{'yes' if s['certified'] else '**no**'} | {s['margin_volume_mm3']:.2f} | "
-                     f"{t['min']:.2f} / {t['median']:.2f} / {t['max']:.2f} | {s['target_overlap_mm3']:.2f} | "
-                     f"{s['iterations']} |")
-    if "target" in rep:
-        t = rep["target"]
-        lines += ["", f"Target: {t['voxels_before']} voxels before, {t['voxels_after']} after; "
-                      f"{t['removed_voxels']} voxels ({t['removed_mm3']:.2f} mm³) removed by the margins."]
+             f"Every structure reached its preservation: **{'yes' if rep['all_reached'] else 'NO'}**.", ""]
+    lines += tables.markdown_table(tables.SUMMARY, tables.summary_rows(rep))
+    lines += ["", tables.thickness_note(rep)]
+    if tables.target_line(rep):
+        lines += ["", tables.target_line(rep)]
+    if tables.level_rows(rep):
+        lines += ["", "## Nested levels", ""] + tables.markdown_table(tables.LEVELS, tables.level_rows(rep))
+        lines += [""] + [f"- {line}" for line in tables.penalty_lines(rep)]
     lines += ["", "## Error sources at each structure (RMS displacement, mm)", ""]
     for s in rep["structures"]:
         cells = ", ".join(f"{e['name']} {e['rms_mm']:.3f}" for e in s["error_sources"]) or \
@@ -158,7 +187,7 @@ def markdown(rep: dict) -> str:
                   "The same certification trials, a uniform margin (every drillable voxel within a Euclidean "
                   "distance of the structure kept):", "",
                   "| structure | this margin mm³ | uniform margin for the same certified preservation | "
-                  "target it removes beyond this margin mm³ | a uniform margin of this margin's volume |",
+                  "target it spares (leaves undrilled) beyond this margin mm³ | a uniform margin of this margin's volume |",
                   "|---|---|---|---|---|"]
         for s in rep["structures"]:
             u = s.get("uniform_margin")

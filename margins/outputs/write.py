@@ -10,6 +10,7 @@ import numpy as np
 from margins.engine.plan import PlanResult
 from margins.io.images import write_image
 
+from .dicomseg import dicom_seg_bytes
 from .folder import atomic_folder
 from .htmlreport import write_html_report
 from .report import build_report, markdown
@@ -22,11 +23,17 @@ def write_outputs(plan: PlanResult, out: Path) -> dict:
     case = plan.case
     grid = case.grid
     report = build_report(plan)
+    try:                                          # before the reports: a failure is one of their notes
+        seg = dicom_seg_bytes(plan, report)
+    except Exception as exc:                      # highdicom's checks of a series prepare could not foresee
+        seg = None
+        report["notes"].append(f"margins.seg.dcm is not written: {type(exc).__name__}: {str(exc)[:300]}")
     with atomic_folder(out) as tmp:
         for p in plan.structures:
             n = p.structure.name
             write_image(tmp / f"margin_{n}.nii.gz", p.margin.astype(np.uint8), grid, f"margin of {n}")
-            write_image(tmp / f"thickness_{n}.nii.gz", p.thickness_map, grid, f"margin thickness mm {n}")
+            write_image(tmp / f"thickness_{n}.nii.gz", p.thickness_map, grid,
+                        f"mm: thickness at the nearest voxel bounding margin {n}")
             if p.level_map is not None:
                 write_image(tmp / f"margin_{n}_levels.nii.gz", p.level_map, grid,
                             f"nested levels of {n}: 1 = inner (least strict)")
@@ -40,5 +47,7 @@ def write_outputs(plan: PlanResult, out: Path) -> dict:
         (tmp / "report.md").write_text(markdown(report))
         write_html_report(plan, report, tmp / "report.html")
         write_viewer_files(plan, tmp)
+        if seg is not None:                             # the CT is a DICOM series
+            (tmp / "margins.seg.dcm").write_bytes(seg)
     plan.report = report
     return report

@@ -5,12 +5,10 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import re
 import time
-from collections import Counter
 from pathlib import Path
 from typing import Callable, Iterable
 
@@ -32,21 +30,34 @@ def safe_name(name: str) -> str:
 
 
 def declared_name(path: Path) -> str:
-    """The case's name (its `name:` or the file stem), read without loading any image."""
+    """The case's folder name in a batch, read without loading any image: its `name:`, else its
+    file stem - for a file named case.yaml (several */case.yaml) its folder's name."""
     try:
         data = load_yaml(path, "case file")
     except InputError:
         data = None
     name = data.get("name") if isinstance(data, dict) else None
-    return safe_name(name if isinstance(name, str) and name else Path(path).stem)
+    if isinstance(name, str) and name:
+        return safe_name(name)
+    p = Path(path)
+    return safe_name(p.parent.name if p.stem.lower() == "case" and p.parent.name else p.stem)
 
 
 def output_names(paths: list[Path]) -> list[str]:
-    """Folder name per case: its name, or name-<8 hex of its path's hash> where names collide."""
-    names = [declared_name(p) for p in paths]
-    counts = Counter(names)
-    return [n if counts[n] == 1 else f"{n}-{hashlib.sha256(str(Path(p).resolve()).encode()).hexdigest()[:8]}"
-            for n, p in zip(names, paths)]
+    """Folder name per case, a function of the case alone (issue 18, item 5: never of what else
+    is in the batch, and the same wherever the tree is moved): `declared_name`. Two cases whose
+    names differ only in letter case or not at all are refused (InputError naming both; case-
+    insensitive file systems), before any work."""
+    out, seen = [], {}
+    for p in paths:
+        name = declared_name(p)
+        key = name.casefold()
+        if key in seen:
+            raise InputError(str(p), f"its output folder '{name}' is also {seen[key]}'s: cases of one batch need "
+                                     "names of their own (give one a `name:`)", "name")
+        seen[key] = str(p)
+        out.append(name)
+    return out
 
 
 def make_tasks(cases: Iterable[Path], root: Path, trials=None, seed=None, redo=False) -> tuple[list[Task], list[str]]:
@@ -76,7 +87,7 @@ def exit_code(results: list[dict]) -> int:
 # --- tables -----------------------------------------------------------------------------------
 
 BATCH_COLUMNS = ["case", "status", "structure", "preservation_target", "validation_estimate", "lower_bound",
-                 "certified", "margin_voxels", "margin_volume_mm3", "target_removed_mm3", "runtime_s",
+                 "certified", "margin_voxels", "margin_volume_mm3", "target_spared_mm3", "target_removed_mm3", "runtime_s",
                  "wall_s", "output", "case_file", "message"]
 
 
@@ -95,9 +106,9 @@ def table_rows(results: list[dict], extra: Callable[[dict], dict] | None = None)
             mid = ({"structure": s["name"], "preservation_target": s["preservation_target"],
                     "validation_estimate": s["estimate"], "lower_bound": s["lower_bound"],
                     "certified": s["certified"], "margin_voxels": s["margin_voxels"],
-                    "margin_volume_mm3": s["margin_volume_mm3"]} if s else
-                   {k: None for k in ("structure", "preservation_target", "validation_estimate", "lower_bound",
-                                      "certified", "margin_voxels", "margin_volume_mm3")})
+                    "margin_volume_mm3": s["margin_volume_mm3"], "target_spared_mm3": s.get("target_spared_mm3")}
+                   if s else {k: None for k in ("structure", "preservation_target", "validation_estimate", "lower_bound",
+                                                "certified", "margin_voxels", "margin_volume_mm3", "target_spared_mm3")})
             rows.append({**head, **mid, **tail})
     return rows
 

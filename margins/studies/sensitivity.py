@@ -21,9 +21,7 @@ displacement multiplied by FACTOR (`ScaledSource`), in every variant.
 
 from __future__ import annotations
 
-import base64
 import html
-import io
 import json
 import math
 import time
@@ -36,6 +34,7 @@ from errormodels.base import ErrorSource, PointTerm
 from margins.core.exceptions import InputError, suggest
 from margins.engine.errormodel import ErrorModel
 from margins.engine.plan import run_plan
+from margins.outputs.figures import img_tag, png_bytes
 from margins.outputs.folder import atomic_folder, check_output_folder
 
 DEFAULT_TRIALS = 5000
@@ -279,19 +278,14 @@ def ranked_rows(result: dict, structure: str) -> list[dict]:
              "change_mm3": round(r["margin_volume_mm3"] - ref_v, 4)} for v, r in rows]
 
 
-def _png(fig) -> str:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90)
-    return base64.b64encode(buf.getvalue()).decode("ascii")
-
-
-def chart_png(result: dict) -> str:
-    """Grouped bars: margin volume per structure and variant; and the effect of each source."""
-    from matplotlib.figure import Figure
+def chart(result: dict):
+    """Grouped bars: margin volume per structure and variant; and the effect of each source, its
+    two bars side by side (issue 18, item 7: neither hides the other)."""
+    from margins.outputs.figures import new_figure
     var = result["variants"]
     structures = [r["structure"] for r in var[0]["structures"]]
-    fig = Figure(figsize=(12, 3.8), dpi=90)
-    gs = fig.add_gridspec(1, 2, width_ratios=[2.2, 1], left=0.06, right=0.99, bottom=0.16, top=0.9, wspace=0.3)
+    fig = new_figure(12, 4.4)
+    gs = fig.add_gridspec(1, 2, width_ratios=[2.2, 1], left=0.06, right=0.99, bottom=0.27, top=0.92, wspace=0.3)
     ax = fig.add_subplot(gs[0, 0])
     import matplotlib
     cmap = matplotlib.colormaps["tab20"]
@@ -311,15 +305,17 @@ def chart_png(result: dict) -> str:
     ax.tick_params(labelsize=8)
     ax2 = fig.add_subplot(gs[0, 1])
     eff = result["effects"]
-    ax2.barh([e["source"] for e in eff][::-1], [e["drop_when_removed_mm3"] for e in eff][::-1],
-             color="tab:red", label="drop when removed")
-    ax2.barh([e["source"] for e in eff][::-1], [e["alone_margin_mm3"] for e in eff][::-1], height=0.35,
-             color="tab:blue", label="margin alone")
+    y = np.arange(len(eff))[::-1]
+    ax2.barh(y + 0.19, [e["drop_when_removed_mm3"] for e in eff], height=0.36, color="tab:red",
+             label="drop when removed")
+    ax2.barh(y - 0.19, [e["alone_margin_mm3"] for e in eff], height=0.36, color="tab:blue", label="margin alone")
+    ax2.set_yticks(y)
+    ax2.set_yticklabels([e["source"] for e in eff])
     ax2.set_xlabel("total margin volume (mm³)", fontsize=9)
     ax2.set_title(f"effect of each source (dominant: {result['dominant_source']})", fontsize=10)
-    ax2.legend(fontsize=7)
+    ax2.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=2, frameon=False)   # over no bar
     ax2.tick_params(labelsize=8)
-    return _png(fig)
+    return fig
 
 
 def render_html(result: dict) -> str:
@@ -333,7 +329,7 @@ def render_html(result: dict) -> str:
              f"<p>Dominant error source: <b>{e(str(result['dominant_source']))}</b> (largest drop in total "
              f"margin volume when removed). {result['trials']} decision trials per stream per variant, seed "
              f"{result['seed']}, certification {'on' if result['certify'] else 'off'}.</p>",
-             f"<img alt='sensitivity chart' src='data:image/png;base64,{chart_png(result)}'>",
+             img_tag(png_bytes(chart(result)), "sensitivity chart"),
              "<h2>Sources, ranked by effect</h2><table><tr><th>rank</th><th>source</th><th>type</th>"
              "<th>scale</th><th>drop when removed mm³</th><th>share</th><th>margin alone mm³</th></tr>"]
     for r in result["effects"]:

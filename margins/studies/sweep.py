@@ -354,5 +354,5 @@ def plot_sweep(doc: dict, path: Path) -> None:
     for idx in range(n, nrows * ncols):
         axes[idx // ncols][idx % ncols].set_visible(False)
     tmp = Path(path).with_name(f".{Path(path).name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
+    fig.savefig(tmp, dpi=220)           # 2x: sharp on high-density screens
     tmp.replace(path)

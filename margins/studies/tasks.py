@@ -57,7 +57,7 @@ def summarise(report: dict) -> dict:
                            "estimate": v.get("estimate"), "lower_bound": v.get("lower_bound"),
                            "validation_trials": v.get("trials"), "certified": bool(s.get("certified")),
                            "margin_voxels": s["margin_voxels"], "margin_volume_mm3": s["margin_volume_mm3"],
-                           "target_overlap_mm3": s.get("target_overlap_mm3")})
+                           "target_spared_mm3": s.get("target_overlap_mm3") if "target" in report else None})
     target = report.get("target") or {}
     return {"case": report.get("case"), "reached": bool(report.get("all_reached")),
             "structures": structures, "target_removed_voxels": target.get("removed_voxels"),

@@ -148,7 +148,7 @@ def read_plan(case, plan_file, plan_label, source: str, uniform_mm: float | None
     before any work."""
     from pathlib import Path
 
-    from margins.case.model import read_mask, read_on_grid
+    from margins.case.model import read_labels, read_mask
     from margins.core.exceptions import InputError
     if sum(v is not None for v in (plan_file, plan_label, uniform_mm)) != 1:
         raise InputError(source, "give the plan as --plan FILE (a 0/1 mask on the CT's grid), --plan-label N "
@@ -171,8 +171,8 @@ def read_plan(case, plan_file, plan_label, source: str, uniform_mm: float | None
     labels = case.inputs.get("labels")
     if labels is None:
         raise InputError(source, "--plan-label needs the case's 'labels' map", "--plan-label")
-    arr = read_on_grid(labels, case.grid, "label map", source, "labels", [])
-    plan = arr == plan_label
+    arr, seg = read_labels(labels, case.grid, source, [], {plan_label})
+    plan = seg.masks.get(plan_label, np.zeros(case.grid.size, bool)) if seg is not None else arr == plan_label
     if not plan.any():
         raise InputError(source, f"label {plan_label} does not occur in the label map {labels}", "--plan-label")
     return plan, f"label {plan_label} of {labels}"
