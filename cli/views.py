@@ -202,7 +202,7 @@ def trajectory_tables(console: Console, report: dict) -> None:
                     "clearance mm"):
             t.add_column(col, justify="left" if col.startswith(("entry", "worst")) else "right", no_wrap=True)
         for d in sr["finalists_ranked"]:
-            worst = max(d["structures"], key=lambda r: (1 - r["lower_bound"]) / (1 - r["preservation_target"]))
+            worst = next(r for r in d["structures"] if r["name"] == d["worst_structure"])
             t.add_row(str(d["rank"]), _xyz(d["entry_mm"]) + (" (given)" if d["given_entry"] else ""),
                       f"{d['risk_share']:.3f}", "[green]yes[/]" if d["all_passed"] else "[bold red]NO[/]",
                       escape(worst["name"]), f"{worst['lower_bound']:.5f}", f"{d['min_clearance_mm']:.2f}")

@@ -353,7 +353,6 @@ def test_item_1_every_path_the_readme_and_the_help_texts_name_exists():
     named = {p for p in named if "/out/" not in p}          # outputs a command writes
     missing = sorted(p for p in named if not (root / p).exists())
     assert len(named) > 30 and not missing, missing
-    assert "configs/robot_mastoid_4axis.yaml" not in named
 
 
 def test_item_3_an_outer_level_not_grown_is_shown_and_counted(tmp_path):

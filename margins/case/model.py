@@ -139,6 +139,17 @@ def read_mask(fpath: Path, ct_grid: Grid, what: str, source: str, field: str, no
     return m
 
 
+def _default_output(spec: CaseSpec, path: Path) -> Path:
+    return _resolve(path.parent, spec.output) if spec.output else path.parent / "out" / (spec.name or path.stem)
+
+
+def case_output(path: Path) -> Path:
+    """The case's own output folder, from its file alone (no image read): for commands whose
+    default output sits beside it (`<case output>-verify`, `-trajectory`)."""
+    path = Path(path)
+    return _default_output(validate(CaseSpec, load_yaml(path, "case file"), str(path)), path)
+
+
 def load_case(path: Path, output: Path | None = None, overrides: dict | None = None) -> Case:
     """Validate the case file and everything it names; load images. Writes nothing.
 
@@ -250,7 +261,6 @@ def load_case(path: Path, output: Path | None = None, overrides: dict | None = N
     if settings.region == "target" and target is None:
         raise InputError(src, "region 'target' needs a 'target' in the case", "simulation.region")
     name = spec.name or path.stem
-    out = output if output is not None else (_resolve(base, spec.output) if spec.output
-                                             else base / "out" / name)
+    out = output if output is not None else _default_output(spec, path)
     return Case(path, spec, name, ct_grid, ct, structures, target, budget, settings, Path(out), notes, inputs,
                 fiducials, robot_base, gravity, robot_base_info)

@@ -78,7 +78,7 @@ def surface_entries(ct: np.ndarray, grid, entry, target, radius_mm: float, step_
     """(N, 3) entry candidates (mm) on the outer bone surface within `radius_mm` of `entry`
     (module docstring), ordered by distance from `entry`; possibly empty."""
     entry, target = np.asarray(entry, dtype=float), np.asarray(target, dtype=float)
-    u, e1, e2 = across_frame(entry - target)
+    _, e1, e2 = across_frame(entry - target)
     box = tunnel_box(grid, entry, entry, radius_mm + max(grid.spacing))
     if box is None:
         return np.zeros((0, 3))

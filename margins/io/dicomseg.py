@@ -63,7 +63,8 @@ def series_instances(folder: Path, grid: Grid, source: str = "",
                 filled.add(f"{key} (from the file meta header's {meta})")
         for key in ("StudyInstanceUID", "SeriesInstanceUID"):
             if not str(ds.get(key, "")):
-                setattr(ds, key, generate_uid(entropy_srcs=[str(ds.get("FrameOfReferenceUID", "")), str(Path(folder).resolve()), key]))
+                scan = str(ds.get("FrameOfReferenceUID", "")) or str(Path(folder).resolve())   # the scan, wherever kept
+                setattr(ds, key, generate_uid(entropy_srcs=[scan, key]))
                 filled.add(f"{key} (derived from the frame of reference)")
         idx = grid.physical_to_index(np.asarray(ds.ImagePositionPatient, dtype=float)[None])[0]
         k = int(np.rint(idx[2]))

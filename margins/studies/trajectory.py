@@ -47,7 +47,8 @@ class TunnelChecker:
         self.within = within_radius(radius, case.grid)
         self.checks = [StructureCheck(case, model, s, case.target) for s in case.structures]
         g = case.grid
-        self.voxels = [g.index_to_physical(np.argwhere(s.mask).astype(float)) for s in case.structures]
+        self.voxel_idx = [np.argwhere(s.mask) for s in case.structures]
+        self.voxels = [g.index_to_physical(i.astype(float)) for i in self.voxel_idx]
         self.band_idx = [np.argwhere(c.band) for c in self.checks]
         self.band_pts = [g.index_to_physical((i + c.crop.lo).astype(float)) for i, c in zip(self.band_idx, self.checks)]
         self.reach_out = float(np.linalg.norm(np.asarray(g.size) * np.asarray(g.spacing)))
@@ -76,10 +77,12 @@ class TunnelChecker:
         out = entry + (entry - target) / np.linalg.norm(entry - target) * self.reach_out
         conf = self.case.settings.confidence
         rows, maps = [], {}
-        for s, c, vox, bidx, bpts in zip(self.case.structures, self.checks, self.voxels, self.band_idx, self.band_pts):
+        for s, c, vidx, vox, bidx, bpts in zip(self.case.structures, self.checks, self.voxel_idx, self.voxels,
+                                               self.band_idx, self.band_pts):
             n = trials_of(s.strictest)
             d = segment_distance(vox, entry, target)
-            inside = int(np.count_nonzero(d <= self.within))
+            cut = d <= self.within
+            inside = int(np.count_nonzero(cut))
             shaft = int(np.count_nonzero(segment_distance(vox, entry, out) <= self.within))
             row = {"name": s.name, "preservation_target": s.strictest, "trials": n, "confidence": conf,
                    "tunnel_voxels_inside": inside, "shaft_voxels_inside": shaft,
@@ -88,19 +91,18 @@ class TunnelChecker:
                 row.update(preserved=0, estimate=0.0, lower_bound=0.0, passed=False, evaluated_voxels=0,
                            **({"max_voxel_risk": 1.0} if risk else {}))
                 sub = np.zeros(c.S.shape, dtype=np.float32)
-                own = np.argwhere(c.S)
-                sel = segment_distance(self.case.grid.index_to_physical(own + c.crop.lo), entry, target) <= self.within
-                sub[tuple(own[sel].T)] = 1.0
+                sub[tuple((vidx[cut] - c.crop.lo).T)] = 1.0          # the structure's voxels the tunnel cuts
             else:
                 idx = bidx[segment_distance(bpts, entry, target) <= self.within]
                 figures, sub = c.figures(idx, self.stream(stream_name, n), conf, risk)
                 row.update(figures)
             rows.append(row)
             maps[s.name] = (c.crop.slices, sub)
-        share = max(((1 - r["lower_bound"]) / (1 - r["preservation_target"]) for r in rows), default=0.0)
+        share = risk_share(rows, "lower_bound")
         doc = {"entry_mm": [float(v) for v in entry], "target_mm": [float(v) for v in target],
                "length_mm": round(float(np.linalg.norm(target - entry)), 4), "stream": stream_name,
                "risk_share": round(float(share), 6), "all_passed": all(r["passed"] for r in rows),
+               "worst_structure": max(rows, key=lambda r: risk_share([r], "lower_bound"))["name"] if rows else None,
                "min_clearance_mm": min((r["wall_clearance_mm"] for r in rows), default=None), "structures": rows}
         return (doc, maps) if risk else doc
 
@@ -111,11 +113,15 @@ def within_radius(radius: float, grid) -> float:
     return float(radius) + 1e-3 * min(grid.spacing)
 
 
+def risk_share(rows: list[dict], key: str) -> float:
+    """The worst structure's (1 - figure) / (1 - wanted preservation): <= 1 when every one passes."""
+    return max(((1 - r[key]) / (1 - r["preservation_target"]) for r in rows), default=0.0)
+
+
 def _rank_key(doc: dict, by: str) -> tuple:
-    if by == "estimate":        # the ranking stage: the risk share of the point estimates
-        share = max(((1 - r["estimate"]) / (1 - r["preservation_target"]) for r in doc["structures"]), default=0.0)
-    else:
-        share = doc["risk_share"]
+    """Smaller risk share first (of the point estimates when ranking, of the bounds after), ties to
+    the larger smallest clearance."""
+    share = risk_share(doc["structures"], "estimate") if by == "estimate" else doc["risk_share"]
     return (share, -(doc["min_clearance_mm"] if doc["min_clearance_mm"] is not None else 0.0))
 
 
@@ -204,7 +210,7 @@ def run_trajectory(path, entry: str, target: str, diameter: float, points_file=N
     choice) certified on `verify` and written; returns the report."""
     from pathlib import Path
 
-    from margins.case.model import load_case
+    from margins.case.model import case_output
     from margins.outputs.folder import check_output_folder
     from margins.service import prepare
     path, src = Path(path), str(path)
@@ -212,13 +218,14 @@ def run_trajectory(path, entry: str, target: str, diameter: float, points_file=N
     names = read_named_points(points_file)
     a = parse_point(entry, names, src, "--entry")
     b = parse_point(target, names, src, "--target")
-    first = load_case(path, overrides=overrides)
-    burr = first.settings.burr_radius_mm
     if output is None:
-        output = first.output.parent / f"{first.output.name}-trajectory"
+        base = case_output(path)
+        output = base.parent / f"{base.name}-trajectory"
     if points_file is not None:          # --force must not replace the folder that holds the points
         check_output_folder(Path(output), {"--points": Path(points_file)}, True, src)
-    case = prepare(path, Path(output), {**(overrides or {}), "burr_radius_mm": 0.0}, force)
+    case = prepare(path, Path(output), overrides, force)
+    burr = case.settings.burr_radius_mm     # the tunnel holds the drill's radius: the hit test adds none
+    case.settings = case.settings.merged(src, burr_radius_mm=0.0)
     a = check_inside(case.grid, a, src, "--entry")
     b = check_inside(case.grid, b, src, "--target")
     if np.linalg.norm(b - a) < min(case.grid.spacing):
