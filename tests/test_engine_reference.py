@@ -23,13 +23,16 @@ def reference_margin(mask, grid, model, level, st: Settings, crop, reach):
     """docs/method.md section 2 written out plainly: every iteration re-simulates the whole
     drillable band (every voxel outside S u M within the reach, and every shell voxel so far).
 
-    Same random numbers as the engine (shared draws per stream, per-point draws by voxel id), its
-    own displacement (the sources' exact model), its own cell distance and cell lookup."""
+    Same random numbers as the engine (shared draws per stream, per-point draws by voxel id and
+    the voxel's exceedance level on the stream), its own displacement (the sources' exact model),
+    its own cell distance and cell lookup."""
     S = mask[crop.slices]
     cg = crop.grid
     sdf = synth.cell_sdf(S, cg.spacing)
     st_el = ndimage.generate_binary_structure(3, {6: 1, 18: 2, 26: 3}[st.connectivity])
     streams_ = {name: model.stream(name, st.trials) for name in ("rank", "stop")}
+
+    levels = TrialModel(model, crop, S, grid)       # only the draws' arrangement: each voxel's level
 
     def failures(vox, stream):
         """(P, T) damage for the voxels `vox` (crop indices)."""
@@ -37,6 +40,8 @@ def reference_margin(mask, grid, model, level, st: Settings, crop, reach):
         vids = grid.linear_ids(vox + crop.lo)
         theta_cols = 0
         e = np.zeros((stream.n_trials, len(vox), 3))
+        xi = point_draws(vids, np.arange(stream.n_trials), model.fam, model.colkey, stream.key,
+                         levels=levels.levels(vox, stream))
         col = 0
         for src in model.sources:
             th = stream.theta[:, theta_cols:theta_cols + src.shared_dim]
@@ -44,8 +49,7 @@ def reference_margin(mask, grid, model, level, st: Settings, crop, reach):
             xis = []
             for term in src.point_terms(pts):
                 d = term.L.shape[2]
-                xis.append(point_draws(vids, np.arange(stream.n_trials), model.fam[col:col + d],
-                                       model.colkey[col:col + d], stream.key))
+                xis.append(xi[:, :, col:col + d])
                 col += d
             e += src.exact_displacement(pts, th, xis)
         q = vox[None, :, :] + e @ np.linalg.inv(cg.index_to_physical_matrix).T
@@ -81,11 +85,14 @@ def mixed_case():
 
 @pytest.mark.parametrize("prefix", [None, 40])
 def test_engine_equals_full_resimulation(mixed_case, monkeypatch, prefix):
-    """Identical to the reference; also when stream B starts on a 40-trial prefix (the upper
-    bound from a prefix only ever rules out stopping, so no decision changes), and without
-    culling (which changes no boolean)."""
+    """The plain algorithm (A on all its trials, one step per iteration) is identical to the
+    reference; also when stream B starts on a 40-trial prefix (the upper bound from a prefix only
+    ever rules out stopping, so no decision changes), and without culling (which changes no
+    boolean)."""
     grid, mask, model = mixed_case
-    st = Settings(trials=600, seed=11, add_fraction=0.1, certify=False, max_iterations=60)
+    # the plain algorithm: every shell voxel ranked on all of A's trials, one step per iteration
+    st = Settings(trials=600, seed=11, add_fraction=0.1, certify=False, max_iterations=60,
+                  adaptive_ranking=False, layered_growth=False)
     if prefix:
         monkeypatch.setattr(MonteCarloScorer, "FIRST_PREFIX", prefix)
     res = grow("m", mask, grid, model, [0.95], st)
@@ -169,9 +176,9 @@ def test_an_undergrown_margin_is_not_certified(mixed_case):
     tm = TrialModel(model, full.crop, full.structure, grid)
     occ = full.structure | full.margin
     band = np.argwhere(~occ & (tm.sd < full.reach_mm) | _shell_ever(full))
-    again = certify(tm, band, v.trials, v.round, v.round, 0.99, 0.95)
+    again = certify(tm, band, v.trials, v.round, v.round, 0.99, 0.95)[0]
     assert again == v
-    other = certify(tm, band, v.trials, v.round + 7, v.round, 0.99, 0.95)
+    other = certify(tm, band, v.trials, v.round + 7, v.round, 0.99, 0.95)[0]
     assert other.preserved != v.preserved
 
 

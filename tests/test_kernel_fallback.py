@@ -8,11 +8,16 @@ import pytest
 from scipy import stats
 
 from errormodels.base import mount_transfer
+from margins.engine import draws as D
+from margins.engine import hashing as H
 from margins.engine import kernel as K
 from margins.engine import streams
 from margins.case.settings import Settings
 from margins.engine.cells import signed_distance
-from margins.engine.culling import Candidates, all_trials, point_parts
+from margins.engine.bounds import point_parts
+from margins.engine.culling import Candidates, all_trials
+from margins.engine.draws import NormalSlots
+from margins.engine.hashing import voxel_keys
 from margins.engine.growth import grow
 
 from . import synth
@@ -55,17 +60,32 @@ def kernel_case(seed=0, T=1300, extrude=((True, False), (False, False), (False, 
                 spacing=spacing, extrude=np.array(extrude, dtype=bool))
 
 
-def run(case, kernel, shortcut=False, subset=None, **over):
+def flagged(case, levels, pick):
+    """Candidates of the (voxel, trial) pairs `pick` at exceedance `levels`, the exceedances
+    flagged as the selection flags them (trial numbers from case['trial0'])."""
+    slots = NormalSlots(case["fam"], case["colkey"])
+    vkey = voxel_keys(case["vids"], case["skey"])
+    T = pick.shape[1]
+    full = all_trials(len(pick), (0, T), levels, slots, vkey, case["trial0"])
+    if full.flag.size:
+        flag = full.flag.reshape(len(pick), T)[pick]
+    else:
+        flag = np.zeros(int(pick.sum()), np.uint8)
+    return Candidates(pick.sum(1).astype(np.int64), np.concatenate([[0], np.cumsum(pick.sum(1))[:-1]]),
+                      np.nonzero(pick)[1].astype(np.int32), np.asarray(levels, np.int64), flag)
+
+
+def run(case, kernel, shortcut=False, subset=None, levels=None, **over):
     """Damage (P, T); with `subset` only those (voxel, trial) pairs are candidates (the rest
-    False). Every output mode is checked against the pairs on the way."""
+    False), at exceedance `levels` (default 0: every pair drawn plainly). Every output mode is
+    checked against the pairs on the way."""
     c = {**case, **over}
     P, T = len(c["idx"]), len(c["theta"])
-    if subset is None:
+    if subset is None and levels is None:
         cands, pick = all_trials(P, (0, T)), np.ones((P, T), bool)
     else:
-        pick = subset
-        cands = Candidates(pick.sum(1).astype(np.int64), np.concatenate([[0], np.cumsum(pick.sum(1))[:-1]]),
-                           np.nonzero(pick)[1].astype(np.int32))
+        pick = np.ones((P, T), bool) if subset is None else subset
+        cands = flagged(c, np.zeros(P, np.int64) if levels is None else levels, pick)
     bounds = None
     mount = c.get("mount")
     if shortcut:
@@ -108,11 +128,11 @@ def mount_case(seed=7, T=900):
     return case
 
 
-def displaced(case):
+def displaced(case, levels=None):
     """Continuous crop indices of every (voxel, trial), from the documented linear form (and a
     mount term's A^T S_k A F u, written out independently)."""
     xi = K.point_draws(case["vids"], np.arange(len(case["theta"])), case["fam"], case["colkey"],
-                       case["skey"])
+                       case["skey"], levels=levels)
     e = np.einsum("pim,tm->pti", case["Gi"], case["theta"]) + np.einsum("pid,tpd->pti", case["Li"], xi)
     if "mount_ref" in case:
         A, S, F, minv = case["mount_ref"]
@@ -141,6 +161,33 @@ def test_numpy_fallback_gives_bit_identical_damage(seed, zero):
     other = run(case, "numpy", extrude=~case["extrude"])
     assert not np.array_equal(a, other)
     assert np.array_equal(run(case, "numba", extrude=~case["extrude"], shortcut=True), other)
+
+
+def test_exceedance_levels_bit_identical_in_both_kernels_and_the_draws():
+    """Voxels at several exceedance levels (0: plain; 2: a quarter of the trials exceed; 12; 40):
+    numba with and without early decisions and numpy agree on every pair, also on a scattered
+    subset, and the damage is the cell membership of the tip displaced by point_draws at the same
+    levels."""
+    case = kernel_case(6, zero_thresh=True)
+    P = len(case["idx"])
+    levels = np.array([0, 2, 3, 12, 40])[np.arange(P) % 5]
+    a = run(case, "numba", levels=levels)
+    assert 0.05 < a.mean() < 0.95
+    assert np.array_equal(a, run(case, "numpy", levels=levels))
+    assert np.array_equal(a, run(case, "numba", shortcut=True, levels=levels))
+    subset = np.random.default_rng(3).random(a.shape) < 0.4
+    assert np.array_equal(run(case, "numba", shortcut=True, levels=levels, subset=subset), a & subset)
+    q = displaced(case, levels)
+    ext = case["extrude"]
+    n = np.array(case["sd"].shape) - 1
+    for ax in range(3):
+        if ext[ax, 0]:
+            q[..., ax] = np.maximum(q[..., ax], 0.0)
+        if ext[ax, 1]:
+            q[..., ax] = np.minimum(q[..., ax], n[ax])
+    assert np.array_equal(a, synth.in_cells(case["cells"].astype(bool), q))
+    # the level changes the draws (not their law): another arrangement gives other booleans
+    assert not np.array_equal(a, run(case, "numba", levels=np.full(P, 7)))
 
 
 def test_mount_term_bit_identical_in_both_kernels_and_the_documented_form():
@@ -232,9 +279,10 @@ def test_point_draws_are_bit_identical_in_both_kernels():
     fam = np.array([NORMAL, UNIFORM, SIGN, SPHERE, SPHERE, SPHERE, NORMAL])
     vids = np.arange(40, dtype=np.uint64) * np.uint64(977)
     trials = np.arange(5, 2005)
-    a = K.point_draws(vids, trials, fam, keys(7), 99, kernel="numba")
-    b = K.point_draws(vids, trials, fam, keys(7), 99, kernel="numpy")
-    assert np.array_equal(bits(a), bits(b))
+    for levels in (None, np.array([0, 2, 7, 40])[np.arange(40) % 4]):
+        a = K.point_draws(vids, trials, fam, keys(7), 99, kernel="numba", levels=levels)
+        b = K.point_draws(vids, trials, fam, keys(7), 99, kernel="numpy", levels=levels)
+        assert np.array_equal(bits(a), bits(b))
 
 
 def test_engine_with_numpy_kernel_equals_numba(monkeypatch):
@@ -261,45 +309,122 @@ def test_log_sin_cos_are_within_an_ulp_or_two_of_libm():
     u = (rng.integers(0, 2 ** 52, 200_000, dtype=np.uint64).astype(np.float64) + 0.5) * 2.0 ** -52
     u[:1000] = (np.arange(1000) + 0.5) * 2.0 ** -52                 # the far tail
     u[1000:2000] = 1.0 - (np.arange(1000) + 0.5) * 2.0 ** -52       # next to 1
-    assert ulps(K._log01_np(u), np.log(u)) <= 2
+    assert ulps(H._log01_np(u), np.log(u)) <= 2
     a = rng.uniform(0, math.pi / 4, 200_000)
-    assert ulps(K._sin_kernel(a), np.sin(a)) <= 2
-    assert ulps(K._cos_kernel(a), np.cos(a)) <= 2
-    h = K._mix_np(np.arange(200_000, dtype=np.uint64))
-    c, s = K._cos_sin_np(h)
+    assert ulps(H._sin_kernel(a), np.sin(a)) <= 2
+    assert ulps(H._cos_kernel(a), np.cos(a)) <= 2
+    h = H._mix_np(np.arange(200_000, dtype=np.uint64))
+    c, s = H._cos_sin_np(h)
     w = ((h >> np.uint64(11)).astype(np.float64) + 0.5) * 2.0 ** -53   # the same angle, in floats
     assert np.max(np.abs(c - np.cos(2 * np.pi * w))) < 2e-15
     assert np.max(np.abs(s - np.sin(2 * np.pi * w))) < 2e-15
 
 
 # --- statistical quality of the draws --------------------------------------------------------------
+LEVELS = (0, 2, 5, 12, 40)
+
+
 @pytest.fixture(scope="module")
 def many():
-    """1.2e7 draws of each family: 4 normal columns, 3000 voxels, 1000 trials, and the others."""
+    """1.2e7 draws of each family: 4 normal columns, 3000 voxels at exceedance levels 0, 2, 5, 12
+    and 40 in turn, 1000 trials, and the others."""
     fam = np.array([NORMAL, NORMAL, NORMAL, NORMAL, UNIFORM, SIGN, SPHERE, SPHERE, SPHERE])
     vids = np.arange(3000, dtype=np.uint64) * np.uint64(7919) + np.uint64(11)
-    return K.point_draws(vids, np.arange(1000), fam, keys(len(fam), 2), streams.stream_key(1, "stop"))
+    levels = np.array(LEVELS)[np.arange(3000) % len(LEVELS)]
+    return K.point_draws(vids, np.arange(1000), fam, keys(len(fam), 2), streams.stream_key(1, "stop"), levels=levels)
 
 
-def test_normals_moments_ks_and_tails(many):
-    z = many[..., :4]
-    flat = z.ravel()
+def _check_standard_normal(flat):
     n = flat.size
-    assert n >= 12_000_000
     assert abs(flat.mean()) < 5 / math.sqrt(n)
     assert abs(flat.var() - 1) < 5 * math.sqrt(2 / n)
     assert abs(stats.skew(flat)) < 5 * math.sqrt(6 / n)
     assert abs(stats.kurtosis(flat)) < 5 * math.sqrt(24 / n)
     assert stats.kstest(flat[:1_000_000], "norm").pvalue > 1e-3
-    assert stats.kstest(z[..., 3].ravel()[:1_000_000], "norm").pvalue > 1e-3
     for c in (3.0, 4.0, 5.0):
         p = 2 * stats.norm.sf(c)
         k = int((np.abs(flat) > c).sum())
         assert abs(k - n * p) < 4.5 * math.sqrt(n * p * (1 - p)) + 1, (c, k, n * p)
-    # one-sided tails are symmetric
-    k_hi, k_lo = int((flat > 3.5).sum()), int((flat < -3.5).sum())
+    k_hi, k_lo = int((flat > 3.5).sum()), int((flat < -3.5).sum())      # one-sided tails symmetric
     assert abs(k_hi - k_lo) < 4.5 * math.sqrt(k_hi + k_lo)
-    assert np.abs(flat).max() < 8.7                    # the Box-Muller bound with 52-bit uniforms
+
+
+def test_normals_moments_ks_and_tails(many):
+    """Exactly standard normal at every exceedance level: each level's columns alone, every column
+    alone, and the radius |z|^2 of the four columns (chi-square, 4 degrees of freedom)."""
+    z = many[..., :4]
+    flat = z.ravel()
+    assert flat.size >= 12_000_000
+    _check_standard_normal(flat)
+    for j, level in enumerate(LEVELS):
+        _check_standard_normal(z[:, j::len(LEVELS)].ravel())
+        r2 = (z[:, j::len(LEVELS)] ** 2).sum(-1).ravel()
+        assert stats.kstest(r2[:1_000_000], stats.chi2(4).cdf).pvalue > 1e-3, level
+        far = stats.chi2.isf(1e-3, 4)
+        k, n, p = int((r2 > far).sum()), r2.size, 1e-3
+        assert abs(k - n * p) < 4.5 * math.sqrt(n * p), (level, k, n * p)
+    assert stats.kstest(z[..., 3].ravel()[:1_000_000], "norm").pvalue > 1e-3
+    assert np.abs(flat).max() < 15.0                   # the transforms' bound with 52-bit uniforms
+
+
+def test_exceedances_are_a_bernoulli_process_at_the_level_rate():
+    """A voxel's exceedance trials: the rate p_j of its level, geometric gaps, the same trials
+    whatever window is asked for, and other trials for other voxels."""
+    slots = D.NormalSlots(np.array([NORMAL, NORMAL, NORMAL]), keys(3))
+    vkey = H.voxel_keys(np.arange(2000, dtype=np.uint64), 5)
+    for level in (2, 6, 10):
+        p = slots.ladder.p[level]
+        assert p == pytest.approx(2.0 ** -level, rel=1e-9)
+        assert stats.gamma(slots.m).sf(slots.ladder.s[level]) == pytest.approx(p, rel=1e-9)
+        ptr, exc = D.exceedances(vkey, np.full(2000, level), 20000, slots)
+        n = 2000 * 20000
+        assert abs(len(exc) - n * p) < 4.5 * math.sqrt(n * p * (1 - p))
+        # gaps before each voxel's first exceedances: geometric, P(gap > g) = (1 - p)^g
+        gaps = np.concatenate([np.diff(np.concatenate([[-1], exc[ptr[i]:ptr[i + 1]]]))[:3] for i in range(2000)])
+        for g in (int(0.5 / p), int(1 / p), int(2 / p)):
+            q = (1 - p) ** g
+            k = int((gaps > g).sum())
+            assert abs(k - len(gaps) * q) < 4.5 * math.sqrt(len(gaps) * q * (1 - q)), (level, g)
+        ptr_np, exc_np = D.exceedances(vkey[:50], np.full(50, level), 20000, slots, kernel="numpy")
+        assert np.array_equal(exc_np, exc[:ptr[50]]) and np.array_equal(ptr_np, ptr[:51])
+    short = D.exceedances(vkey, np.full(2000, 6), 7000, slots)
+    long_ = D.exceedances(vkey, np.full(2000, 6), 20000, slots)
+    for i in (0, 7, 1999):
+        a = short[1][short[0][i]:short[0][i + 1]]
+        b = long_[1][long_[0][i]:long_[0][i + 1]]
+        assert np.array_equal(a, b[b < 7000])
+    assert not np.array_equal(long_[1][long_[0][0]:long_[0][1]], long_[1][long_[0][1]:long_[0][2]])
+
+
+def test_pairs_above_and_below_their_level_have_the_conditional_laws():
+    """Per kind: an exceedance's S = sum of its slots' exponentials is Gamma(m) conditioned above
+    the level's threshold (drawn from the tail without rejection), a pair below it Gamma(m)
+    conditioned below (drawn by rejection), and the split of S into the slots is uniform."""
+    for n_normal in (1, 3, 4, 7):
+        slots = D.NormalSlots(np.full(n_normal, NORMAL), keys(n_normal, 4))
+        m = slots.m
+        base = H._mix_np(np.arange(400_000, dtype=np.uint64) * np.uint64(31) + np.uint64(9))
+        for level in (2, 8, 30):
+            s0 = slots.ladder.s[level]
+            lev = np.full(len(base), level)
+            S1, E1 = D.slot_sums_np(base, np.ones(len(base), np.int64), lev, slots)
+            S2, E2 = D.slot_sums_np(base, np.full(len(base), 2), lev, slots)
+            assert (S1 > s0).all() and (S2 <= s0).all()
+            g = stats.gamma(m)
+            tail = lambda x: 1.0 - g.sf(x) / g.sf(s0)                        # noqa: E731
+            below = lambda x: g.cdf(x) / g.cdf(s0)                           # noqa: E731
+            assert stats.kstest(S1[:200_000], tail).pvalue > 1e-3, (n_normal, level)
+            assert stats.kstest(S2[:200_000], below).pvalue > 1e-3, (n_normal, level)
+            if m > 1:           # the first slot's share of S: Beta(1, m - 1), independent of S
+                share = E1[0] / S1
+                assert stats.kstest(share[:200_000], stats.beta(1, m - 1).cdf).pvalue > 1e-3
+                assert abs(np.corrcoef(share, S1)[0, 1]) < 5 / math.sqrt(len(S1))
+            # the numba kernel draws the same numbers
+            E = np.zeros((max(m, 1), 1))
+            for i in range(0, len(base), 40_000):
+                for kind, S in ((1, S1), (2, S2)):
+                    assert D.slot_sum(base[i], kind, s0, slots.ladder.cumw[level], m, slots.ky, slots.kg, slots.kmix,
+                                      E, 0) == S[i]
 
 
 def test_uniform_sign_and_sphere(many):

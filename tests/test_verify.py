@@ -161,8 +161,17 @@ def test_the_uniform_margin_curve_is_the_union_of_the_band_beyond_each_thickness
     band = np.argwhere((tm.sd < res.reach_mm) & ~res.structure)
     dist = ndimage.distance_transform_edt(~res.structure, sampling=SPACING)[tuple(band.T)]
     from margins.engine import uniform
+    bins = uniform.distance_bins(res.structure, SPACING)
     mine = uniform.comparison(tm, band, res.last.margin, res.structure, None, stream, 0.5,
-                              res.last.validation.confidence, case.grid.voxel_volume_mm3)
+                              res.last.validation.confidence, case.grid.voxel_volume_mm3, bins)
+    # fused into the certification's pass: the band outside the margin evaluated once (its
+    # worst failing shell per trial), the same comparison
+    outside = band[~res.last.margin[tuple(band.T)]]
+    worst = tm.worst(outside, stream, bins[tuple(outside.T)])
+    assert np.array_equal(worst > 0, tm.union_failures(outside, stream))
+    fused = uniform.comparison(tm, band, res.last.margin, res.structure, None, stream, 0.5,
+                               res.last.validation.confidence, case.grid.voxel_volume_mm3, bins, worst)
+    assert fused == mine
     curve = {mm: p for mm, p in mine["curve"]}
     assert min(curve) <= 0.3 and max(curve) >= 0.9        # scanned from the whole band down past the level
     for mm in (0.3, 0.4, 0.6):

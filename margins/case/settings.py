@@ -36,6 +36,8 @@ class Settings(BaseModel):
     confidence: float = Field(default=0.95, ge=0.5, lt=1.0)   # of the certification's lower bound
     method: Literal["monte_carlo", "analytic"] = "monte_carlo"
     compare_uniform: bool = True           # the report's uniform-margin comparison (margins.engine.uniform)
+    adaptive_ranking: bool = True          # rank on a prefix of stream A far from the level (montecarlo)
+    layered_growth: bool = True            # voxels that surely fail too often join at once (growth)
 
     def validation_count(self, level: float) -> int:
         """Independent trials for certification. Default: 50 / (1 - P*), which certifies a margin

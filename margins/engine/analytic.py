@@ -56,7 +56,7 @@ from scipy.stats import chi2
 
 from errormodels.base import MOUNT, NORMAL, SIGN, SPHERE, UNIFORM
 
-from .montecarlo import BandScorer
+from .montecarlo import SURE_FACTOR, BandScorer
 from .whitened import nearest_cell_scan, box_distance2
 
 FAMILY_VARIANCE = {NORMAL: 1.0, UNIFORM: 1.0 / 3.0, SIGN: 1.0, SPHERE: 1.0 / 3.0, MOUNT: 1.0 / 3.0}
@@ -349,6 +349,14 @@ class AnalyticScorer(BandScorer):
 
     def in_sample_rank(self, shell) -> float:
         return self.preservation
+
+    rank_trials = None            # it ranks on no trials
+
+    def sure(self, flat: np.ndarray, level: float) -> np.ndarray:
+        """Shell voxels whose own risk exceeds SURE_FACTOR (1 - P*): the band's preservation is
+        at most 1 - risk of any shell voxel (rho <= its whitened distance, the product <= its own
+        factor), so such a voxel joins the margin in the plain algorithm too."""
+        return self.risk_v[np.asarray(flat, dtype=np.int64)] > SURE_FACTOR * (1.0 - level)
 
     def ready(self, level: float, n_valid: int) -> bool:
         return self.passes(self.preservation, level, n_valid)

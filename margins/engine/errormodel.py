@@ -27,19 +27,12 @@ class Stream:
     theta: np.ndarray       # (T, m) shared parameters of every source, concatenated
     thresh: np.ndarray      # (T,) burr radius + boundary shift
     key: int                # per-point stream key
-    trial0: int = 0         # index of the first trial (a window of a longer stream)
+    trial0: int = 0         # the trial number of its first trial (0: a whole stream)
     mount: np.ndarray | None = None    # (T, 36) each trial's mount compliance S_k, row-major; (T, 0) none
 
     def __post_init__(self):
         if self.mount is None:
             self.mount = np.zeros((self.n_trials, 0))
-
-    def window(self, a: int, b: int) -> "Stream":
-        """Trials [a, b) of this stream, with the very draws they have in the whole stream."""
-        if not 0 <= a <= b <= self.n_trials:
-            raise ValueError(f"window [{a}, {b}) outside the stream's {self.n_trials} trials")
-        return Stream(self.name, self.round, b - a, self.theta[a:b], self.thresh[a:b], self.key,
-                      self.trial0 + a, self.mount[a:b])
 
 
 class ErrorModel:

@@ -49,6 +49,7 @@ class LevelResult:
     in_sample_stop: float         # preservation of the final band on stream B (the stopping estimate)
     validation: Certification | None
     certification_rounds: int
+    rank_trials: int | None = None  # the trials of stream A the final shell was ranked on (None: analytic)
 
     @property
     def certified(self) -> bool:
@@ -73,6 +74,7 @@ class StructureResult:
     timings: dict = field(default_factory=dict)
     evaluations: int = 0          # voxel-trial pairs run through the kernel
     culled: int = 0               # voxel-trial pairs left out as provably safe (exact culling)
+    drawn: int = 0                # voxel-trial pairs whose per-point part was drawn (the rest decided early)
     uniform: dict | None = None   # the uniform-margin comparison of the outer level (engine.uniform)
 
     @property
@@ -191,6 +193,11 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, levels: list[floa
     in_shell = shell_mod.initial_shell(occupied, allowed, settings.connectivity)
     band |= in_shell
     scorer = _scorer(tm, settings, occupied, band)
+    scorer.level = levels[0]                              # the level the first shell is grown for
+    if settings.compare_uniform:
+        # the certification rounds also give each trial's outermost failing distance shell, so
+        # the uniform-margin comparison re-evaluates only the margin's own voxels
+        scorer.values = uniform.distance_bins(S, tm.crop.grid.spacing)
     shell_idx = np.argwhere(in_shell)                     # rows in flat order
     scorer.enter(shell_idx, np.ravel_multi_index(shell_idx.T, S.shape))
     timings["first_shell_s"] = time.perf_counter() - t1
@@ -198,6 +205,18 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, levels: list[floa
     results: list[LevelResult] = []
     iteration = 0
     level_start = 0
+
+    def add_to_margin(chosen: np.ndarray, chosen_flat: np.ndarray) -> np.ndarray:
+        """Shell voxels `chosen` join the margin; the voxels that enter the shell (ranked)."""
+        occupied[tuple(chosen.T)] = True
+        in_shell[tuple(chosen.T)] = False
+        scorer.leave(chosen_flat)
+        new = shell_mod.new_neighbours(chosen, occupied, in_shell, allowed, settings.connectivity)
+        if len(new):
+            in_shell[tuple(new.T)] = True
+            band[tuple(new.T)] = True
+        scorer.enter(new, np.ravel_multi_index(new.T, S.shape) if len(new) else np.zeros(0, int))
+        return new
 
     def certify_band(round_: int, level: float) -> Certification:
         tc = time.perf_counter()
@@ -243,17 +262,27 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, levels: list[floa
             flat = np.ravel_multi_index(shell_idx.T, S.shape)
             order = np.lexsort((flat, sdf[tuple(shell_idx.T)], -scorer.risk(flat)))
             k = max(1, int(math.ceil(settings.add_fraction * len(shell_idx))))
-            chosen = shell_idx[order[:k]]
-            occupied[tuple(chosen.T)] = True
-            in_shell[tuple(chosen.T)] = False
-            scorer.leave(flat[order[:k]])
-            new = shell_mod.new_neighbours(chosen, occupied, in_shell, allowed, settings.connectivity)
-            if len(new):
-                in_shell[tuple(new.T)] = True
-                band[tuple(new.T)] = True
-            scorer.enter(new, np.ravel_multi_index(new.T, S.shape) if len(new) else np.zeros(0, int))
+            if settings.layered_growth:
+                # every voxel that surely fails too often joins now (a prefix of the ranking)
+                k = max(k, int(np.count_nonzero(scorer.sure(flat, level))))
+            chosen, chosen_flat = shell_idx[order[:k]], flat[order[:k]]
+            keep = np.ones(len(shell_idx), dtype=bool)
+            keep[order[:k]] = False
+            shell_idx = shell_idx[keep]
+            while True:
+                new = add_to_margin(chosen, chosen_flat)
+                if not settings.layered_growth or not len(new):
+                    break
+                # several layers in one iteration: new shell voxels that surely fail too often
+                new_flat = np.ravel_multi_index(new.T, S.shape)
+                sure = scorer.sure(new_flat, level)
+                shell_idx = np.concatenate([shell_idx, new[~sure]])
+                if not sure.any():
+                    new = np.zeros((0, 3), dtype=np.int64)
+                    break
+                chosen, chosen_flat = new[sure], new_flat[sure]
             # the shell's row order does not matter (ranking ties end on the flat index)
-            shell_idx = np.concatenate([np.delete(shell_idx, order[:k], axis=0), new.reshape(-1, 3)])
+            shell_idx = np.concatenate([shell_idx, new.reshape(-1, 3)])
             iteration += 1
         scorer.finish()
         history[-1]["preservation_stop"], history[-1]["stop_trials"] = scorer.stop_estimate
@@ -263,7 +292,8 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, levels: list[floa
             rounds += 1
             validation = certify_band(rounds, level)
         results.append(LevelResult(level, occupied & ~S, shell_idx.copy(), iteration - level_start, converged,
-                                   stop_reason, scorer.in_sample_rank(shell_idx), scorer.preservation, validation, rounds))
+                                   stop_reason, scorer.in_sample_rank(shell_idx), scorer.preservation, validation, rounds,
+                                   scorer.rank_trials))
         scorer.level_done()
         level_start = iteration
         if not converged:
@@ -277,14 +307,15 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, levels: list[floa
         stream = model.stream("certify", last.validation.trials, (len(results) - 1) * 1000 + last.certification_rounds)
         uniform_cmp = uniform.comparison(tm, np.argwhere(scorer.band & ~S), last.margin, S,
                                          None if target is None else target[crop.slices], stream, last.level,
-                                         last.validation.confidence, grid.voxel_volume_mm3)
+                                         last.validation.confidence, grid.voxel_volume_mm3, scorer.values,
+                                         scorer.worst)
         tm.forget(stream)
         timings["uniform_s"] = time.perf_counter() - tu
     timings["total_s"] = time.perf_counter() - t0
     return StructureResult(name=name, levels=levels, crop=crop, structure=S, sdf=sdf, level_results=results,
                            iterations=iteration, history=history, reach_mm=reach, region=region_note,
                            method=scorer.method, timings=timings, evaluations=scorer.evaluations,
-                           culled=tm.culled, uniform=uniform_cmp)
+                           culled=tm.culled, drawn=tm.drawn, uniform=uniform_cmp)
 
 
 def thickness(result: StructureResult, level: LevelResult | None = None) -> tuple[np.ndarray, np.ndarray]:

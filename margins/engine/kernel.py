@@ -5,9 +5,10 @@ cannot fail) the kernel forms the displacement in the crop's index space
 
     d = Gi[v] @ theta[k] + sum_c Li[v, :, c] * xi_c(k, v)
 
-draws xi from the counter-based hash (see `margins.engine.streams`), adds a 'mount' term's trial
-compliance (minv A(r_v)^T S_k A(r_v) F_v u, u the term's unit vector; errormodels.base) and tests
-the tip q = idx[v] + d against the structure's voxel cells (docs/method.md, the hit test):
+draws xi from the counter-based hash (margins.engine.hashing; the normal columns by exceedance
+sampling at the voxel's level, margins.engine.draws), adds a 'mount' term's trial compliance
+(minv A(r_v)^T S_k A(r_v) F_v u, u the term's unit vector; errormodels.base) and tests the tip
+q = idx[v] + d against the structure's voxel cells (docs/method.md, the hit test):
 
 * threshold 0 (point tip, no boundary shift): damage iff the cell containing q (its nearest
   centre) is labelled. A voxel labelled as the structure is the structure: exact.
@@ -23,51 +24,24 @@ is moved onto the face.
 
 Early decisions (numba kernel, exact): after the shared part, the tip's distance at
 q_s = idx + Gi theta is bounded below by sd(c) - |b_s - c| (b_s: q_s on the box) and above by
-sd(c) + |q_s - c|, and the per-point part moves it at most by its bounded
-families' largest values plus, for normal columns, the radius ||L_N|| sqrt(-2 log prod u_c) of
-this pair's own draws (one log instead of a log and a cosine per column). Pairs that this decides
-either way skip the per-point draws; the others are evaluated in full. The decisions are those of
-the full evaluation (tests/test_culling.py compares every boolean).
-
-Per-point draws
----------------
-A voxel's hash base in one trial is ``base = mix(mix(stream key + voxel id * G) + trial * M1)``
-(``mix``: the splitmix64 finaliser, G the golden-ratio constant). Column c with key k uses
-``h = mix(base ^ k)`` and, where it needs a second number, ``h' = mix(base ^ (k + G))``:
-
-* uniform on [-1, 1]: ``(2 n + 1 - 2^53) / 2^53`` with ``n = h >> 11`` (53 bits): the odd
-  multiples of 2^-53 in (-1, 1), all equally likely, exactly symmetric;
-* sign: the top bit of h, +1 or -1;
-* normal: Box-Muller, ``sqrt(-2 log u) cos(2 pi w)`` with ``u = (n + 1/2) / 2^52`` from the top
-  52 bits of h (never 0 or 1; the largest |z| is 8.6, P(|Z| > 8.6) ~ 1e-17) and w from 53 bits of
-  h' (2 bits of quadrant, 51 of fraction, reduced exactly in integers);
-* sphere and mount (three columns, a uniformly random unit vector): Archimedes, ``z`` uniform on
-  [-1, 1] from h, the azimuth from h', ``(sqrt(1 - z^2) cos phi, sqrt(1 - z^2) sin phi, z)``.
-
-Every transform is an exact method, so the families are exactly standard normal, uniform on
-[-1, 1], +-1 with equal odds and uniform on the sphere up to the 52/53-bit resolution of the
-uniforms and the <= 1 ulp error of log, sin and cos (tests/test_kernel_fallback.py checks moments,
-KS, tail frequencies and independence on 1.2e7 draws). Box-Muller needs no rejection and no table,
-so the whole draw vectorises (a 256-layer ziggurat was tried: its table lookups become gathers and
-its ~1.5 % slow draws need a scalar pass, and it was no faster here).
+sd(c) + |q_s - c|, and the per-point part moves it at most by its bounded families' largest values
+plus ||L_N|| sqrt(2 S) for the normal columns: S the pair's own sum (drawn plainly at level 0, its
+tail draw for an exceedance) or the level's threshold for a pair below it (nothing drawn). Pairs
+this decides either way skip the per-point draws; the others are evaluated in full. The decisions
+are those of the full evaluation (tests/test_culling.py compares every boolean).
 
 Two implementations
 -------------------
 The numba kernel (default) works on blocks of candidate trials of one voxel, in loops LLVM turns
-into AVX-512/AVX2 code (shared part, hashes and draws, the cell test). With
-``MARGIN_KERNEL=numpy`` a pure numpy implementation of the same arithmetic runs instead (no numba
-on that path, some 20 times slower; it evaluates every candidate in full). Both evaluate every floating-point operation in the same
-order, with no fast-math and no fused multiply-add (numba contracts nothing without fastmath), and
-the only transcendental functions, log, sin and cos, are fdlibm's kernels written once below in
-plain arithmetic (`_log_kernel`, `_sin_kernel`, `_cos_kernel`) and run by both; sqrt is correctly
-rounded in both. So the draws and the damage booleans of the two are bit-identical
-(tests/test_kernel_fallback.py).
+into SIMD code (shared part, hashes and draws, the cell test). With ``MARGIN_KERNEL=numpy`` a pure
+numpy implementation of the same arithmetic runs instead (no numba on that path, much slower; it
+evaluates every candidate in full). Both evaluate every floating-point operation in the same order
+with the same elementary functions (margins.engine.hashing), so the damage booleans of the two are
+bit-identical (tests/test_kernel_fallback.py).
 
 Keep numba's parallel alias analysis happy: the prange body must not read boolean arrays or unpack
 tuples holding booleans, or numba drops the `noalias` flag of the parallel body and LLVM no longer
 vectorises the gathers and the draws (about 2x slower); the cells are uint8 for that reason.
-
-`point_draws` gives the same draws as an array (pilot sampling, the tests' reference).
 """
 
 from __future__ import annotations
@@ -79,39 +53,14 @@ import numpy as np
 
 from errormodels.base import MOUNT, NORMAL, SIGN, SPHERE, UNIFORM
 
+from . import draws
+from .draws import NormalSlots
+from .hashing import _M1, _ONE, _S63, _mix_np, second_keys, voxel_keys
+
 try:  # numba is a dependency; the numpy path does not need it
     import numba as nb
-    from llvmlite import ir as _llir
-    from numba.core import types as _nbt
-    from numba.extending import intrinsic as _intrinsic
 except ImportError:  # pragma: no cover
     nb = None
-
-# --- constants -----------------------------------------------------------------------------------
-_MASK = (1 << 64) - 1
-_M1 = np.uint64(0xBF58476D1CE4E5B9)
-_M2 = np.uint64(0x94D049BB133111EB)
-_G = np.uint64(0x9E3779B97F4A7C15)
-_S11 = np.uint64(11)
-_S12 = np.uint64(12)
-_S27 = np.uint64(27)
-_S30 = np.uint64(30)
-_S31 = np.uint64(31)
-_S50 = np.uint64(50)
-_S52 = np.uint64(52)
-_S62 = np.uint64(62)
-_S63 = np.uint64(63)
-_ZERO = np.uint64(0)
-_ONE = np.uint64(1)
-_TWO = np.uint64(2)
-_M51 = np.uint64((1 << 51) - 1)
-_MANT = np.uint64((1 << 52) - 1)
-_TWO53 = np.int64(1 << 53)
-_I1023 = np.int64(1023)
-_INV51 = 2.0 ** -51
-_INV52 = 2.0 ** -52
-_INV53 = 2.0 ** -53
-_HALFPI = 1.5707963267948966
 
 # Candidate trials per block of the numba kernel (its scratch is ~16 x block numbers, in L1).
 BLOCK = 512
@@ -119,140 +68,8 @@ BLOCK = 512
 _EPS = 1e-9
 ENV = "MARGIN_KERNEL"
 
-# --- elementary functions in plain arithmetic ----------------------------------------------------
-# fdlibm's (musl's) log kernel and sin/cos kernels on |a| <= pi/4, written once and used by both
-# implementations (numba compiles these very functions, numpy runs them on arrays), so both round
-# alike. Each is within 1 ulp (tests/test_kernel_fallback.py checks them against libm).
-_LN2HI = 6.93147180369123816490e-01
-_LN2LO = 1.90821492927058770002e-10
-_LG1, _LG2, _LG3 = 6.666666666666735130e-01, 3.999999999940941908e-01, 2.857142874366239149e-01
-_LG4, _LG5 = 2.222219843214978396e-01, 1.818357216161805012e-01
-_LG6, _LG7 = 1.531383769920937332e-01, 1.479819860511658591e-01
-_SN1, _SN2 = -1.66666666666666324348e-01, 8.33333333332248946124e-03
-_SN3, _SN4 = -1.98412698298579493134e-04, 2.75573137070700676789e-06
-_SN5, _SN6 = -2.50507602534068634195e-08, 1.58969099521155010221e-10
-_CS1, _CS2 = 4.16666666666666019037e-02, -1.38888888888741095749e-03
-_CS3, _CS4 = 2.48015872894767294178e-05, -2.75573143513906633035e-07
-_CS5, _CS6 = 2.08757232129817482790e-09, -1.13596475577881948265e-11
-# log's reduction in integers: the mantissa moves into [sqrt(2)/2, sqrt(2)), the exponent follows
-_LOG_ADJ = np.uint64((0x3FF00000 - 0x3FE6A09E) << 32)
-_LOG_BASE = np.uint64(0x3FE6A09E << 32)
-
-
-def _log_kernel(x, dk):
-    """log(x 2^dk) for x in [sqrt(2)/2, sqrt(2)), dk integral (fdlibm)."""
-    f = x - 1.0
-    hfsq = 0.5 * f * f
-    s = f / (2.0 + f)
-    z = s * s
-    w = z * z
-    t1 = w * (_LG2 + w * (_LG4 + w * _LG6))
-    t2 = z * (_LG1 + w * (_LG3 + w * (_LG5 + w * _LG7)))
-    return s * (hfsq + (t2 + t1)) + dk * _LN2LO - hfsq + f + dk * _LN2HI
-
-
-def _sin_kernel(a):
-    """sin(a), |a| <= pi/4 (fdlibm)."""
-    z = a * a
-    w = z * z
-    r = _SN2 + z * (_SN3 + z * _SN4) + z * w * (_SN5 + z * _SN6)
-    return a + (z * a) * (_SN1 + z * r)
-
-
-def _cos_kernel(a):
-    """cos(a), |a| <= pi/4 (fdlibm)."""
-    z = a * a
-    w = z * z
-    r = z * (_CS1 + z * (_CS2 + z * _CS3)) + w * w * (_CS4 + z * (_CS5 + z * _CS6))
-    hz = 0.5 * z
-    v = 1.0 - hz
-    return v + (((1.0 - v) - hz) + z * r)
-
-
-def _second_key(key):
-    """Key of a column's second hash: key + G (mod 2^64)."""
-    return np.uint64((int(key) + int(_G)) & _MASK)
-
 
 # --- numpy implementation ------------------------------------------------------------------------
-def _mix_np(x):
-    x = (x ^ (x >> _S30)) * _M1
-    x = (x ^ (x >> _S27)) * _M2
-    return x ^ (x >> _S31)
-
-
-def voxel_keys(vids, skey) -> np.ndarray:
-    """Per-voxel part of the hash: mix(stream key + voxel id * G)."""
-    return _mix_np(np.uint64(skey) + np.asarray(vids, dtype=np.uint64) * _G)
-
-
-def _trial_bases_np(vkey, trials):
-    """(P, T) hash base of every (voxel, trial)."""
-    return _mix_np(vkey[:, None] + trials.astype(np.uint64)[None, :] * _M1)
-
-
-def _pm1_np(h):
-    """Uniform on [-1, 1] from hash h (see the module docstring)."""
-    return ((((h >> _S11) << _ONE) | _ONE).astype(np.int64) - _TWO53).astype(np.float64) * _INV53
-
-
-def _log01_np(u):
-    b = u.view(np.uint64) + _LOG_ADJ
-    dk = ((b >> _S52).astype(np.int64) - _I1023).astype(np.float64)
-    return _log_kernel(((b & _MANT) + _LOG_BASE).view(np.float64), dk)
-
-
-def _cos_sin_np(h):
-    """cos and sin of 2 pi w, w = (quadrant + fraction) / 4 uniform in (0, 1) from 53 bits of h;
-    the fraction is reflected into (0, 1/2) in integers, so the polynomials see |a| < pi/4."""
-    q = h >> _S62
-    g = (h >> _S11) & _M51
-    hb = (g >> _S50) & _ONE
-    r = (np.where(hb == _ONE, _M51 - g, g).astype(np.float64) + 0.5) * _INV51
-    a = r * _HALFPI
-    C = _cos_kernel(a)
-    S = _sin_kernel(a)
-    sel = ((q & _ONE) ^ hb) == _ONE
-    sgn_c = 1.0 - 2.0 * ((q ^ (q >> _ONE)) & _ONE).astype(np.float64)
-    sgn_s = 1.0 - 2.0 * (q >> _ONE).astype(np.float64)
-    return sgn_c * np.where(sel, S, C), sgn_s * np.where(sel, C, S)
-
-
-def _normal_np(base, key):
-    u = ((_mix_np(base ^ key) >> _S12).astype(np.float64) + 0.5) * _INV52
-    rad = np.sqrt(-2.0 * _log01_np(u))
-    return rad * _cos_sin_np(_mix_np(base ^ _second_key(key)))[0]
-
-
-def _sphere_np(base, key):
-    z = _pm1_np(_mix_np(base ^ key))
-    rho = np.sqrt((1.0 - z) * (1.0 + z))
-    c, s = _cos_sin_np(_mix_np(base ^ _second_key(key)))
-    return rho * c, rho * s, z
-
-
-def _point_columns_np(base, fam, colkey):
-    """xi for an array of hash bases: list over columns of arrays shaped like base."""
-    cols = []
-    d = len(fam)
-    c = 0
-    while c < d:
-        f = fam[c]
-        if f == NORMAL:
-            cols.append(_normal_np(base, colkey[c]))
-            c += 1
-        elif f == UNIFORM:
-            cols.append(_pm1_np(_mix_np(base ^ colkey[c])))
-            c += 1
-        elif f == SIGN:
-            cols.append(np.where((_mix_np(base ^ colkey[c]) >> _S63) == _ONE, 1.0, -1.0))
-            c += 1
-        else:
-            cols.extend(_sphere_np(base, colkey[c]))
-            c += 3
-    return cols
-
-
 def _cell_test_np(q, thresh, cells, sd, spacing, extrude):
     """The hit test at continuous crop indices q = (q0, q1, q2) (arrays), per-pair thresholds.
 
@@ -296,6 +113,8 @@ def _cell_test_np(q, thresh, cells, sd, spacing, extrude):
 _NP_PAIRS = 1 << 18
 
 
+
+
 def _mount_np(e, x, y, z, ar, S, minv):
     """e += minv A(r)^T S_k A(r) F u for the pairs' unit vectors u = (x, y, z), arms ar = (r0, r1,
     r2, F) and trial compliances S (pairs, 36): the numba kernel's `_mount` operation for operation."""
@@ -312,8 +131,9 @@ def _mount_np(e, x, y, z, ar, S, minv):
         e[a] = e[a] + ((minv[a, 0] * t[0] + minv[a, 1] * t[1]) + minv[a, 2] * t[2])
 
 
+
 def _damage_numpy(idx, vkey, Gi, theta, Li, fam, colkey, trial0, thresh, cells, sd, spacing, extrude,
-                  cand_ptr, cand, out, mcol, arms, mount, minv):
+                  cand_ptr, cand, kinds, levels, slots, out, mcol, arms, mount, minv):
     """Every candidate pair evaluated in full (the fallback has no shortcut: being exact, the
     numba kernel's early decisions must give the very same booleans)."""
     m = theta.shape[1]
@@ -333,7 +153,7 @@ def _damage_numpy(idx, vkey, Gi, theta, Li, fam, colkey, trial0, thresh, cells, 
             e.append(ea)
         if len(fam):
             base = _mix_np(vkey[pv] + (trial0 + tc).astype(np.uint64) * _M1)
-            cols = _point_columns_np(base, fam, colkey)
+            cols = draws.point_columns_np(base, kinds[a0:a1], levels[pv], fam, colkey, slots)
             for c, x in enumerate(cols):
                 for a in range(3):
                     L = Li[pv, a, c]
@@ -345,80 +165,10 @@ def _damage_numpy(idx, vkey, Gi, theta, Li, fam, colkey, trial0, thresh, cells, 
         out[a0:a1] = _cell_test_np(q, thresh[tc], cells, sd, spacing, extrude)
 
 
-def _point_draws_np(vkey, trials, fam, colkey):
-    out = np.empty((len(trials), len(vkey), len(fam)))
-    if len(vkey) and len(trials):
-        for c, x in enumerate(_point_columns_np(_trial_bases_np(vkey, trials), fam, colkey)):
-            out[:, :, c] = x.T
-    return out
-
-
 # --- numba implementation ------------------------------------------------------------------------
 if nb is not None:
-    @_intrinsic
-    def _bits(typingctx, x):
-        """The IEEE bits of a float64, as uint64 (a no-op bitcast)."""
-        if not (isinstance(x, _nbt.Float) and x.bitwidth == 64):
-            return None
-
-        def codegen(context, builder, signature, args):
-            return builder.bitcast(args[0], _llir.IntType(64))
-        return _nbt.uint64(x), codegen
-
-    @_intrinsic
-    def _float(typingctx, x):
-        """The float64 with IEEE bits x (uint64)."""
-        if not (isinstance(x, _nbt.Integer) and x.bitwidth == 64):
-            return None
-
-        def codegen(context, builder, signature, args):
-            return builder.bitcast(args[0], _llir.DoubleType())
-        return _nbt.float64(x), codegen
-
-    _jit = nb.njit(cache=True, inline="always")
-    _log_kernel_nb = _jit(_log_kernel)
-    _sin_kernel_nb = _jit(_sin_kernel)
-    _cos_kernel_nb = _jit(_cos_kernel)
-
-    @_jit
-    def _mix(x):
-        x = (x ^ (x >> _S30)) * _M1
-        x = (x ^ (x >> _S27)) * _M2
-        return x ^ (x >> _S31)
-
-    @_jit
-    def _pm1(h):
-        return np.float64(np.int64(((h >> _S11) << _ONE) | _ONE) - _TWO53) * _INV53
-
-    @_jit
-    def _log01(u):
-        b = _bits(u) + _LOG_ADJ
-        dk = np.float64(np.int64(b >> _S52) - _I1023)
-        return _log_kernel_nb(_float((b & _MANT) + _LOG_BASE), dk)
-
-    @_jit
-    def _phase(h):
-        """(C, S, sel_cos, sgn_cos, sgn_sin): cos 2 pi w = sgn_cos * (S if sel_cos else C) and
-        sin 2 pi w = sgn_sin * (C if sel_cos else S); w = (quadrant + fraction) / 4 from h."""
-        q = h >> _S62
-        g = (h >> _S11) & _M51
-        hb = (g >> _S50) & _ONE
-        r = (np.float64(_M51 - g if hb == _ONE else g) + 0.5) * _INV51
-        a = r * _HALFPI
-        sel = (q & _ONE) ^ hb
-        sgn_c = 1.0 - 2.0 * np.float64((q ^ (q >> _ONE)) & _ONE)
-        sgn_s = 1.0 - 2.0 * np.float64(q >> _ONE)
-        return _cos_kernel_nb(a), _sin_kernel_nb(a), sel, sgn_c, sgn_s
-
-    @_jit
-    def _cos2pi(h):
-        C, S, sel, sgn_c, sgn_s = _phase(h)
-        return sgn_c * (S if sel == _ONE else C)
-
-    @_jit
-    def _normal(base, key, key2):
-        u = (np.float64(_mix(base ^ key) >> _S12) + 0.5) * _INV52
-        return math.sqrt(-2.0 * _log01(u)) * _cos2pi(_mix(base ^ key2))
+    from .draws import slot_sum
+    from .hashing import _exp1, _jit, _mix, _phase, _pm1
 
     @_jit
     def _cell(v, hi, h, elo, ehi):
@@ -570,22 +320,22 @@ if nb is not None:
             e1[t] += (minv[1, 0] * t0 + minv[1, 1] * t1) + minv[1, 2] * t2
             e2[t] += (minv[2, 0] * t0 + minv[2, 1] * t1) + minv[2, 2] * t2
 
+
     @_jit
-    def _point_part(e0, e1, e2, base, xs, ys, zs, Li, p, fam, colkey, colkey2, n, tr, arms, mount, minv):
-        """Add the per-point terms of voxel p to e for the n hash bases (trials tr), column by column."""
+    def _point_part(e0, e1, e2, base, xs, ys, zs, Z, Li, p, fam, colkey, colkey2, n, tr, arms, mount, minv):
+        """Add the per-point terms of voxel p to e for the n hash bases (trials tr), column by column;
+        the normal columns come from Z (row per normal column, drawn by draws.slot_normals)."""
         d = fam.shape[0]
         c = 0
+        cn = 0
         while c < d:
             f = fam[c]
             k = colkey[c]
-            if f == 0:  # NORMAL: radius, then angle (two short loops spill less)
-                k2 = colkey2[c]
+            if f == 0:  # NORMAL
                 for t in range(n):
-                    u = (np.float64(_mix(base[t] ^ k) >> _S12) + 0.5) * _INV52
-                    xs[t] = math.sqrt(-2.0 * _log01(u))
-                for t in range(n):
-                    xs[t] = xs[t] * _cos2pi(_mix(base[t] ^ k2))
+                    xs[t] = Z[cn, t]
                 _accumulate(e0, e1, e2, xs, Li[p, 0, c], Li[p, 1, c], Li[p, 2, c], n)
+                cn += 1
                 c += 1
             elif f == 1:  # UNIFORM on [-1, 1]
                 for t in range(n):
@@ -613,10 +363,50 @@ if nb is not None:
                     _mount(e0, e1, e2, xs, ys, zs, tr, arms, mount, minv, p, n)
                 c += 3
 
+    @_jit
+    def _exp_slots(base, ky, m, n, Y, S):
+        """Attempt 0 of every pair's slot exponentials (vectorised): Y[l, t], and their sums S[t]."""
+        for t in range(n):
+            S[t] = 0.0
+        for l in range(m):
+            k = ky[l]
+            for t in range(n):
+                y = _exp1(_mix(base[t] ^ k))
+                Y[l, t] = y
+                S[t] += y
+
+    @_jit
+    def _normal_part(base, kind, s0, cumw_row, n_normal, m, ky, kph, kg, kmix, Eb, Y, S, Z, n, drawn):
+        """The normal columns of n pairs into Z (rows per normal column). drawn[t] != 0: Eb[:, t]
+        already holds the pair's slot exponentials (drawn for its early decision). The others
+        take attempt 0 (vectorised); an exceedance's tail and a rejection redraw them
+        (draws.slot_sum, the same numbers). Then the angles (vectorised)."""
+        _exp_slots(base, ky, m, n, Y, S)
+        for t in range(n):
+            if drawn[t] != 0:
+                for l in range(m):
+                    Y[l, t] = Eb[l, t]
+            elif kind[t] == 1 or (kind[t] == 2 and S[t] > s0):
+                slot_sum(base[t], kind[t], s0, cumw_row, m, ky, kg, kmix, Y, t)
+        for l in range(m):
+            k = kph[l]
+            if 2 * l + 1 < n_normal:
+                for t in range(n):
+                    rad = math.sqrt(2.0 * Y[l, t])
+                    C, Sn, sel, sgn_c, sgn_s = _phase(_mix(base[t] ^ k))
+                    Z[2 * l, t] = rad * (sgn_c * (Sn if sel == _ONE else C))
+                    Z[2 * l + 1, t] = rad * (sgn_s * (C if sel == _ONE else Sn))
+            else:
+                for t in range(n):
+                    rad = math.sqrt(2.0 * Y[l, t])
+                    C, Sn, sel, sgn_c, sgn_s = _phase(_mix(base[t] ^ k))
+                    Z[2 * l, t] = rad * (sgn_c * (Sn if sel == _ONE else C))
+
     @nb.njit(cache=True, parallel=True)
     def _damage_numba(idx, vkey, Gi, thetaT, Li, fam, colkey, colkey2, trial0, thresh, cells, sd,
-                      spacing, extrude, cand, cand_off, pair_ptr, job_p, job_k, job_n, block, all_zero,
-                      shortcut, bnn_v, normn_v, mode, out, job_count, union, arms, mount, minv):
+                      spacing, extrude, cand, cand_off, cflag, level, pair_ptr, job_p, job_k, job_n, block,
+                      all_zero, shortcut, bnn_v, normn_v, mode, out, job_count, union, arms, mount, minv,
+                      n_normal, m_slots, ky, kph, kg, kmix, lad_s, lad_cumw, job_drawn):
         m = thetaT.shape[0]
         d = fam.shape[0]
         n0, n1, n2 = sd.shape
@@ -633,10 +423,7 @@ if nb is not None:
         x2lo = 1.0 if extrude[2, 0] else 0.0
         x2hi = 1.0 if extrude[2, 1] else 0.0
         two_rho = math.sqrt(h0 * h0 + h1 * h1 + h2 * h2)      # twice the cell's half-diagonal
-        n_normal = 0
-        for c in range(d):
-            if fam[c] == 0:
-                n_normal += 1
+        has_flags = cflag.shape[0] > 0
         jobs = job_p.shape[0]
         ngroups = min(jobs, 1024)
         for grp in nb.prange(ngroups):
@@ -650,6 +437,10 @@ if nb is not None:
             b2 = np.empty(block, dtype=np.uint64)
             tr = np.empty(block, dtype=np.int64)
             tr2 = np.empty(block, dtype=np.int64)
+            kd = np.empty(block, dtype=np.int64)
+            kd2 = np.empty(block, dtype=np.int64)
+            drawn = np.zeros(block, dtype=np.int64)
+            drawn2 = np.zeros(block, dtype=np.int64)
             amb = np.empty(block, dtype=np.int64)
             rad = np.empty(block)
             thr = np.empty(block)
@@ -658,12 +449,19 @@ if nb is not None:
             zs = np.empty(block)
             res = np.empty(block, dtype=np.int64)
             res2 = np.empty(block, dtype=np.int64)
+            Eb = np.empty((max(m_slots, 1), block))
+            Eb2 = np.empty((max(m_slots, 1), block))
+            Yb = np.empty((max(m_slots, 1), block))
+            Sb = np.empty(block)
+            Z = np.empty((max(n_normal, 1), block))
             jl = np.empty((3, max(m, 1)), dtype=np.int64)
             gl = np.empty((3, max(m, 1)))
             last_p = -1
             c0 = c1 = c2 = 0
             bnn = 0.0
             normn = 0.0
+            lev = 0
+            sthr = 0.0
             for job in range(grp * jobs // ngroups, (grp + 1) * jobs // ngroups):
                 p = job_p[job]
                 first = job_k[job] * block                  # this block's first pair of voxel p
@@ -692,8 +490,10 @@ if nb is not None:
                             jl[2, c2] = j
                             gl[2, c2] = v
                             c2 += 1
-                    bnn = bnn_v[p]          # the per-point part's bounds (mm), culling.point_parts
+                    bnn = bnn_v[p]          # the per-point part's bounds (mm), bounds.point_parts
                     normn = normn_v[p]
+                    lev = level[p]
+                    sthr = lad_s[lev]
                     last_p = p
                 lo = cand_off[p] + first
                 u0 = cand[lo] if listed else first
@@ -717,31 +517,41 @@ if nb is not None:
                           x1lo, x1hi, x2lo, x2hi, s0, s1, cel, sdf, all_zero)
                     _emit(res, tr, n, mode, start, job, out, job_count, union)
                     continue
+                early = shortcut != 0 and bnn >= 0.0
+                plain = n_normal > 0 and lev == 0
+                if not early or plain:          # else a pair's hash base only where it is drawn
+                    for t in range(n):
+                        base[t] = _mix(vk + np.uint64(trial0 + tr[t]) * _M1)
                 for t in range(n):
-                    base[t] = _mix(vk + np.uint64(trial0 + tr[t]) * _M1)
-                na = n                       # pairs that need the full per-point part
-                if shortcut != 0 and bnn >= 0.0:
+                    drawn[t] = 0
+                if n_normal > 0:
+                    if lev == 0:
+                        for t in range(n):
+                            kd[t] = 0
+                    elif listed and has_flags:
+                        for t in range(n):
+                            kd[t] = 1 if cflag[lo + t] != 0 else 2
+                    else:
+                        for t in range(n):
+                            kd[t] = 2
+                if early:
                     # exact early decisions: the hit test's distance at the shared-displaced
                     # point, +- the largest the per-point part can move it in this pair
-                    if n_normal > 0:
+                    if n_normal > 0 and lev == 0:         # plain: the pair's own sum, vectorised
+                        _exp_slots(base, ky, m_slots, n, Eb, Sb)
                         for t in range(n):
-                            rad[t] = 1.0
-                            f0[t] = 0.0
-                        cnt = 0
-                        for c in range(d):
-                            if fam[c] == 0:
-                                k = colkey[c]
-                                for t in range(n):
-                                    rad[t] *= (np.float64(_mix(base[t] ^ k) >> _S12) + 0.5) * _INV52
-                                cnt += 1
-                                if cnt == 16:     # 16 factors >= 2^-848: no underflow
-                                    for t in range(n):
-                                        f0[t] += _log01(rad[t])
-                                        rad[t] = 1.0
-                                    cnt = 0
+                            drawn[t] = 1
+                            rad[t] = normn * math.sqrt(2.0 * Sb[t])
+                    elif n_normal > 0:                      # the level's radius, an exceedance's own
+                        rj = normn * math.sqrt(2.0 * sthr)
                         for t in range(n):
-                            lg = f0[t] + (_log01(rad[t]) if cnt > 0 else 0.0)
-                            rad[t] = normn * math.sqrt(-2.0 * lg)
+                            rad[t] = rj
+                        for t in range(n):
+                            if kd[t] == 1:
+                                base[t] = _mix(vk + np.uint64(trial0 + tr[t]) * _M1)
+                                ssum = slot_sum(base[t], 1, sthr, lad_cumw[lev], m_slots, ky, kg, kmix, Eb, t)
+                                drawn[t] = 1
+                                rad[t] = normn * math.sqrt(2.0 * ssum)
                     else:
                         for t in range(n):
                             rad[t] = 0.0
@@ -766,48 +576,34 @@ if nb is not None:
                         f0[k] = e0[t]
                         f1[k] = e1[t]
                         f2[k] = e2[t]
-                        b2[k] = base[t]
+                        b2[k] = base[t] if (plain or drawn[t] != 0) else _mix(vk + np.uint64(trial0 + tr[t]) * _M1)
                         rad[k] = thr[t]
                         tr2[k] = tr[t]
-                    _point_part(f0, f1, f2, b2, xs, ys, zs, Li, p, fam, colkey, colkey2, na, tr2, arms,
+                        kd2[k] = kd[t]
+                        drawn2[k] = drawn[t]
+                        if drawn[t] != 0:
+                            for l in range(m_slots):
+                                Eb2[l, k] = Eb[l, t]
+                    if n_normal > 0:
+                        _normal_part(b2, kd2, sthr, lad_cumw[lev], n_normal, m_slots, ky, kph, kg, kmix, Eb2, Yb,
+                                     Sb, Z, na, drawn2)
+                    _point_part(f0, f1, f2, b2, xs, ys, zs, Z, Li, p, fam, colkey, colkey2, na, tr2, arms,
                                 mount, minv)
                     _hits(f0, f1, f2, rad, res2, na, p0, p1, p2, hi0, hi1, hi2, h0, h1, h2, x0lo, x0hi,
                           x1lo, x1hi, x2lo, x2hi, s0, s1, cel, sdf, all_zero)
                     for k in range(na):
                         res[amb[k]] = res2[k]
+                    job_drawn[job] = na
                 else:
-                    _point_part(e0, e1, e2, base, xs, ys, zs, Li, p, fam, colkey, colkey2, n, tr, arms, mount,
+                    job_drawn[job] = n
+                    if n_normal > 0:
+                        _normal_part(base, kd, sthr, lad_cumw[lev], n_normal, m_slots, ky, kph, kg, kmix, Eb, Yb,
+                                     Sb, Z, n, drawn)
+                    _point_part(e0, e1, e2, base, xs, ys, zs, Z, Li, p, fam, colkey, colkey2, n, tr, arms, mount,
                                 minv)
                     _hits(e0, e1, e2, thr, res, n, p0, p1, p2, hi0, hi1, hi2, h0, h1, h2, x0lo, x0hi,
                           x1lo, x1hi, x2lo, x2hi, s0, s1, cel, sdf, all_zero)
                 _emit(res, tr, n, mode, start, job, out, job_count, union)
-
-    @nb.njit(cache=True)
-    def _point_draws_numba(vkey, trials, fam, colkey, colkey2, out):
-        d = fam.shape[0]
-        for p in range(vkey.shape[0]):
-            for t in range(trials.shape[0]):
-                base = _mix(vkey[p] + np.uint64(trials[t]) * _M1)
-                c = 0
-                while c < d:
-                    f = fam[c]
-                    if f == 0:
-                        out[t, p, c] = _normal(base, colkey[c], colkey2[c])
-                        c += 1
-                    elif f == 1:
-                        out[t, p, c] = _pm1(_mix(base ^ colkey[c]))
-                        c += 1
-                    elif f == 2:
-                        out[t, p, c] = 1.0 if (_mix(base ^ colkey[c]) >> _S63) == _ONE else -1.0
-                        c += 1
-                    else:
-                        z = _pm1(_mix(base ^ colkey[c]))
-                        rho = math.sqrt((1.0 - z) * (1.0 + z))
-                        C, S, sel, sgn_c, sgn_s = _phase(_mix(base ^ colkey2[c]))
-                        out[t, p, c] = rho * (sgn_c * (S if sel == _ONE else C))
-                        out[t, p, c + 1] = rho * (sgn_s * (C if sel == _ONE else S))
-                        out[t, p, c + 2] = z
-                        c += 3
 
 
 # --- entry points --------------------------------------------------------------------------------
@@ -819,31 +615,31 @@ def backend() -> str:
     return "numpy" if nb is None else choice
 
 
-def _second_keys(colkey):
-    return np.array([_second_key(k) for k in colkey], dtype=np.uint64)
-
-
 PAIRS, COUNTS, UNION = 0, 1, 2     # what damage_kernel returns
 
 
 def damage_kernel(idx, vids, Gi, theta, Li, fam, colkey, skey, trial0, thresh, cells, sd, spacing,
-                  extrude, cands, mode: int = PAIRS, kernel: str | None = None, bounds=None, mount=None):
-    """Damage of the candidate pairs `cands` (margins.engine.culling.Candidates).
+                  extrude, cands, mode: int = PAIRS, kernel: str | None = None, bounds=None, mount=None,
+                  slots: NormalSlots | None = None, stats=None):
+    """Damage of the candidate pairs `cands` (margins.engine.culling.Candidates, with each voxel's
+    exceedance level and the exceedances flagged).
 
     mode PAIRS: a boolean per pair (voxel by voxel, trials ascending); COUNTS: failing trials per
     voxel (int64); UNION: per trial of the window, whether some voxel fails (bool).
     idx (P,3) crop index of the voxels; vids (P,) grid-wide voxel ids (uint64); Gi (P,3,m) shared
     sensitivity in index units; theta (T,m); Li (P,3,d) per-point scales in index units; fam, colkey
-    (d,) family codes and column keys; thresh (T,) burr radius + boundary shift per trial (trial
-    number trial0 + t for the per-point draws); cells (crop) uint8, 1 on the structure's cells; sd
-    (crop) signed distance at the cell centres (margins.engine.cells). `kernel` overrides
-    MARGIN_KERNEL ('numba' or 'numpy'). `bounds` = (bounded, normal) per voxel from
-    `culling.point_parts` (mm) lets the numba kernel decide pairs early where the per-point part
-    cannot change the answer (exact; a voxel whose bounded part is negative is evaluated in full);
-    None evaluates every pair in full. `mount` = (arms (P, 4) mm and N, S (T, 36), the 3 x 3 map
-    from the term's axes to index units: minv @ mount_axes, ErrorModel.mount_output) for a budget
-    with a 'mount' term (errormodels.base), whose columns then add the trial's compliance; the
-    bounds must then cover it (ErrorModel.envelope_form)."""
+    (d,) family codes and column keys (their normal slots: `slots`, built from them when None);
+    thresh (T,) burr radius + boundary shift per trial (trial number trial0 + t for the per-point
+    draws); cells (crop) uint8, 1 on the structure's cells; sd (crop) signed distance at the cell
+    centres (margins.engine.cells). `kernel` overrides MARGIN_KERNEL ('numba' or 'numpy').
+    `bounds` = (bounded, normal) per voxel from `bounds.point_parts` (mm) lets the numba kernel
+    decide pairs early where the per-point part cannot change the answer (exact; a voxel whose
+    bounded part is negative is evaluated in full); None evaluates every pair in full. `mount` =
+    (arms (P, 4) mm and N, S (T, 36), the 3 x 3 map from the term's axes to index units: minv @
+    mount_axes, ErrorModel.mount_output) for a budget with a 'mount' term (errormodels.base), whose
+    columns then add the trial's compliance; the bounds must then cover it
+    (ErrorModel.envelope_form). `stats` (int64 array of one), when given, gains the number of
+    pairs whose per-point part was drawn (evaluated in full)."""
     P, T = len(idx), len(theta)
     idx = np.ascontiguousarray(idx, dtype=np.float64)
     vkey = voxel_keys(vids, skey)
@@ -857,6 +653,8 @@ def damage_kernel(idx, vids, Gi, theta, Li, fam, colkey, skey, trial0, thresh, c
     sd = np.ascontiguousarray(sd, dtype=np.float64)
     spacing = np.ascontiguousarray(spacing, dtype=np.float64)
     extrude = np.ascontiguousarray(extrude, dtype=np.bool_)
+    slots = slots if slots is not None else NormalSlots(fam, colkey)
+    level = np.ascontiguousarray(cands.level, dtype=np.int64)
     npairs = cands.pairs
     mcols = np.flatnonzero(fam == MOUNT)
     if len(mcols):
@@ -871,7 +669,9 @@ def damage_kernel(idx, vids, Gi, theta, Li, fam, colkey, skey, trial0, thresh, c
         pairs = np.zeros(npairs, dtype=np.bool_)
         if npairs:
             _damage_numpy(idx, vkey, Gi, theta, Li, fam, colkey, int(trial0), thresh, cells, sd, spacing,
-                          extrude, cands.pair_ptr, trials, pairs, mcol, arms, mS, minv)
+                          extrude, cands.pair_ptr, trials, cands.kinds(), level, slots, pairs, mcol, arms, mS, minv)
+        if stats is not None and len(fam):
+            stats[0] += npairs
         return _reduce(pairs, trials, cands, mode, T)
     nblk = (cands.count + BLOCK - 1) // BLOCK
     job_p = np.repeat(np.arange(P, dtype=np.int64), nblk)
@@ -880,15 +680,21 @@ def damage_kernel(idx, vids, Gi, theta, Li, fam, colkey, skey, trial0, thresh, c
     out = np.zeros(npairs if mode == PAIRS else 0, dtype=np.bool_)
     job_count = np.zeros(len(job_p) if mode == COUNTS else 0, dtype=np.int64)
     union = np.zeros(T if mode == UNION else 0, dtype=np.uint8)
+    job_drawn = np.zeros(len(job_p), dtype=np.int64)
     bnn, normn = bounds if bounds is not None else (np.zeros(P), np.zeros(P))
+    n_normal, m_slots, ky, kph, kg, kmix, _, lad_s, _, lad_cumw = slots.args()
     if len(job_p):
-        _damage_numba(idx, vkey, Gi, np.ascontiguousarray(theta.T), Li, fam, colkey, _second_keys(colkey),
+        _damage_numba(idx, vkey, Gi, np.ascontiguousarray(theta.T), Li, fam, colkey, second_keys(colkey),
                       np.int64(trial0), thresh, cells, sd, spacing, extrude,
                       np.ascontiguousarray(cands.cand, dtype=np.int32), np.ascontiguousarray(cands.off),
+                      np.ascontiguousarray(cands.flag, dtype=np.uint8), level,
                       cands.pair_ptr, job_p, job_k, job_n, np.int64(BLOCK),
                       np.int64(bool(np.all(thresh == 0.0))), np.int64(bounds is not None),
                       np.ascontiguousarray(bnn, dtype=np.float64), np.ascontiguousarray(normn, dtype=np.float64),
-                      np.int64(mode), out, job_count, union, arms, mS, minv)
+                      np.int64(mode), out, job_count, union, arms, mS, minv,
+                      n_normal, m_slots, ky, kph, kg, kmix, lad_s, lad_cumw, job_drawn)
+    if stats is not None:
+        stats[0] += int(job_drawn.sum())
     if mode == PAIRS:
         return out
     if mode == COUNTS:
@@ -908,17 +714,12 @@ def _reduce(pairs, trials, cands, mode, T):
     return union
 
 
-def point_draws(vids, trials, fam, colkey, skey, kernel: str | None = None) -> np.ndarray:
-    """Per-point draws xi, shape (T, P, d), exactly as the kernel makes them."""
-    vkey = voxel_keys(np.ascontiguousarray(vids, dtype=np.uint64), skey)
-    trials = np.ascontiguousarray(trials, dtype=np.int64)
-    fam = np.ascontiguousarray(fam, dtype=np.int64)
-    colkey = np.ascontiguousarray(colkey, dtype=np.uint64)
-    if (kernel or backend()) == "numpy":
-        return _point_draws_np(vkey, trials, fam, colkey)
-    out = np.empty((len(trials), len(vkey), len(fam)))
-    _point_draws_numba(vkey, trials, fam, colkey, _second_keys(colkey), out)
-    return out
+
+
+def point_draws(vids, trials, fam, colkey, skey, kernel: str | None = None, levels=None) -> np.ndarray:
+    """Per-point draws xi (T, P, d) exactly as the kernel makes them (draws.point_draws), by the
+    selected implementation."""
+    return draws.point_draws(vids, trials, fam, colkey, skey, kernel or backend(), levels)
 
 
 __all__ = ["damage_kernel", "point_draws", "backend", "voxel_keys", "BLOCK", "ENV", "PAIRS", "COUNTS", "UNION", "NORMAL",

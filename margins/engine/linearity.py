@@ -37,10 +37,10 @@ def source_differences(model: ErrorModel, grid, points: np.ndarray, n_trials: in
         one = ErrorModel([src], model.seed, model.burr, source_ids=[sid])
         stream = one.stream("pilot", n_trials)
         lin = one.displacements(points, stream, vids)
+        xi = point_draws(vids, np.arange(n_trials), one.fam, one.colkey, stream.key)
         xis, col = [], 0
         for _, d in src.point_layout():
-            xis.append(point_draws(vids, np.arange(n_trials), one.fam[col:col + d], one.colkey[col:col + d],
-                                   stream.key))
+            xis.append(xi[:, :, col:col + d])
             col += d
         exact = src.exact_displacement(points, stream.theta, xis)
         scale = np.sqrt((exact ** 2).sum(-1).mean())

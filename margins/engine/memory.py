@@ -20,7 +20,7 @@ from margins.case.model import Case
 from margins.core.binomial import trials_to_certify
 from margins.core.exceptions import InputError
 
-from . import cells, culling
+from . import bounds, cells
 from .growth import structure_reach
 from .montecarlo import MonteCarloScorer
 from .region import make_crop
@@ -81,7 +81,7 @@ def _estimate(case: Case, model, workers: int = 1) -> dict:
         band = cells.box_distance(sub, crop.grid.spacing) < reach
         band &= ~sub
         first = ndimage.binary_dilation(sub, structure=structure_element(st.connectivity)) & ~sub
-        tile = np.maximum(1, np.round(culling.TILE_MM / np.asarray(crop.grid.spacing))).astype(int)
+        tile = np.maximum(1, np.round(bounds.TILE_MM / np.asarray(crop.grid.spacing))).astype(int)
         tiles = len(np.unique(np.ravel_multi_index((np.argwhere(band) // tile).T,
                                                    tuple(-(-np.asarray(crop.shape) // tile))))) if band.any() else 0
         n_valid = st.validation_count(s.strictest)

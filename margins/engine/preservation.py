@@ -58,6 +58,11 @@ class FailStore:
         s = self.slot[np.asarray(flat, dtype=np.int64)]
         return s >= 0
 
+    @property
+    def n_kept(self) -> int:
+        """Voxels kept (added and not dropped)."""
+        return int(np.count_nonzero(self.alive[:self.n_slots]))
+
     def kept_flat(self) -> np.ndarray:
         """Crop flat indices of every kept voxel."""
         return self.flat[:self.n_slots][self.alive[:self.n_slots]]

@@ -40,8 +40,6 @@ def new_neighbours(chosen: np.ndarray, occupied: np.ndarray, in_shell: np.ndarra
     shape = np.asarray(occupied.shape)
     cand = (chosen[:, None, :] + offsets(connectivity)[None, :, :]).reshape(-1, 3)
     ok = np.all((cand >= 0) & (cand < shape), axis=1)
-    cand = cand[ok]
-    flat = np.unique(np.ravel_multi_index(cand.T, occupied.shape))
-    c = np.stack(np.unravel_index(flat, occupied.shape), axis=1)
-    keep = ~occupied[tuple(c.T)] & ~in_shell[tuple(c.T)] & allowed[tuple(c.T)]
-    return c[keep]
+    flat = np.ravel_multi_index(cand[ok].T, occupied.shape)
+    flat = flat[~occupied.ravel()[flat] & ~in_shell.ravel()[flat] & allowed.ravel()[flat]]
+    return np.stack(np.unravel_index(np.unique(flat), occupied.shape), axis=1)

@@ -14,9 +14,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import cells, culling
+from . import bounds, cells, culling
+from .affine import AffineShared
 from .errormodel import ErrorModel, Stream
-from .kernel import COUNTS, PAIRS, UNION, damage_kernel, voxel_keys
+from .draws import NormalSlots
+from .hashing import voxel_keys
+from .kernel import COUNTS, PAIRS, UNION, damage_kernel
 
 CHUNK_VOXELS = 2048          # voxels per linear form and candidate selection (lists <= 4 x 2048 x T bytes)
 CHUNK_PAIRS = 16_000_000     # candidate pairs per kernel call (~150 MB of scratch)
@@ -85,52 +88,80 @@ class TrialModel:
         self.cull = cull
         self.evaluations = 0          # candidate pairs run through the kernel
         self.culled = 0               # pairs left out as provably safe
+        self._drawn = np.zeros(1, dtype=np.int64)    # pairs whose per-point part was drawn
         self._bounds: dict = {}
+        self._levels: dict = {}       # per stream: each voxel's exceedance level once found
         self.form = FormCache(model, crop.grid, structure.shape,
                               FORM_CACHE_BYTES if form_cache_bytes is None else form_cache_bytes)
+        self.slots = NormalSlots(model.fam, model.colkey)
+        self.affine = AffineShared.fit(model, crop.grid)
+
+    @property
+    def drawn(self) -> int:
+        """Pairs whose per-point part was drawn (evaluated in full; the rest decided early)."""
+        return int(self._drawn[0])
 
     def voxel_ids(self, crop_idx: np.ndarray) -> np.ndarray:
         return self.grid.linear_ids(np.asarray(crop_idx) + self.crop.lo)
 
-    def bound(self, stream: Stream) -> culling.SharedBound:
+    def bound(self, stream: Stream) -> bounds.SharedBound:
         key = (stream.name, stream.round, stream.n_trials, stream.key)
         if key not in self._bounds:
-            self._bounds[key] = culling.SharedBound(self.model, stream, self.crop.grid, self.sd.shape,
+            self._bounds[key] = bounds.SharedBound(self.model, stream, self.crop.grid, self.sd.shape,
                                                     self.two_rho)
         return self._bounds[key]
+
+    def _known_levels(self, stream: Stream) -> np.ndarray | None:
+        """The voxels' exceedance levels on `stream` found so far (crop-shaped, -1: not yet)."""
+        if self.slots.n == 0:
+            return None
+        key = (stream.name, stream.round, stream.n_trials, stream.key)
+        if key not in self._levels:
+            self._levels[key] = np.full(self.sd.size, -1, dtype=np.int8)
+        return self._levels[key]
 
     def forget(self, stream: Stream) -> None:
         """Drop the culling tables of a stream that will not be evaluated again."""
         self._bounds.pop((stream.name, stream.round, stream.n_trials, stream.key), None)
+        self._levels.pop((stream.name, stream.round, stream.n_trials, stream.key), None)
+        if self.affine is not None:
+            self.affine.forget(stream)
 
     def _run(self, crop_idx: np.ndarray, stream: Stream, windows, mode: int):
         """Yield (first voxel, window index, candidates, result) per chunk of voxels and window:
         the kernel's result in `mode` (margins.engine.kernel: PAIRS, COUNTS or UNION). The linear
-        form of a chunk is built once for all its windows."""
+        form of a chunk and its voxels' exceedance levels are built once for all its windows."""
         crop_idx = np.asarray(crop_idx, dtype=np.int64).reshape(-1, 3)
+        slots = self.slots
+        stheta = stream.theta if self.affine is None else self.affine.theta(stream)
         for v0 in range(0, len(crop_idx), CHUNK_VOXELS):
             rows = crop_idx[v0:v0 + CHUNK_VOXELS]
-            G, L = self.form(rows, np.ravel_multi_index(tuple(rows.T), self.sd.shape))
+            G, L, arms, Lenv, D = self._chunk_form(rows)
             vids = self.voxel_ids(rows)
             Gi, Li = np.ascontiguousarray(self.minv @ G), np.ascontiguousarray(self.minv @ L)
-            arms = self.model.mount_arms(self.crop.grid.index_to_physical(rows))   # rows: crop indices
-            L = self.model.envelope_form(L, arms)      # bounds: the weakest trial's per-point reach
-            bnn, normn, n_normal = culling.point_parts(L, self.model.fam)
-            D = self.sd[tuple(rows.T)]
+            if self.affine is not None:
+                Gi = self.affine.voxel_form(rows, G, Gi)
+            point = bounds.point_parts(Lenv, self.model.fam)
+            bnn, normn, n_normal = point
             # early decisions only where they can decide: not next to the structure, where most
             # pairs need the full per-point part anyway (a choice of speed; every answer is exact)
             far = D > bnn + 2.5 * np.sqrt(n_normal) * normn
-            bounds = (np.where(far, bnn, -1.0), normn)
+            early = (np.where(far, bnn, -1.0), normn)
             vkey = voxel_keys(vids, np.uint64(stream.key))
+            flat = np.ravel_multi_index(tuple(rows.T), self.sd.shape)
+            known = self._known_levels(stream)
+            terms = culling.VoxelTerms(self.bound(stream), rows, G, Lenv, self.model.fam, D, slots, point,
+                                       None if known is None else known[flat])
+            if known is not None:
+                known[flat] = terms.level
             for w, (a, b) in enumerate(windows):
                 if self.cull:
-                    cands = culling.candidates(self.bound(stream), rows, G, L, self.model.fam, self.model.colkey,
-                                               vkey, stream.trial0, D, (a, b))
+                    cands = culling.candidates(terms, vkey, stream.trial0, (a, b))
                 else:
-                    cands = culling.all_trials(len(rows), (a, b))
+                    cands = culling.all_trials(len(rows), (a, b), terms.level, slots, vkey, stream.trial0)
                 self.culled += len(rows) * (b - a) - cands.pairs
                 self.evaluations += cands.pairs
-                theta, thresh = stream.theta[a:b], stream.thresh[a:b]
+                theta, thresh = stheta[a:b], stream.thresh[a:b]
                 parts = []
                 p0 = 0
                 while p0 < len(rows):      # kernel calls of at most CHUNK_PAIRS pairs, whole voxels each
@@ -140,13 +171,32 @@ class TrialModel:
                                                Li[p0:p1], self.model.fam, self.model.colkey, np.uint64(stream.key),
                                                stream.trial0 + a, thresh, self.cells, self.sd, self.spacing,
                                                self.crop.extrude, cands.subset(p0, p1), mode,
-                                               bounds=(bounds[0][p0:p1], bounds[1][p0:p1]) if self.cull else None,
-                                               mount=(arms[p0:p1], stream.mount[a:b], self.model.mount_output(self.minv))))
+                                               bounds=(early[0][p0:p1], early[1][p0:p1]) if self.cull else None,
+                                               mount=(arms[p0:p1], stream.mount[a:b], self.model.mount_output(self.minv)),
+                                               slots=slots, stats=self._drawn))
                     p0 = p1
                 if mode == UNION:
                     yield v0, w, cands, np.logical_or.reduce(parts) if parts else np.zeros(b - a, bool)
                 else:
                     yield v0, w, cands, np.concatenate(parts) if parts else np.zeros(0)
+
+    def _chunk_form(self, rows: np.ndarray):
+        """(G, L, mount arms, L at the mount's envelope, signed distance) of a chunk of voxels (mm)."""
+        G, L = self.form(rows, np.ravel_multi_index(tuple(rows.T), self.sd.shape))
+        arms = self.model.mount_arms(self.crop.grid.index_to_physical(rows))   # rows: crop indices
+        return G, L, arms, self.model.envelope_form(L, arms), self.sd[tuple(rows.T)]
+
+    def levels(self, crop_idx: np.ndarray, stream: Stream) -> np.ndarray:
+        """Each voxel's exceedance level on this stream (margins.engine.draws): what the per-point
+        normal draws of its pairs depend on besides (stream, voxel, trial); for references that
+        re-draw them (draws.point_draws)."""
+        crop_idx = np.asarray(crop_idx, dtype=np.int64).reshape(-1, 3)
+        out = np.zeros(len(crop_idx), np.int64)
+        for v0 in range(0, len(crop_idx), CHUNK_VOXELS):
+            rows = crop_idx[v0:v0 + CHUNK_VOXELS]
+            G, _, _, Lenv, D = self._chunk_form(rows)
+            out[v0:v0 + len(rows)] = culling.levels(self.bound(stream), rows, G, Lenv, self.model.fam, D, self.slots)
+        return out
 
     @staticmethod
     def _windows(stream: Stream, window) -> list[tuple[int, int]]:
@@ -179,6 +229,17 @@ class TrialModel:
             ptr = np.zeros(len(crop_idx) + 1, dtype=np.int64)
             np.cumsum(c, out=ptr[1:])
             out.append((ptr, np.concatenate(p) if p else np.zeros(0, np.int32)))
+        return out
+
+    def worst(self, crop_idx: np.ndarray, stream: Stream, values: np.ndarray, window=None) -> np.ndarray:
+        """Per trial of the window: the largest of `values` (one per voxel, > 0) over the voxels
+        that fail in it, 0 where none does."""
+        a, b = window if window is not None else (0, stream.n_trials)
+        out = np.zeros(b - a, dtype=np.asarray(values).dtype)
+        for v0, _, cands, hits in self._run(crop_idx, stream, self._windows(stream, window), PAIRS):
+            n, trials = cands.failing(hits.astype(bool))
+            if len(trials):
+                np.maximum.at(out, trials, np.repeat(values[v0:v0 + len(n)], n))
         return out
 
     def union_failures(self, crop_idx: np.ndarray, stream: Stream, window=None) -> np.ndarray:

@@ -26,18 +26,33 @@ STEP_MM = 0.02          # distance shells of the band (the uniform thickness is 
 TOL = 1e-6              # relative: a distance on a bin edge stays on it (float32 header spacings)
 
 
+def distance_bins(structure: np.ndarray, spacing) -> np.ndarray:
+    """Crop-shaped: each voxel's distance shell (its Euclidean distance to the structure's voxel
+    centres in steps of STEP_MM, rounded up; >= 1 outside the structure, 0 on it)."""
+    dist = ndimage.distance_transform_edt(~structure, sampling=spacing)
+    return np.ceil(dist / STEP_MM * (1.0 - TOL)).astype(np.int32)
+
+
 def comparison(tm, band_idx: np.ndarray, margin: np.ndarray, structure: np.ndarray, target, stream,
-               level: float, confidence: float, voxel_mm3: float) -> dict:
+               level: float, confidence: float, voxel_mm3: float, bins_map: np.ndarray,
+               worst: np.ndarray | None = None) -> dict:
     """The uniform-margin comparison of one structure (module docstring); `band_idx` the drillable
-    band's crop indices (the variable margin's voxels included), `margin` and `target` crop masks.
+    band's crop indices (the variable margin's voxels included), `margin` and `target` crop masks,
+    `bins_map` their distance shells (`distance_bins`).
 
     The band's distance shells are evaluated from the outside in: after the shells beyond MM, the
     trials with no failure yet are those a uniform margin of MM preserves. The scan stops once the
     lower bound has fallen below the wanted preservation at a thickness no larger than the uniform
     margin of this margin's volume: every thinner uniform margin preserves fewer trials (the curve
-    only falls inwards), and the inner shells, next to the structure, are the costly ones."""
-    dist = ndimage.distance_transform_edt(~structure, sampling=tm.crop.grid.spacing)[tuple(band_idx.T)]
-    bins = np.ceil(dist / STEP_MM * (1.0 - TOL)).astype(np.int64)
+    only falls inwards), and the inner shells, next to the structure, are the costly ones.
+
+    `worst`, when given, is the certification's own evaluation of this stream over the band
+    outside the margin (each trial's largest shell among its failing voxels,
+    margins.engine.montecarlo.certify): those voxels are then not evaluated again, only the
+    margin's, and the curve is the same (a trial still open at shell b fails there through a
+    voxel outside the margin exactly when its worst shell is b)."""
+    bins = bins_map[tuple(band_idx.T)].astype(np.int64)
+    in_margin = margin[tuple(band_idx.T)]
     n = stream.n_trials
     ours = int(margin.sum())
     sorted_bins = np.sort(bins)
@@ -48,7 +63,14 @@ def comparison(tm, band_idx: np.ndarray, margin: np.ndarray, structure: np.ndarr
     curve = [(int(levels[-1]), n)]                                    # the whole band kept: nothing drilled
     outer = levels[::-1]
     for i, b in enumerate(outer[:-1]):
-        failed = tm.union_failures(band_idx[bins == b], stream) & open_
+        if worst is None:
+            failed = tm.union_failures(band_idx[bins == b], stream)
+        else:
+            failed = worst == b
+            inner = band_idx[(bins == b) & in_margin]
+            if len(inner):
+                failed |= tm.union_failures(inner, stream)
+        failed &= open_
         open_ &= ~failed
         nxt = int(outer[i + 1])
         p = int(open_.sum())

@@ -50,7 +50,7 @@ def structure_entry(plan, case, settings) -> dict:
         "name": s.name, "label": s.label, "preservation_target": s.strictest, "method": r.method,
         "preservation_estimate": _r(r.in_sample_stop),
         "in_sample": {"rank_stream": _r(r.in_sample_rank), "stop_stream": _r(r.in_sample_stop),
-                      "trials": settings.trials},
+                      "trials": settings.trials, "rank_trials": r.last.rank_trials},
         "validation": val,
         "certified": r.certified,
         "certification_rounds": r.certification_rounds,
