@@ -179,13 +179,14 @@ def run_case(name: str, trials: int | None) -> dict:
             "margin_voxels": int(r.margin.sum()), "margin_mm3": round(float(r.margin.sum()) * voxel_mm3, 3),
             "iterations": int(r.iterations), "certified": bool(r.certified),
             "lower_bound": None if v is None else round(float(v.lower_bound), 6),
-            "evaluations": int(r.evaluations), "culled": int(r.culled),
+            "evaluations": int(r.evaluations), "culled": int(r.culled), "drawn": int(getattr(r, "drawn", 0)),
             "timings": {k: round(float(s), 3) for k, s in r.timings.items()}})
     seconds = {k: round(ph.seconds.get(k, 0.0), 3) for k in PHASES}
     mc = ph.seconds["hits"] + ph.seconds["fail_sets"]
     return {"case": name, "note": note, "trials": case.settings.trials, "total_s": round(total, 3),
             "phases_s": seconds, "evaluations": ph.evaluations, "kernel_calls": ph.kernel_calls,
             "culled": int(sum(p.result.culled for p in plan.structures)),
+            "drawn": int(sum(getattr(p.result, "drawn", 0) for p in plan.structures)),
             "kernel_evals_per_s": ph.evaluations / ph.seconds["hits"] if ph.seconds["hits"] else None,
             "hits_and_sets_evals_per_s": ph.evaluations / mc if mc else None,
             "pipeline_evals_per_s": ph.evaluations / total,

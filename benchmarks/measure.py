@@ -110,6 +110,7 @@ class Phases:
         self.patch(errormodel.ErrorModel, "linear_form", "sampling")
         self.patch(errormodel, "point_draws", "sampling")
         self.patch(culling, "candidates", "culling")
+        self.patch(culling, "_levels", "culling")          # each voxel's exceedance level (VoxelTerms)
         self.patch(trial, "damage_kernel", "hits", count=True)
         self.patch(culling.Candidates, "failing", "fail_sets")
         self.patch(preservation.FailStore, "add", "fail_sets")

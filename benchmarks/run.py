@@ -95,7 +95,7 @@ def table(result: dict) -> str:
     lines.append(f"machine: {m['nproc']} CPUs ({m['cpu']}), {m['memory_gb']} GB, numba {m['numba']} "
                  f"({m['numba_threads']} threads), kernel {m['kernel']}, load average {m['load_average']}")
     if result.get("cases"):
-        head = ["case", "trials"] + [p[:8] for p in PHASES] + ["total", "cores", "evals", "culled", "kernel/s",
+        head = ["case", "trials"] + [p[:8] for p in PHASES] + ["total", "cores", "evals", "culled", "drawn", "kernel/s",
                                                              "hits+sets/s", "pipe/s", "RSS MB"]
         rows = []
         for c in result["cases"]:
@@ -104,7 +104,7 @@ def table(result: dict) -> str:
                 continue
             rows.append([c["case"], str(c["trials"])] + [f"{c['phases_s'][p]:.2f}" for p in PHASES]
                         + [f"{c['total_s']:.2f}", f"{c['cores_used']:.2f}", f"{c['evaluations']:.3g}",
-                           f"{c.get('culled', 0):.3g}", _fmt_rate(c["kernel_evals_per_s"]),
+                           f"{c.get('culled', 0):.3g}", f"{c.get('drawn', 0):.3g}", _fmt_rate(c["kernel_evals_per_s"]),
                            _fmt_rate(c["hits_and_sets_evals_per_s"]), _fmt_rate(c["pipeline_evals_per_s"]),
                            f"{c['peak_rss_mb']:.0f}"])
         lines.append("")
@@ -141,6 +141,9 @@ def table(result: dict) -> str:
     if result.get("trajectory"):
         from benchmarks.trajectory import table as trajectory_table
         lines.extend(trajectory_table(result["trajectory"]))
+    if result.get("targets"):
+        from benchmarks.targets import table as targets_table
+        lines.extend(targets_table(result["targets"]))
     return "\n".join(lines)
 
 
@@ -159,12 +162,17 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.split("\n\n")[0])
     ap.add_argument("--cases", default=",".join(c for c in CASES if c not in FINE),
                     help="comma-separated cases (%(default)s; also: " + ", ".join(FINE) + ", at 0.1 mm)")
-    ap.add_argument("--only", choices=("cases", "kernel", "scaling", "versus", "trajectory"), action="append",
+    ap.add_argument("--only", choices=("cases", "kernel", "scaling", "versus", "trajectory", "targets"), action="append",
                     help="run only these sections (repeatable); default all")
     ap.add_argument("--repeat", type=int, default=3, help="runs per case, the best is reported")
     ap.add_argument("--trials", type=int, default=None, help="override the cases' trial count")
     ap.add_argument("--quick", action="store_true", help="4000 trials, one run, small kernel/scaling")
     ap.add_argument("--json", type=Path, default=None, help="also write the JSON result here")
+    ap.add_argument("--rows", default=None, help="targets: comma-separated rows (default all: "
+                    "fine_gaussian, fine_preset, sample, sample_analytic, fine_analytic, sphere_per_point, "
+                    "sensitivity, small_sphere)")
+    ap.add_argument("--plain", action="store_true", help="targets: also plan with the plain algorithm (margin ratios)")
+    ap.add_argument("--tree", type=Path, default=None, help="targets: run another checkout's code on the same cases")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.quick:
@@ -198,6 +206,13 @@ def main(argv=None) -> int:
         result["versus"] = run_versus()
         print(f"  versus: numba {result['versus']['runs'][0]['wall_s']} s, numpy "
               f"{result['versus']['runs'][1]['wall_s']} s wall: {result['versus']['speedup_wall']}x", file=sys.stderr)
+    if "targets" in sections:
+        from benchmarks.targets import ROWS, run_targets
+        rows = [r.strip() for r in (args.rows or ",".join(ROWS)).split(",") if r.strip()]
+        unknown = [r for r in rows if r not in ROWS]
+        if unknown:
+            ap.error(f"unknown rows {unknown} (rows: {', '.join(ROWS)})")
+        result["targets"] = run_targets(rows, args.tree, args.plain)
     if "trajectory" in sections:
         from benchmarks.trajectory import run_trajectory
         result["trajectory"] = run_trajectory()
