@@ -338,8 +338,19 @@ class Attachment:
     # -- mount compliance ----------------------------------------------------------------------
     def mount_compliances(self, factors) -> np.ndarray:
         """S(s) (T, 6, 6): mount displacement/rotation [u; omega] (mm, rad) per mount wrench
-        [F; M] (N, N mm), exactly for each row of factors (T, n_f)."""
+        [F; M] (N, N mm), exactly for each row of factors (T, n_f). A stream asks twice for the
+        same factors (the weight's motion, then the kernel's compliances): the last answer is
+        kept and returned for equal factors (a copy; the same numbers)."""
         f = np.atleast_2d(np.asarray(factors, dtype=float))
+        last = getattr(self, "_last_compliances", None)
+        if last is not None and last[0].shape == f.shape and np.array_equal(last[0], f):
+            return last[1].copy()
+        out = self._solve_compliances(f)
+        if len(f) > 1:
+            self._last_compliances = (f.copy(), out.copy())
+        return out
+
+    def _solve_compliances(self, f: np.ndarray) -> np.ndarray:
         out = np.empty((len(f), 6, 6))
         for a in range(0, len(f), self.SOLVE_CHUNK):              # bounded scratch for long streams
             s = self.expand(f[a:a + self.SOLVE_CHUNK])                 # (T, n, 3)
@@ -358,8 +369,11 @@ class Attachment:
         return self.mount_compliances(np.asarray(factors, float).reshape(1, -1))[0]
 
     def envelope(self) -> np.ndarray:
-        """S at every factor's low end: >= S(s) of every draw in the Loewner order (K grows with s)."""
-        return self.mount_compliance(np.full(self.n_factors, self.factor_range[0]))
+        """S at every factor's low end: >= S(s) of every draw in the Loewner order (K grows with s).
+        Computed once (the attachment does not change after construction)."""
+        if getattr(self, "_envelope", None) is None:
+            self._envelope = self.mount_compliance(np.full(self.n_factors, self.factor_range[0]))
+        return self._envelope.copy()
 
     # -- loads and tip -----------------------------------------------------------------------
     def transfer(self, points: np.ndarray) -> np.ndarray:

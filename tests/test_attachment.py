@@ -168,6 +168,40 @@ def test_mount_compliance_against_an_independent_frame_solution():
     assert np.abs(lo - hi).max() > 0.05 * np.abs(hi).max()
 
 
+def test_kept_compliances_are_the_solve_for_equal_factors_only():
+    """A stream's second request for the same factors returns the same numbers as a fresh solve;
+    other factors (even of the same shape) are solved anew, and callers may not alter the kept ones."""
+    att = robot_attachment()
+    f1 = att.draw_factors(np.random.default_rng(1), 40)
+    f2 = att.draw_factors(np.random.default_rng(2), 40)
+    first = att.mount_compliances(f1)
+    first[:] = 0.0                                            # a caller writing into its answer
+    again = att.mount_compliances(f1.copy())
+    assert np.array_equal(again, att._solve_compliances(f1))
+    other = att.mount_compliances(f2)
+    assert np.array_equal(other, att._solve_compliances(f2)) and not np.array_equal(other, again)
+    env = att.envelope()
+    env[:] = 0.0
+    assert np.array_equal(att.envelope(), att.mount_compliance(np.full(att.n_factors, att.factor_range[0])))
+
+
+def test_psd_check_decides_as_the_eigenvalues_do():
+    """errormodel._psd: positive definite, singular semidefinite and within-tolerance parts pass;
+    a part with an eigenvalue below -tol fails (as numpy's eigenvalues say)."""
+    from margins.engine.errormodel import _psd
+    rng = np.random.default_rng(4)
+    X = rng.standard_normal((300, 3, 3))
+    pd = X @ np.swapaxes(X, 1, 2)
+    u = rng.standard_normal((300, 3, 1))
+    rank1 = u @ np.swapaxes(u, 1, 2)
+    tol = 1e-9
+    assert _psd(pd, tol) and _psd(rank1, tol)
+    assert _psd(rank1 - 0.5 * tol * np.eye(3), tol)           # within the tolerance
+    bad = rank1.copy()
+    bad[7] -= 10 * tol * np.eye(3)
+    assert np.linalg.eigvalsh(bad).min() < -tol and not _psd(bad, tol)
+
+
 def test_tip_compliance_matches_rigid_arm_fe():
     """A^T S A f equals the tip displacement of an FE model with a very stiff arm mount -> tip."""
     att = robot_attachment()

@@ -125,11 +125,10 @@ class ErrorModel:
         c = self.mount_col
         own = L[:, :, c:c + 3] if self.mount_axes is None else np.swapaxes(self.mount_axes, 0, 1) @ L[:, :, c:c + 3]
         scale = np.abs(own).max() if own.size else 0.0
-        if scale > 0 and (np.abs(own - np.swapaxes(own, 1, 2)).max() > 1e-9 * scale
-                          or np.linalg.eigvalsh(0.5 * (own + np.swapaxes(own, 1, 2))).min() < -1e-9 * scale):
+        if scale > 0 and (np.abs(own - np.swapaxes(own, 1, 2)).max() > 1e-9 * scale or not _psd(own, 1e-9 * scale)):
             raise ValueError("a mount term's own scale must be D C with C symmetric positive semidefinite "
                              "(a compliance): the envelope bound needs it")
-        part = F[:, None, None] * np.einsum("pki,kl,plj->pij", A, self.mount_source.envelope(), A)
+        part = F[:, None, None] * (np.swapaxes(A, 1, 2) @ self.mount_source.envelope() @ A)
         out[:, :, c:c + 3] += part if self.mount_axes is None else self.mount_axes @ part
         return out
 
@@ -186,3 +185,15 @@ def mount_displacements(arms: np.ndarray, mount: np.ndarray, u: np.ndarray) -> n
     A = mount_transfer(arms[:, :3])
     S = mount.reshape(-1, 6, 6)
     return np.einsum("pki,tkl,plj,tpj->tpi", A, S, A, u * arms[None, :, 3:4], optimize=True)
+
+
+def _psd(M: np.ndarray, tol: float) -> bool:
+    """Every symmetric part of M (P, 3, 3) has its least eigenvalue >= -tol. A Cholesky factor of
+    the part shifted by tol (it exists iff every eigenvalue > -tol) settles the common case fast;
+    only where one fails are the eigenvalues computed, and theirs is the decision."""
+    sym = 0.5 * (M + np.swapaxes(M, 1, 2))
+    try:
+        np.linalg.cholesky(sym + tol * np.eye(M.shape[-1]))
+        return True
+    except np.linalg.LinAlgError:
+        return bool(np.linalg.eigvalsh(sym).min() >= -tol)
