@@ -58,6 +58,7 @@ if str(ROOT) not in sys.path:          # `python benchmarks/run.py` from any fol
 from benchmarks.cases import CASES, FINE, run_case  # noqa: E402
 from benchmarks.kernels import run_kernel, run_scaling  # noqa: E402
 from benchmarks.measure import PHASES, machine  # noqa: E402
+from benchmarks.tables import grid as _grid  # noqa: E402
 
 
 # --- driver --------------------------------------------------------------------------------------
@@ -145,17 +146,6 @@ def table(result: dict) -> str:
         from benchmarks.targets import table as targets_table
         lines.extend(targets_table(result["targets"]))
     return "\n".join(lines)
-
-
-def _grid(head, rows) -> list[str]:
-    width = [max(len(str(r[i])) if i < len(r) else 0 for r in [head] + rows) for i in range(len(head))]
-    out = ["  ".join(str(h).ljust(w) for h, w in zip(head, width))]
-    for r in rows:
-        if len(r) < len(head):
-            out.append("  ".join(r))
-        else:
-            out.append("  ".join(str(v).ljust(w) for v, w in zip(r, width)))
-    return out
 
 
 def main(argv=None) -> int:

@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 from benchmarks.cases import FINE_CACHE, ROOT, SAMPLE, build_case
+from benchmarks.tables import grid
 
 RUN = ("import resource, sys\nfrom cli.app import app\ntry:\n    app(sys.argv[1:])\nexcept SystemExit as e:\n"
        "    code = e.code\nprint('RSS-KB', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)\n"
@@ -190,6 +191,5 @@ def table(rows: list[dict]) -> list[str]:
         cert = "" if "structures" not in r or "speedup" in r else ("yes" if r.get("all_certified") else "NO")
         ratios = " ".join(f"{k}: {v}" for k, v in (r.get("ratios") or {}).items())
         body.append([r["row"], r["before"], now, tgt, "yes" if met else "no", str(r.get("peak_rss_mb", "")), cert, ratios])
-    from benchmarks.run import _grid
-    lines.extend(_grid(head, body))
+    lines.extend(grid(head, body))
     return lines
