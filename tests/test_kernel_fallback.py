@@ -163,6 +163,18 @@ def test_numpy_fallback_gives_bit_identical_damage(seed, zero):
     assert np.array_equal(run(case, "numba", extrude=~case["extrude"], shortcut=True), other)
 
 
+def onto_extruded_faces(q, case):
+    """Tips moved onto the crop faces the structure is extruded through (as the kernel does)."""
+    ext = case["extrude"]
+    n = np.array(case["sd"].shape) - 1
+    for ax in range(3):
+        if ext[ax, 0]:
+            q[..., ax] = np.maximum(q[..., ax], 0.0)
+        if ext[ax, 1]:
+            q[..., ax] = np.minimum(q[..., ax], n[ax])
+    return q
+
+
 def test_exceedance_levels_bit_identical_in_both_kernels_and_the_draws():
     """Voxels at several exceedance levels (0: plain; 2: a quarter of the trials exceed; 12; 40):
     numba with and without early decisions and numpy agree on every pair, also on a scattered
@@ -177,14 +189,7 @@ def test_exceedance_levels_bit_identical_in_both_kernels_and_the_draws():
     assert np.array_equal(a, run(case, "numba", shortcut=True, levels=levels))
     subset = np.random.default_rng(3).random(a.shape) < 0.4
     assert np.array_equal(run(case, "numba", shortcut=True, levels=levels, subset=subset), a & subset)
-    q = displaced(case, levels)
-    ext = case["extrude"]
-    n = np.array(case["sd"].shape) - 1
-    for ax in range(3):
-        if ext[ax, 0]:
-            q[..., ax] = np.maximum(q[..., ax], 0.0)
-        if ext[ax, 1]:
-            q[..., ax] = np.minimum(q[..., ax], n[ax])
+    q = onto_extruded_faces(displaced(case, levels), case)
     assert np.array_equal(a, synth.in_cells(case["cells"].astype(bool), q))
     # the level changes the draws (not their law): another arrangement gives other booleans
     assert not np.array_equal(a, run(case, "numba", levels=np.full(P, 7)))
@@ -205,14 +210,7 @@ def test_mount_term_bit_identical_in_both_kernels_and_the_documented_form():
     assert (same != a).sum() > 20
     zero = mount_case()
     zero["thresh"] = np.zeros(len(zero["theta"]))
-    q = displaced(zero)
-    ext = zero["extrude"]
-    n = np.array(zero["sd"].shape) - 1
-    for ax in range(3):
-        if ext[ax, 0]:
-            q[..., ax] = np.maximum(q[..., ax], 0.0)
-        if ext[ax, 1]:
-            q[..., ax] = np.minimum(q[..., ax], n[ax])
+    q = onto_extruded_faces(displaced(zero), zero)
     want = synth.in_cells(zero["cells"].astype(bool), q)
     got = run(zero, "numba", shortcut=True)
     # the formula's einsum and the kernel's sums round differently: a few pairs on a cell face
