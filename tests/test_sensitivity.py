@@ -126,3 +126,26 @@ def test_single_source_budget_is_its_own_dominant():
            "variants": [{"key": "all", "total_margin_mm3": 5.0, "structures": rows}]}
     eff = effects(res)
     assert eff["dominant_source"] == "only" and eff["effects"][0]["drop_when_removed_mm3"] == 5.0
+
+
+def test_variants_sharing_their_draws_plan_as_separate_plans_do(run):
+    """The variants share one DrawMemo: each variant's figures are those of a plan of its budget
+    with a model of its own (fresh draws), bit for bit."""
+    from margins.case.model import load_case
+    from margins.engine.errormodel import DrawMemo
+    from margins.studies.sensitivity import DEFAULT_TRIALS, plan_structures, run_sensitivity
+    case = load_case(run[0])
+    res = run_sensitivity(case, {1: 2.0})
+    settings = case.settings.merged(str(case.path), trials=min(case.settings.trials, DEFAULT_TRIALS),
+                                    compare_uniform=False)
+    srcs = [case.budget.sources[0], ScaledSource(case.budget.sources[1], 2.0)]
+    keep = {"all": [0, 1], "without:setup": [1], "only:setup": [0]}
+    for v in res["variants"]:
+        if v["key"] not in keep:
+            continue
+        ids = keep[v["key"]]
+        alone = ErrorModel([srcs[i] for i in ids], settings.seed, settings.burr_radius_mm, source_ids=ids,
+                           draws=DrawMemo(0))
+        rows = plan_structures(case, alone, settings)
+        strip = [{k: x for k, x in r.items() if k != "runtime_s"} for r in rows]
+        assert strip == [{k: x for k, x in r.items() if k != "runtime_s"} for r in v["structures"]], v["key"]

@@ -9,6 +9,7 @@ xi are made by the kernel from the stream's key.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,15 +36,52 @@ class Stream:
             self.mount = np.zeros((self.n_trials, 0))
 
 
+class DrawMemo:
+    """Each source's draws of a stream (shared parameters, mount compliances, boundary shift),
+    kept for the next request of the same stream: every structure of a plan asks for the same
+    streams, and so does every variant of a sensitivity study that keeps the source. A source's
+    draws are a function of (source, seed, stream, source id, round, trials) alone, so a kept
+    answer is the answer (tests/test_errormodel_memo.py compares streams bit for bit). The least
+    recently used are dropped beyond `cap_bytes`; callers get copies."""
+
+    CAP_BYTES = 512 << 20
+
+    def __init__(self, cap_bytes: int = CAP_BYTES):
+        self.cap = int(cap_bytes)
+        self._items: OrderedDict = OrderedDict()
+        self._bytes = 0
+        self.hits = 0
+
+    def get(self, src: ErrorSource, key: tuple, make) -> tuple:
+        """The arrays `make()` returns for `src`'s draws under `key` (made once while kept)."""
+        k = (id(src),) + key
+        hit = self._items.get(k)
+        if hit is not None and hit[0] is src:          # the source itself: an id is never reused while kept
+            self._items.move_to_end(k)
+            self.hits += 1
+            return tuple(a.copy() for a in hit[1])
+        value = tuple(np.asarray(a) for a in make())
+        size = sum(a.nbytes for a in value)
+        if size <= self.cap:
+            self._items[k] = (src, value)
+            self._bytes += size
+            while self._bytes > self.cap:
+                _, (_, old) = self._items.popitem(last=False)
+                self._bytes -= sum(a.nbytes for a in old)
+        return tuple(a.copy() for a in value)
+
+
 class ErrorModel:
     """A budget's sources joined into the kernel's linear form (independent of any structure).
 
     `source_ids` are the sources' indices in the budget: the keys of their random numbers, so
-    removing one source does not change the draws of the others."""
+    removing one source does not change the draws of the others. `draws` keeps the sources' stream
+    draws (`DrawMemo`; a study passes one to all its models, which then share what they draw)."""
 
     def __init__(self, sources: list[ErrorSource], seed: int, burr_radius: float = 0.0,
-                 source_ids: list[int] | None = None):
+                 source_ids: list[int] | None = None, draws: DrawMemo | None = None):
         self.sources = list(sources)
+        self.draws = draws if draws is not None else DrawMemo()
         self.source_ids = list(source_ids) if source_ids is not None else list(range(len(sources)))
         self.seed = int(seed)
         self.burr = float(burr_radius)
@@ -61,18 +99,32 @@ class ErrorModel:
         self.fam = np.asarray(fam, dtype=np.int64)
         self.colkey = np.asarray(keys, dtype=np.uint64)
 
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state["draws"] = DrawMemo(self.draws.cap)       # a pool worker draws for itself
+        return state
+
+    def _shared_draws(self, src: ErrorSource, sid: int, name: str, n_trials: int, round_: int) -> tuple:
+        th = np.asarray(src.draw_shared(streams.shared_rng(self.seed, name, sid, round_), n_trials),
+                        dtype=float).reshape(n_trials, src.shared_dim)
+        if src is not self.mount_source:
+            return (th,)
+        return th, np.ascontiguousarray(src.mount_compliances(th).reshape(n_trials, 36))
+
     def stream(self, name: str, n_trials: int, round_: int = 0) -> Stream:
         thetas, shift, mount = [], np.zeros(n_trials), np.zeros((n_trials, 0))
         for sid, src in zip(self.source_ids, self.sources):
             if src.shared_dim:
-                th = np.asarray(src.draw_shared(streams.shared_rng(self.seed, name, sid, round_), n_trials),
-                                dtype=float)
-                thetas.append(th.reshape(n_trials, src.shared_dim))
-                if src is self.mount_source:
-                    mount = np.ascontiguousarray(src.mount_compliances(thetas[-1]).reshape(n_trials, 36))
+                mounted = src is self.mount_source
+                drawn = self.draws.get(src, ("shared", self.seed, name, sid, round_, n_trials, mounted),
+                                       lambda: self._shared_draws(src, sid, name, n_trials, round_))
+                thetas.append(drawn[0])
+                if mounted:
+                    mount = drawn[1]
             if src.has_boundary_shift:
-                rng = streams.shared_rng(self.seed, name, 10_000 + sid, round_)
-                shift = shift + src.draw_boundary_shift(rng, n_trials)
+                drawn_shift = self.draws.get(src, ("shift", self.seed, name, sid, round_, n_trials), lambda: (
+                    src.draw_boundary_shift(streams.shared_rng(self.seed, name, 10_000 + sid, round_), n_trials),))
+                shift = shift + drawn_shift[0]
         theta = np.concatenate(thetas, axis=1) if thetas else np.zeros((n_trials, 0))
         return Stream(name, round_, n_trials, np.ascontiguousarray(theta), self.burr + shift,
                       streams.stream_key(self.seed, name, round_), 0, mount)

@@ -9,9 +9,11 @@ The case is loaded once and re-planned per variant of its error budget:
 
 Every variant keeps the random numbers of the sources it keeps (`ErrorModel.source_ids` are the
 sources' budget indices), so differences between variants are differences of the budget, not of
-the draws. Each variant is a full plan of the case (`margins.engine.plan.run_plan`, with the
-variant's error model) with certification as the case asks; by default with fewer decision trials than `plan` (`DEFAULT_TRIALS`, at most the
-case's own), the validation trials follow the usual rule (50 / (1 - P*) by default).
+the draws; those draws are made once and kept for every variant (`DrawMemo`). Each variant is a
+full plan of the case (`margins.engine.plan.run_plan`, with the variant's error model) with
+certification as the case asks; by default with fewer decision trials than `plan`
+(`DEFAULT_TRIALS`, at most the case's own); the validation trials follow the usual rule
+(50 / (1 - P*) by default).
 
 Effect of a source: the drop in total margin volume (over every structure) when it is removed;
 sources are ranked by it (ties: the margin volume it needs alone), and the first is the dominant
@@ -32,7 +34,7 @@ import numpy as np
 
 from errormodels.base import ErrorSource, PointTerm
 from margins.core.exceptions import InputError, suggest
-from margins.engine.errormodel import ErrorModel
+from margins.engine.errormodel import DrawMemo, ErrorModel
 from margins.engine.plan import run_plan
 from margins.outputs.figures import img_tag, png_bytes
 from margins.outputs.folder import atomic_folder, check_output_folder
@@ -195,10 +197,11 @@ def run_sensitivity(case, scales: dict[int, float] | None = None, trials: int | 
     t_all = time.perf_counter()
     out_variants = []
     todo = variants(names, bool(scales))
+    draws = DrawMemo()              # a source's stream draws serve every variant that keeps it
     for k, var in enumerate(todo):
         srcs = scaled_src if var.scaled else base
         model = ErrorModel([srcs[i] for i in var.keep], settings.seed, settings.burr_radius_mm,
-                           source_ids=var.keep)
+                           source_ids=var.keep, draws=draws)
         if progress:
             progress(k, len(todo), var.label, None)
         t0 = time.perf_counter()
