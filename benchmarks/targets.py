@@ -153,7 +153,7 @@ def run_row(key: str, tree: Path | None = None, plain: bool = False) -> dict:
         elif kind == "sensitivity":
             res = run_margin(["sensitivity", str(path), "--json"], tree)
             rep = json.loads(res.pop("stdout"))
-            res["dominant"] = rep.get("dominant")
+            res["dominant"] = rep.get("dominant_source")
         else:                          # versus: the numpy fallback against numba, the same plan
             _plan(path, tmp / "warm", [], tree)
             fast = _plan(path, tmp / "numba", [], tree)

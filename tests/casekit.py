@@ -174,3 +174,16 @@ def read_array(path: Path) -> np.ndarray:
 def geometry(path: Path) -> tuple:
     img = sitk.ReadImage(str(path))
     return img.GetSize(), img.GetSpacing(), img.GetOrigin(), img.GetDirection()
+
+
+def stubborn_worker() -> None:
+    """A pool call that ignores SIGTERM and never returns (tests/test_reliability.py: the driver
+    must still end it)."""
+    import signal as _signal
+    import time as _time
+
+    from margins.engine.pool import send_tick
+    _signal.signal(_signal.SIGTERM, _signal.SIG_IGN)
+    send_tick("started")
+    while True:
+        _time.sleep(0.05)

@@ -119,11 +119,15 @@ def write_big_case(folder: Path, n: int = 60) -> Path:
 
 # --- interruption of a real process ------------------------------------------------------------------
 
-def start_plan(case: Path, out: Path) -> tuple[subprocess.Popen, list]:
-    """Start `margin plan` with rich's live progress forced on (so stdout shows the iterations)."""
+def start_plan(case: Path, out: Path, *extra, command: tuple = ("plan",)) -> tuple[subprocess.Popen, list]:
+    """Start `margin plan` with rich's live progress forced on (so stdout shows the iterations),
+    in a session of its own (its process group: what a terminal's Ctrl-C reaches)."""
     env = dict(os.environ, TTY_INTERACTIVE="1", TTY_COMPATIBLE="1", COLUMNS="120")
-    proc = subprocess.Popen([sys.executable, "-c", MAIN_AT_TERMINAL, "plan", str(case), "-o", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+    args = [*command, str(case), "-o", str(out)] if command == ("plan",) else [*command, str(case), *map(str, extra)]
+    if command == ("plan",):
+        args += [str(a) for a in extra]
+    proc = subprocess.Popen([sys.executable, "-c", MAIN_AT_TERMINAL, *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, start_new_session=True)
     buf: list = [b""]
 
     def pump():
@@ -174,6 +178,97 @@ def test_signal_mid_plan_exits_cleanly_and_leaves_nothing(big_case, tmp_path, si
     assert set(os.listdir(tmp_path)) == before          # no .result.tmp-* / .result.old-* beside it
     assert hidden_leftovers(tmp_path) == []
     assert ck.listing(big_case.parent) == case_dir_before
+
+
+def group_alive(pgid: int) -> list[str]:
+    """The processes still alive in process group `pgid` (their command lines), from /proc."""
+    alive = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+            fields = stat[stat.rindex(")") + 2:].split()
+            if int(fields[2]) == pgid and fields[0] != "Z":
+                alive.append((d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace"))
+        except (OSError, ValueError):
+            continue
+    return alive
+
+
+def write_two_big(folder: Path, n: int = 60) -> Path:
+    """write_big_case with a second sphere (label 3): two structures, several seconds each."""
+    case = write_big_case(folder, n)
+    lab = ck.read_array(folder / "labels.nii.gz")
+    i, j, k = np.indices(lab.shape)
+    lab[((i - 12) ** 2 + (j - 12) ** 2 + (k - 12) ** 2) * 0.25 <= 2.0 ** 2] = 3
+    geo = dict(spacing=(0.5, 0.5, 0.5), origin=(0.0, 0.0, 0.0), direction=IDENTITY)
+    ck.write_image(folder / "labels.nii.gz", lab, **geo)
+    data = yaml.safe_load(case.read_text())
+    data["structures"].append({"name": "sinus", "label": 3, "preservation": 0.999})
+    return ck.write_yaml(case, data)
+
+
+@pytest.mark.parametrize("how, sig, code, word", [
+    ("plan --jobs 2, Ctrl-C", signal.SIGINT, 130, "interrupted"),
+    ("plan --jobs 2, kill -TERM", signal.SIGTERM, 143, "terminated"),
+    ("batch --jobs 2, Ctrl-C", signal.SIGINT, 130, "interrupted")])
+def test_one_signal_ends_a_pool_and_every_worker(tmp_path, how, sig, code, word):
+    """Issue 27: one Ctrl-C (to the whole terminal group) or one SIGTERM (to the main process)
+    ends `--jobs 2` at once with 130 / 143, one line, no traceback, no worker or helper left."""
+    case = write_two_big(tmp_path / "case")
+    out = tmp_path / "out"
+    if how.startswith("batch"):
+        second = write_two_big(tmp_path / "case2")
+        data = yaml.safe_load(second.read_text())
+        ck.write_yaml(second, {**data, "name": "big2"})
+        proc, buf = start_plan(case, out, second, "--jobs", 2, "--output-root", out, command=("batch",))
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 90 and len(group_alive(proc.pid)) < 3:   # the driver and 2 workers
+            time.sleep(0.2)
+        time.sleep(8.0)                                         # the workers are planning
+    else:
+        proc, buf = start_plan(case, out, "--jobs", 2)
+        wait_until_growing(proc, buf, timeout=120)
+    assert proc.poll() is None and len(group_alive(proc.pid)) >= 3, group_alive(proc.pid)
+    if sig == signal.SIGINT:
+        os.killpg(proc.pid, sig)                                # as a terminal's Ctrl-C
+    else:
+        os.kill(proc.pid, sig)                                  # as `kill -TERM <pid>`
+    t0 = time.monotonic()
+    try:
+        rc = proc.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        pytest.fail(f"{how}: still running 30 s after one signal")
+    stderr = proc.stderr.read().decode()
+    assert rc == code, stderr
+    assert time.monotonic() - t0 < 15
+    assert "Traceback" not in stderr and word in stderr, stderr
+    deadline = time.monotonic() + 5
+    while group_alive(proc.pid) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert group_alive(proc.pid) == []
+
+
+def test_an_interrupted_pool_kills_a_worker_that_ignores_sigterm():
+    """The driver interrupted (here at a worker's first tick) ends both workers even when a call
+    ignores SIGTERM: SIGKILL after pool.GRACE_S; nothing is left."""
+    import multiprocessing
+
+    from margins.engine import pool
+    ticks = []
+
+    def tick(*a):
+        ticks.append(a)
+        raise KeyboardInterrupt
+    t0 = time.monotonic()
+    with pytest.raises(KeyboardInterrupt):
+        pool.run_calls([(ck.stubborn_worker, ()), (ck.stubborn_worker, ())], 2, 1, lambda *a: None, on_tick=tick)
+    took = time.monotonic() - t0
+    assert ticks == [("started",)]
+    assert multiprocessing.active_children() == []
+    assert pool.GRACE_S - 0.5 <= took < 60                 # it waited its grace, then killed
 
 
 def test_rerun_after_interruption_starts_clean_and_succeeds(big_case, tmp_path):

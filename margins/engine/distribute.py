@@ -6,9 +6,10 @@ answer does not depend on where a structure grew: every random number is keyed b
 source, voxel and trial, and the kernel's result by pair, not by thread (tests/test_distribute.py
 compares the outputs bit for bit). A pool worker gets `cpus / workers` numba threads.
 
-Progress: pool workers send their growth ticks through a queue; on Dask a structure's progress
-shows when it is done. A worker's exception ends the plan (unlike a batch, where one case never
-stops the others). Also the shared mechanics of `margins.studies.executors`.
+Progress: pool workers send their growth ticks through their pipes (margins.engine.pool, where
+one signal also ends every worker); on Dask a structure's progress shows when it is done. A
+worker's exception ends the plan (unlike a batch, where one case never stops the others). Also
+the Dask mechanics of `margins.studies.executors`.
 """
 
 from __future__ import annotations
@@ -16,11 +17,7 @@ from __future__ import annotations
 import os
 from typing import Callable
 
-from margins.core.exceptions import InputError, Interrupted
-
-_threads: int | None = None             # numba threads per worker process (set by init_worker)
-_in_task = False                        # a pool worker is inside a task (SIGTERM then cleans up)
-_ticks = None                           # the pool worker's progress queue (set by init_worker)
+from margins.core.exceptions import InputError
 
 
 def cpus() -> int:
@@ -28,39 +25,6 @@ def cpus() -> int:
         return len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
         return os.cpu_count() or 1
-
-
-def init_worker(threads: int | None, ticks=None) -> None:
-    """Process-pool initializer: numba threads per worker. Ctrl-C is the driver's business (it
-    terminates the workers); SIGTERM inside a task raises, so the task can clean up."""
-    import signal
-    global _threads, _ticks
-    _threads, _ticks = threads, ticks
-    if threads:
-        os.environ.setdefault("NUMBA_NUM_THREADS", str(threads))
-
-    def on_term(signum, frame):
-        if _in_task:
-            raise Interrupted(143)
-        os._exit(143)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, on_term)
-
-
-def pool_task(worker, *args):
-    """`worker(*args)` in a pool worker with its share of numba threads: an interrupted task
-    cleans up and ends the process quietly."""
-    global _in_task
-    _in_task = True
-    try:
-        if _threads:
-            import numba
-            numba.set_num_threads(max(1, min(_threads, numba.config.NUMBA_NUM_THREADS)))
-        return worker(*args)
-    except Interrupted:
-        os._exit(143)
-    finally:
-        _in_task = False
 
 
 def parse_scheduler(scheduler: str | None) -> tuple[str, int | str | None]:
@@ -104,12 +68,8 @@ def dask_client(kind: str, arg):
 
 def _grow_in_worker(index: int, args: tuple):
     from .growth import grow
-    ticks = _ticks
-
-    def tick(*a):
-        if ticks is not None:
-            ticks.put(a)
-    return index, grow(*args, progress=tick)
+    from .pool import send_tick
+    return index, grow(*args, progress=send_tick)
 
 
 def grow_all(jobs: list[tuple], workers: int = 1, scheduler: str | None = None,
@@ -128,45 +88,18 @@ def grow_all(jobs: list[tuple], workers: int = 1, scheduler: str | None = None,
 
 
 def _pool(jobs, order, workers, progress) -> list:
-    import multiprocessing
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-    from concurrent.futures.process import BrokenProcessPool
-    from queue import Empty
-    ctx = multiprocessing.get_context("spawn")     # no fork of a process that may hold threads
-    manager = ctx.Manager()
-    ticks = manager.Queue()
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=init_worker,
-                               initargs=(max(1, cpus() // workers), ticks))
+    from .pool import WorkerDied, run_calls
     results = [None] * len(jobs)
 
-    def drain():
-        while True:
-            try:
-                a = ticks.get_nowait()
-            except Empty:
-                return
-            if progress:
-                progress(*a)
-    try:
-        pending = {pool.submit(pool_task, _grow_in_worker, i, jobs[i]) for i in order}
-        while pending:
-            done, pending = wait(pending, timeout=0.25, return_when=FIRST_COMPLETED)
-            drain()
-            for fut in done:
-                try:
-                    i, res = fut.result()
-                except BrokenProcessPool as exc:
-                    raise RuntimeError(f"a worker process died (killed or out of memory): {exc}") from None
-                results[i] = res
-        drain()
-    except BaseException:
-        for p in list(getattr(pool, "_processes", {}).values()):
-            p.terminate()
-        pool.shutdown(wait=True, cancel_futures=True)
-        manager.shutdown()
-        raise
-    pool.shutdown(wait=True)
-    manager.shutdown()
+    def done(k, ok, value):
+        if isinstance(value, WorkerDied):
+            raise RuntimeError(str(value)) from None
+        if not ok:
+            raise value                        # a worker's exception ends the plan
+        i, res = value
+        results[i] = res
+    run_calls([(_grow_in_worker, (i, jobs[i])) for i in order], workers, max(1, cpus() // workers), done,
+              on_tick=progress)
     return results
 
 

@@ -7,10 +7,10 @@ submitted with `retries=2` and a lost worker's tasks are rescheduled by the sche
 
 from __future__ import annotations
 
-from collections import Counter
 from typing import Callable
 
-from margins.engine.distribute import cpus, dask_run, init_worker, parse_scheduler, pool_task
+from margins.engine.distribute import cpus, dask_run, parse_scheduler
+from margins.engine.pool import run_calls
 
 from .tasks import Task, failure_result, run_task
 
@@ -51,38 +51,10 @@ def run_tasks(tasks: list[Task], jobs: int = 2, scheduler: str | None = None,
 
 
 def _run_pool(tasks: list[Task], jobs: int, done, worker) -> None:
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    from concurrent.futures.process import BrokenProcessPool
-    ctx = multiprocessing.get_context("spawn")     # no fork of a process that may hold threads
-    threads = max(1, cpus() // jobs)
-    attempts = Counter()
-    pending = list(range(len(tasks)))
-    while pending:
-        pool = ProcessPoolExecutor(max_workers=min(jobs, len(pending)), mp_context=ctx,
-                                   initializer=init_worker, initargs=(threads,))
-        broken = []
-        try:
-            futures = {pool.submit(pool_task, worker, *tasks[i].args()): i for i in pending}
-            for fut in as_completed(futures):
-                i = futures[fut]
-                try:
-                    done(i, fut.result())
-                except BrokenProcessPool as exc:   # a worker process died (killed, out of memory)
-                    attempts[i] += 1
-                    if attempts[i] >= 3:
-                        done(i, failure_result(tasks[i], exc, "worker process died 3 times: "))
-                    else:
-                        broken.append(i)
-                except Exception as exc:  # noqa: BLE001
-                    done(i, failure_result(tasks[i], exc))
-        except BaseException:
-            for p in list(getattr(pool, "_processes", {}).values()):
-                p.terminate()   # SIGTERM: the worker removes its temporary folder
-            pool.shutdown(wait=True, cancel_futures=True)
-            raise
-        pool.shutdown(wait=True)
-        pending = broken
+    def finished(i: int, ok: bool, value) -> None:
+        done(i, value if ok else failure_result(tasks[i], value))     # WorkerDied: after 3 deaths
+    # SIGTERM reaches a busy worker as Interrupted: its task removes its temporary folder
+    run_calls([(worker, t.args()) for t in tasks], jobs, max(1, cpus() // jobs), finished, retries=2)
 
 
 def _run_dask(tasks: list[Task], kind: str, arg, done, worker) -> None:
