@@ -14,11 +14,17 @@ and returns the path of ``case.yaml``. Everything is small so a plan takes a sec
 from __future__ import annotations
 
 import copy
+import os
 from pathlib import Path
 
 import numpy as np
 import SimpleITK as sitk
 import yaml
+
+# The project's real data (a CT with organ labels, a DICOM series): beside the repository, not in
+# it (README, Development). MARGIN_SHARED_DATA points elsewhere. Tests that read it are marked
+# `needs_data` and skip with a reason where it is absent (tests/conftest.py).
+SHARED_DATA = Path(os.environ.get("MARGIN_SHARED_DATA") or Path(__file__).resolve().parents[2] / "shared" / "data")
 
 SIZE = (24, 24, 24)
 SPACING = (0.5, 0.5, 0.5)

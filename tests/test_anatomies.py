@@ -9,13 +9,14 @@ import pytest
 import yaml
 
 from margins.service import plan_case, prepare
+from tests import casekit as ck
 
 ROOT = Path(__file__).resolve().parents[1]
 PRESET = ROOT / "configs" / "bone_attached_mastoidectomy.yaml"
 CASES = {"sample": ROOT / "sample_cases" / "temporal_bone" / "case.yaml",
          "left_oblique": ROOT / "sample_cases" / "temporal_bone_left_oblique" / "case.yaml",
          "spine": ROOT / "sample_cases" / "spine_ct" / "case.yaml"}
-SHARED = ROOT.parent / "shared" / "data" / "totalsegmentator_example"
+SHARED = ck.SHARED_DATA / "totalsegmentator_example"
 PATIENT_KEYS = {"fiducials", "centre_mm", "base_translation_mm", "base_axes", "base_rotation_deg",
                 "gravity_direction", "point_mm", "direction", "nodes_mm"}
 
@@ -43,13 +44,12 @@ def test_no_preset_holds_patient_coordinates():
 
 @pytest.fixture(scope="module")
 def prepared(tmp_path_factory):
-    if not SHARED.is_dir():
-        pytest.skip("../shared/data is not beside the repository")
     out = tmp_path_factory.mktemp("anatomies")
     return {name: prepare(path, output=out / name, overrides={"trials": 2000 if name == "spine" else 600})
             for name, path in CASES.items()}
 
 
+@pytest.mark.needs_data
 def test_the_three_cases_use_the_same_preset_file(prepared):
     assert {Path(c.budget.source_file).resolve() for c in prepared.values()} == {PRESET.resolve()}
     for name, c in prepared.items():
@@ -58,6 +58,7 @@ def test_the_three_cases_use_the_same_preset_file(prepared):
         assert c.robot_base_info is not None and c.fiducials is not None and len(c.fiducials) >= 4
 
 
+@pytest.mark.needs_data
 def test_calibration_holds_where_the_geometry_matches_and_the_plan_says_where_not(prepared):
     for name in ("sample", "left_oblique"):                     # the mastoid: the published geometry
         rows = prepared[name].calibration
@@ -71,6 +72,7 @@ def test_calibration_holds_where_the_geometry_matches_and_the_plan_says_where_no
     assert len(note) == 1 and "'aorta'" in note[0] and "differs from the calibrated one" in note[0]
 
 
+@pytest.mark.needs_data
 def test_the_left_ear_finds_its_screws_and_its_lateral_cortex(prepared):
     """Fiducials: four pieces of label 6 (their centroids near the cortex); the base's z axis is the
     outward normal of the lateral cortex: for a left ear the anatomy's +x, turned into the CT's
@@ -89,6 +91,7 @@ def test_the_left_ear_finds_its_screws_and_its_lateral_cortex(prepared):
     assert np.abs(direction - np.diag(np.diag(direction))).max() > 0.1   # really oblique
 
 
+@pytest.mark.needs_data
 def test_the_vertebra_plans_with_the_mastoid_preset(prepared):
     """The real 3 mm CT: both structures certified; the path's voxels nearest the cord are one voxel
     (3 mm centre to centre, 1.5 mm to the cord's cells) away, five times the error's spread, so no

@@ -12,8 +12,10 @@ from typer.testing import CliRunner
 
 from cli.app import app
 from margins.core.geometry import Grid, reorient_to
+from tests import casekit as ck
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "totalsegmentator_example"
+DATA = ck.SHARED_DATA / "totalsegmentator_example"
+pytestmark = pytest.mark.needs_data
 runner = CliRunner()
 
 
