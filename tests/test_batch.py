@@ -60,6 +60,7 @@ def local_cluster(**kw):
                                     **kw)
 
 
+@pytest.mark.slow
 def test_pool_and_local_cluster_give_identical_plans(tmp_path):
     cases = make_cases(tmp_path / "cases", 6)
     t0 = time.perf_counter()

@@ -83,6 +83,7 @@ def mixed_case():
     return grid, mask, synth.model(sources, seed=11)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("prefix", [None, 40])
 def test_engine_equals_full_resimulation(mixed_case, monkeypatch, prefix):
     """The plain algorithm (A on all its trials, one step per iteration) is identical to the

@@ -23,6 +23,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+import pytest
 import SimpleITK as sitk
 from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
@@ -130,6 +131,7 @@ def same_grid(a: sitk.Image, b: sitk.Image) -> bool:
             and np.allclose(a.GetDirection(), b.GetDirection(), atol=1e-6))
 
 
+@pytest.mark.slow
 @settings(max_examples=15, deadline=None, database=None, print_blob=True,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 @given(cases())

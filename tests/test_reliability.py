@@ -441,6 +441,7 @@ def comparable(rep: dict) -> dict:
     return rep
 
 
+@pytest.mark.slow
 def test_same_seed_bit_identical_across_runs_and_thread_counts(repro_runs):
     _, runs = repro_runs
     ref = images(runs["t1"])
