@@ -119,13 +119,12 @@ def write_big_case(folder: Path, n: int = 60) -> Path:
 
 # --- interruption of a real process ------------------------------------------------------------------
 
-def start_plan(case: Path, out: Path, *extra, command: tuple = ("plan",)) -> tuple[subprocess.Popen, list]:
-    """Start `margin plan` with rich's live progress forced on (so stdout shows the iterations),
-    in a session of its own (its process group: what a terminal's Ctrl-C reaches)."""
+def start_plan(case: Path, out: Path | None, *extra, command: str = "plan") -> tuple[subprocess.Popen, list]:
+    """Start `margin COMMAND CASE [-o OUT] EXTRA...` with rich's live progress forced on (so stdout
+    shows the iterations), in a session of its own (its process group: what a terminal's Ctrl-C
+    reaches)."""
     env = dict(os.environ, TTY_INTERACTIVE="1", TTY_COMPATIBLE="1", COLUMNS="120")
-    args = [*command, str(case), "-o", str(out)] if command == ("plan",) else [*command, str(case), *map(str, extra)]
-    if command == ("plan",):
-        args += [str(a) for a in extra]
+    args = [command, str(case), *(["-o", str(out)] if out is not None else []), *map(str, extra)]
     proc = subprocess.Popen([sys.executable, "-c", MAIN_AT_TERMINAL, *args],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, start_new_session=True)
     buf: list = [b""]
@@ -222,7 +221,7 @@ def test_one_signal_ends_a_pool_and_every_worker(tmp_path, how, sig, code, word)
         second = write_two_big(tmp_path / "case2")
         data = yaml.safe_load(second.read_text())
         ck.write_yaml(second, {**data, "name": "big2"})
-        proc, buf = start_plan(case, out, second, "--jobs", 2, "--output-root", out, command=("batch",))
+        proc, buf = start_plan(case, None, second, "--jobs", 2, "--output-root", out, command="batch")
         t0 = time.monotonic()
         while time.monotonic() - t0 < 90 and len(group_alive(proc.pid)) < 3:   # the driver and 2 workers
             time.sleep(0.2)
