@@ -23,7 +23,7 @@ FINE = ("temporal_bone_fine", "temporal_bone_fine_preset", "temporal_bone_fine_a
 # The fine phantom (0.1 mm, the sinus with a dura sheet) is built once by make_phantom.py into this
 # folder (about 4 minutes, 65 MB; not committed) and rebuilt when the generator changes.
 FINE_CACHE = Path(os.environ.get("MARGIN_BENCH_CACHE", Path.home() / ".cache" / "margin-benchmarks"))
-FINE_BUDGET = {"sources": [     # the plain budget of issue 15's real-bone measurement
+FINE_BUDGET = {"sources": [     # the plain budget of the real-bone measurement
     {"type": "gaussian", "name": "setup (shared)", "sigma_mm": [0.12, 0.12, 0.2], "coupling": "shared"},
     {"type": "gaussian", "name": "deflection (per point)", "sigma_mm": 0.05, "coupling": "per_point"},
 ]}
@@ -120,12 +120,12 @@ def warm_up() -> None:
     """Load (or compile) the numba kernels so no case pays for it: a tiny plan of every path."""
     import numpy as np
 
+    from errormodels.base import SourceContext
+    from errormodels.generic import Gaussian, GaussianConfig, Uniform, UniformConfig
     from margins.core.geometry import Grid
     from margins.engine.errormodel import ErrorModel
     from margins.engine.region import make_crop
     from margins.engine.trial import TrialModel
-    from errormodels.base import SourceContext
-    from errormodels.generic import Gaussian, GaussianConfig, Uniform, UniformConfig
     grid = Grid((12, 12, 12), (0.2, 0.2, 0.2), (0.0, 0.0, 0.0), (1, 0, 0, 0, 1, 0, 0, 0, 1))
     mask = np.zeros(grid.size, bool)
     mask[5:7, 5:7, 5:7] = True

@@ -11,7 +11,6 @@ from pathlib import Path
 from benchmarks.cases import build_case, warm_up
 from benchmarks.measure import rss_mb
 
-
 # --- kernel alone --------------------------------------------------------------------------------
 KERNEL_VARIANTS = {   # label: (per-point family codes, shared dimensions)
     "shared-only": ((), 3),

@@ -22,7 +22,7 @@ Sections
 * ``kernel``: `margins.engine.kernel.damage_kernel` alone on a synthetic crop (10 000 voxels x 3 200
   trials), shared-only, shared + per-point Gaussian 3-D + uniform 3-D, and with a sphere family,
   for the numba kernel and the numpy fallback.
-* ``versus``: `margin plan` as a user runs it (whole process) on issue 15's small sphere (1 mm,
+* ``versus``: `margin plan` as a user runs it (whole process) on the small sphere (1 mm,
   0.1 mm voxels, 10 000 trials), with the numba kernels and with the numpy fallback
   (MARGIN_KERNEL=numpy), side by side (benchmarks/versus.py).
 * ``trajectory``: `margin trajectory` as the README runs it on the 0.1 mm cochlear-access phantom,
@@ -109,8 +109,7 @@ def table(result: dict) -> str:
                            _fmt_rate(c["hits_and_sets_evals_per_s"]), _fmt_rate(c["pipeline_evals_per_s"]),
                            f"{c['peak_rss_mb']:.0f}"])
         lines.append("")
-        lines.append("cases (seconds per phase, best run of %d; evaluations = point-trial pairs):"
-                     % result["repeat"])
+        lines.append(f"cases (seconds per phase, best run of {result['repeat']}; evaluations = point-trial pairs):")
         lines.extend(_grid(head, rows))
         mrows = []
         for c in result["cases"]:

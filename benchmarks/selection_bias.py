@@ -41,10 +41,10 @@ def build(folder: Path) -> tuple[Path, float]:
 
 
 def main(n_seeds: int = 1000) -> dict:
+    from margins.certify.trajectory import TunnelChecker
+    from margins.certify.verify import STREAM
     from margins.engine.plan import error_model
     from margins.service import prepare
-    from margins.studies.trajectory import TunnelChecker
-    from margins.studies.verify import STREAM
     with tempfile.TemporaryDirectory(prefix="margin-selection-") as tmp:
         case_file, ax = build(Path(tmp))
         case = prepare(case_file, Path(tmp) / "out", {"burr_radius_mm": 0.0})

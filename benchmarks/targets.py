@@ -34,7 +34,7 @@ RUN = ("import resource, sys\nfrom cli.app import app\ntry:\n    app(sys.argv[1:
        "    code = e.code\nprint('RSS-KB', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)\n"
        "sys.exit(code)\n")
 
-# name: (what, the figure before (issue 25, 2-vCPU Xeon), the target, how it runs)
+# name: (what, the figure before (a 2-vCPU Xeon, CHANGELOG.md: the speed targets), the target, how it runs)
 ROWS = {
     "fine_gaussian": ("fine 0.1 mm phantom, Gaussian, 20 000 trials, all certified", "1118 s", 180.0,
                       ("plan", "temporal_bone_fine")),
@@ -76,10 +76,10 @@ def case_file(name: str) -> Path:
     path = folder / "case.yaml"
     if path.is_file():
         return path
-    if name == "sphere_per_point":     # issue 25: the per-point-dominated case
+    if name == "sphere_per_point":     # the per-point-dominated case
         return sphere_case(folder, 1.0, 0.1, 120, {"sources": [
             {"type": "gaussian", "name": "per point", "sigma_mm": 0.5, "coupling": "per_point"}]}, 10000, name)
-    if name == "small_sphere":         # issue 15: numba against the numpy fallback
+    if name == "small_sphere":         # numba against the numpy fallback
         return sphere_case(folder, 1.0, 0.1, 40, {"sources": [
             {"type": "gaussian", "name": "shared", "sigma_mm": 0.12, "coupling": "shared"},
             {"type": "gaussian", "name": "per point", "sigma_mm": 0.04, "coupling": "per_point"}]}, 10000, name)
@@ -149,7 +149,7 @@ def run_row(key: str, tree: Path | None = None, plain: bool = False) -> dict:
                 ref = _plan(plain_variant(path, tmp), tmp / "plain", [], tree)
                 res["plain"] = ref
                 res["ratios"] = {s["name"]: round(s["margin_voxels"] / p["margin_voxels"], 4) if p["margin_voxels"] else None
-                                 for s, p in zip(res["structures"], ref["structures"])}
+                                 for s, p in zip(res["structures"], ref["structures"], strict=True)}
         elif kind == "sensitivity":
             res = run_margin(["sensitivity", str(path), "--json"], tree)
             rep = json.loads(res.pop("stdout"))
@@ -179,7 +179,7 @@ def run_targets(rows: list[str], tree: Path | None = None, plain: bool = False) 
 
 
 def table(rows: list[dict]) -> list[str]:
-    lines = ["", "targets (whole process, wall s; the figure before is issue 25's, on its 2-vCPU Xeon):"]
+    lines = ["", "targets (whole process, wall s; the figure before was measured on a 2-vCPU Xeon, CHANGELOG.md):"]
     head = ["row", "before", "now", "target", "met", "peak RSS MB", "certified", "margin ratio to plain"]
     body = []
     for r in rows:

@@ -1,4 +1,4 @@
-"""Whole-process time of `margin plan` on issue 15's small sphere (1 mm radius, 0.1 mm voxels,
+"""Whole-process time of `margin plan` on the small sphere (1 mm radius, 0.1 mm voxels,
 shared Gaussian 0.12 mm + per-point 0.04 mm, 10 000 trials, P* = 0.99), with the numba kernels
 and with the numpy fallback (MARGIN_KERNEL=numpy: the same algorithm and random numbers), side by
 side in one run: start-up, loading, planning and every output, as a user pays for them."""

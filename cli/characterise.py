@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import List, Optional
 
 import numpy as np
 import typer
@@ -22,13 +21,15 @@ def _num(v: float, digits: int = 4) -> str:
 
 
 def tre(
-    fiducials: Path = typer.Argument(..., help="Fiducial positions: CSV (x,y,z mm[, name]) or 3D Slicer markups (.mrk.json, .fcsv)."),
+    fiducials: Path = typer.Argument(..., help="Fiducial positions: CSV (x,y,z mm[, name]) or 3D Slicer markups "
+                                                     "(.mrk.json, .fcsv)."),
     fle_rms: float = typer.Option(..., "--fle-rms", min=0.0, help="RMS fiducial localisation error, mm (isotropic)."),
-    targets: Path = typer.Option(..., "--targets", help="Target points: CSV (x,y,z mm[, name]) or 3D Slicer markups (.mrk.json, .fcsv)."),
+    targets: Path = typer.Option(..., "--targets", help="Target points: CSV (x,y,z mm[, name]) or 3D Slicer markups "
+                                                     "(.mrk.json, .fcsv)."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
     simulate: int = typer.Option(0, "--simulate", min=0, help="Also simulate N rigid registrations (Monte Carlo)."),
     seed: int = typer.Option(0, "--seed", help="Random seed of --simulate."),
-    map_case: Optional[Path] = typer.Option(None, "--map", help="Also write the predicted RMS TRE (mm) on this "
+    map_case: Path | None = typer.Option(None, "--map", help="Also write the predicted RMS TRE (mm) on this "
                                                                 "case's CT grid, for a viewer."),
     map_output: Path = typer.Option(Path("tre_map.nii.gz"), "--map-output", help="File of --map."),
 ):
@@ -61,9 +62,9 @@ def tre(
 
 def scanner(
     phantom: Path = typer.Argument(..., help="The phantom's known sphere centres: CSV or 3D Slicer markups."),
-    scans: List[Path] = typer.Argument(..., help="The localised centres, one point file per scan (CSV or markups), same order."),
+    scans: list[Path] = typer.Argument(..., help="The localised centres, one point file per scan (CSV or markups), same order."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of tables."),
-    budget_out: Optional[Path] = typer.Option(None, "--budget-out", help="Write an image_distortion budget snippet (YAML)."),
+    budget_out: Path | None = typer.Option(None, "--budget-out", help="Write an image_distortion budget snippet (YAML)."),
 ):
     """Scanner geometric fidelity from phantom scans (Dillon et al. 2016, appendix A)."""
     from margins.characterise.scanner import scanner_report, write_budget_snippet
@@ -80,7 +81,7 @@ def scanner(
     t = Table(title=f"Scanner fidelity: {len(scans)} scan(s), {len(x)} spheres")
     for col in ("scan", "p_d %", "FRE rms mm (rectified)"):
         t.add_column(col, justify="left" if col == "scan" else "right")
-    for p, s in zip(scans, rep["scans"]):
+    for p, s in zip(scans, rep["scans"], strict=True):
         t.add_row(str(p), f"{100 * s['p_d']:.4f}", _num(s["fre_rms_mm"]))
     out.print(t)
     spread = rep["A_std"] is not None
@@ -98,7 +99,8 @@ def scanner(
 
 
 def phantom(
-    csv_out: Path = typer.Argument(..., metavar="OUT", help="File to write: .csv (name,x,y,z) or .mrk.json (a 3D Slicer point list)."),
+    csv_out: Path = typer.Argument(..., metavar="OUT", help="File to write: .csv (name,x,y,z) or .mrk.json "
+                                                             "(a 3D Slicer point list)."),
 ):
     """Write the sphere layout of Dillon et al.'s phantom (4 x 4 x 4 spheres, centred)."""
     from margins.characterise.scanner import phantom_points
@@ -115,9 +117,9 @@ def phantom(
 def fiducials(
     labels: Path = typer.Argument(..., help="Label map (NIfTI, NRRD, ... or a DICOM series folder)."),
     label: int = typer.Option(..., "--label", help="Label value of the fiducials: each connected piece is one."),
-    count: Optional[int] = typer.Option(None, "--count", min=3, help="Refuse unless exactly this many are found (>= 3)."),
+    count: int | None = typer.Option(None, "--count", min=3, help="Refuse unless exactly this many are found (>= 3)."),
     min_voxels: int = typer.Option(1, "--min-voxels", min=1, help="Refuse a piece smaller than this (a speck)."),
-    output: Optional[Path] = typer.Option(None, "--output", "-o", help="Write the centroids: .mrk.json (a 3D "
+    output: Path | None = typer.Option(None, "--output", "-o", help="Write the centroids: .mrk.json (a 3D "
                                                                         "Slicer point list) or .csv."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
 ):
@@ -134,7 +136,7 @@ def fiducials(
             except OSError as exc:
                 raise InputError(output, f"cannot write: {exc.strerror or exc}") from None
     doc = {"labels": str(labels), "label": label, "fiducials": [
-        {"name": n, "point_mm": p.tolist(), "voxels": s} for n, p, s in zip(names, pts, sizes)],
+        {"name": n, "point_mm": p.tolist(), "voxels": s} for n, p, s in zip(names, pts, sizes, strict=True)],
         "output": None if output is None else str(output)}
     if as_json:
         typer.echo(json.dumps(doc, indent=2))
@@ -142,7 +144,7 @@ def fiducials(
     t = Table(title=f"{len(names)} fiducial(s), label {label} of {labels}")
     for col in ("name", "x mm", "y mm", "z mm", "voxels"):
         t.add_column(col, justify="left" if col == "name" else "right")
-    for n, p, s in zip(names, pts, sizes):
+    for n, p, s in zip(names, pts, sizes, strict=True):
         t.add_row(n, *(f"{v:.3f}" for v in p), str(s))
     out.print(t)
     if output is not None:

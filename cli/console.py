@@ -6,6 +6,7 @@ SIGINT into 130 and SIGTERM into 143 (nothing partial is left: outputs are writt
 
 from __future__ import annotations
 
+import importlib
 import signal
 import sys
 from contextlib import contextmanager
@@ -21,9 +22,31 @@ out = Console(highlight=False, width=None if sys.stdout.isatty() else 140)
 err = Console(stderr=True, highlight=False, soft_wrap=True)
 
 
+def _running_context():
+    """The click context of the command being run (typer 0.2x runs its own copy of click)."""
+    for module in ("typer._click.globals", "click.globals"):
+        try:
+            ctx = importlib.import_module(module).get_current_context(silent=True)
+        except ImportError:
+            continue
+        if ctx is not None:
+            return ctx
+    return None
+
+
+def flag(param: str) -> str:
+    """The option the running command declares for the library parameter `param` (`uniform_mm`
+    -> `--uniform-margin`); the parameter's own name where the command has none."""
+    ctx = _running_context()
+    for p in ctx.command.params if ctx is not None else ():
+        if p.name == param and getattr(p, "param_type_name", "") == "option":
+            return max(p.opts, key=len)
+    return param
+
+
 def fail(exc: InputError):
-    """Print the one message of an InputError and exit 1."""
-    err.print(f"[bold red]error:[/] {escape(exc.text)}", soft_wrap=True)
+    """Print the one message of an InputError (parameters shown as options) and exit 1."""
+    err.print(f"[bold red]error:[/] {escape(exc.located(flag))}", soft_wrap=True)
     raise typer.Exit(1)
 
 
@@ -54,13 +77,13 @@ def guarded(interrupted: str = "nothing was written"):
         fail(exc)
     except OSError as exc:   # e.g. a full disk while writing: nothing was put in place
         err.print(f"[bold red]error:[/] cannot write outputs: {escape(str(exc))}")
-        raise typer.Exit(1)
+        raise typer.Exit(1) from None
     except KeyboardInterrupt:
         err.print(f"interrupted: {interrupted}")
-        raise typer.Exit(130)
+        raise typer.Exit(130) from None
     except Interrupted as exc:
         err.print(f"terminated: {interrupted}")
-        raise typer.Exit(exc.code)
+        raise typer.Exit(exc.code) from None
     except Exception as exc:          # noqa: BLE001 - only an interruption in disguise is handled
         code = interruption(exc)
         if code is None:

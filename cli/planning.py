@@ -5,32 +5,26 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional
 
 import typer
 from rich.markup import escape
 
 from . import views
 from .console import err, guarded, out
-
-CASE = typer.Argument(..., help="The case file (YAML).")
-# Options that override the case's `simulation:` settings are validated like the file's keys
-# (margins.case.settings.Settings.merged): same bounds, same messages, exit 1.
-TRIALS = typer.Option(None, "--trials", help="Trials per decision stream (simulation.trials).")
-SEED = typer.Option(None, "--seed", help="Random seed (simulation.seed).")
+from .options import AS_JSON, CASE, FORCE, SEED, TRIALS
 
 
 def plan(case: Path = CASE,
-         output: Optional[Path] = typer.Option(None, "--output", "-o", help="Output folder."),
-         trials: Optional[int] = TRIALS,
-         seed: Optional[int] = SEED,
-         force: bool = typer.Option(False, "--force", help="Replace a non-empty output folder."),
+         output: Path | None = typer.Option(None, "--output", "-o", help="Output folder."),
+         trials: int | None = TRIALS,
+         seed: int | None = SEED,
+         force: bool = FORCE,
          quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or summary."),
-         method: Optional[str] = typer.Option(None, "--method", help="monte_carlo (default) or analytic "
+         method: str | None = typer.Option(None, "--method", help="monte_carlo (default) or analytic "
                                                                      "(simulation.method)."),
          jobs: int = typer.Option(1, "--jobs", "-j", min=1, help="Structures grown side by side in worker "
                                                                  "processes (1: in this process)."),
-         scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Grow the structures on Dask: "
+         scheduler: str | None = typer.Option(None, "--scheduler", help="Grow the structures on Dask: "
                                                  "a scheduler address (tcp://host:8786) or local:N.")):
     """Plan the margins of a case, write outputs and print a summary.
 
@@ -71,10 +65,9 @@ def errors(case: Path = CASE,
            trials: int = typer.Option(4000, "--trials", min=100, help="Pilot trials."),
            as_json: bool = typer.Option(False, "--json", help="Print JSON.")):
     """Print, per structure, each error source's and the total error: RMS, mean, principal axes."""
-    from margins.case.model import load_case
-    from margins.characterise.error_table import case_error_table
+    from margins.service import error_table
     with guarded():
-        table = case_error_table(load_case(case), trials)
+        table = error_table(case, trials)
     if as_json:
         out.print_json(json.dumps(table))
     else:
@@ -82,24 +75,24 @@ def errors(case: Path = CASE,
 
 
 def verify(case: Path = CASE,
-           plan: Optional[Path] = typer.Option(None, "--plan", help="The plan: a 0/1 mask on the CT's grid of the "
-                                                                   "voxels that will be drilled."),
-           plan_label: Optional[int] = typer.Option(None, "--plan-label", min=1,
+           plan_file: Path | None = typer.Option(None, "--plan", help="The plan: a 0/1 mask on the CT's grid of "
+                                                                        "the voxels that will be drilled."),
+           plan_label: int | None = typer.Option(None, "--plan-label", min=1,
                                                     help="The plan as a label of the case's label map."),
-           uniform_margin: Optional[float] = typer.Option(None, "--uniform-margin", metavar="MM",
+           uniform_mm: float | None = typer.Option(None, "--uniform-margin", metavar="MM",
                                                          help="The plan: the case's target trimmed by a uniform "
                                                               "margin of MM mm around every structure."),
-           output: Optional[Path] = typer.Option(None, "--output", "-o",
+           output: Path | None = typer.Option(None, "--output", "-o",
                                                  help="Output folder (default: <case output>-verify)."),
-           seed: Optional[int] = SEED,
-           force: bool = typer.Option(False, "--force", help="Replace a non-empty output folder."),
-           as_json: bool = typer.Option(False, "--json", help="Print the report as JSON.")):
+           seed: int | None = SEED,
+           force: bool = FORCE,
+           as_json: bool = AS_JSON):
     """Certify a plan made elsewhere: per structure, the probability that drilling every plan voxel
     preserves it (estimate, trials, one-sided lower bound, pass/fail), the plan's closest approach
     and a risk map per structure. Exit 0 when every structure passes, 3 when one does not."""
-    from margins.studies.verify import verify_plan
+    from margins.certify.verify import verify_plan
     with guarded():
-        report = verify_plan(case, plan, plan_label, output, {"seed": seed}, force, uniform_margin)
+        report = verify_plan(case, plan_file, plan_label, output, {"seed": seed}, force, uniform_mm)
     finish(report, as_json, views.verify_table)
 
 

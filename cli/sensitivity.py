@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import List, Optional
 
 import typer
 from rich.markup import escape
 from rich.table import Table
 
 from .console import err, guarded, out
+from .options import CASE, FORCE, SEED
 
 
 def _tables(result: dict) -> None:
@@ -41,41 +41,34 @@ def _tables(result: dict) -> None:
     out.print(t)
 
 
-def sensitivity(case: Path = typer.Argument(..., help="The case file (YAML)."),
+def sensitivity(case: Path = CASE,
                 as_json: bool = typer.Option(False, "--json", help="Print JSON instead of tables."),
-                output: Optional[Path] = typer.Option(None, "--output", "-o",
+                output: Path | None = typer.Option(None, "--output", "-o",
                                                       help="Folder of sensitivity.html "
                                                            "(default: <case output>-sensitivity, beside the "
                                                            "plan's folder)."),
-                trials: Optional[int] = typer.Option(None, "--trials",
+                trials: int | None = typer.Option(None, "--trials",
                                                      help="Decision trials per variant (default: the case's, "
                                                           "at most 5000)."),
-                scale: Optional[List[str]] = typer.Option(None, "--scale",
+                scales: list[str] | None = typer.Option(None, "--scale",
                                                           help="What-if SOURCE=FACTOR: multiply a source's "
                                                                "displacement (by name or type); repeatable."),
-                seed: Optional[int] = typer.Option(None, "--seed", help="Random seed (simulation.seed)."),
-                force: bool = typer.Option(False, "--force", help="Replace a non-empty output folder."),
+                seed: int | None = SEED,
+                force: bool = FORCE,
                 quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress.")):
     """Re-plan with each error source removed and alone; rank the sources by their effect on the margins."""
-    from margins.case.model import load_case
-    from margins.studies.sensitivity import (check_sensitivity_folder, default_output, parse_scales,
-                                             run_sensitivity, write_sensitivity)
+    from margins.studies.sensitivity import sensitivity_case
+
+    def tick(k, n, label, dt):
+        if quiet:
+            return
+        if dt is None:
+            err.print(f"variant {k + 1}/{n}: {escape(label)} ...")
+        else:
+            err.print(f"variant {k + 1}/{n}: {escape(label)} done in {dt:.1f} s")
+
     with guarded():
-        c = load_case(case, overrides={"seed": seed})
-        scales = parse_scales(scale, c.budget.sources, str(case))
-        folder = output if output is not None else default_output(c)
-        check_sensitivity_folder(folder, c.inputs, force, str(case))
-
-        def tick(k, n, label, dt):
-            if quiet:
-                return
-            if dt is None:
-                err.print(f"variant {k + 1}/{n}: {escape(label)} ...")
-            else:
-                err.print(f"variant {k + 1}/{n}: {escape(label)} done in {dt:.1f} s")
-
-        result = run_sensitivity(c, scales, trials, tick)
-        write_sensitivity(result, folder)
+        result, folder = sensitivity_case(case, scales, trials, seed, output, force, tick)
     if as_json:
         out.print_json(json.dumps(result))
         return

@@ -8,7 +8,6 @@ preservation, else 0; 1 also for bad options (one message); 130 / 143 when inter
 from __future__ import annotations
 
 from pathlib import Path
-from typing import List, Optional
 
 import typer
 from rich import box
@@ -16,6 +15,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from .console import err, guarded, out
+from .options import SCHEDULER, SEED, TRIALS
 
 RESUME = "finished cases keep their complete outputs; run the same command to resume"
 
@@ -33,7 +33,7 @@ def results_table(title: str, rows: list[dict], params: list[str] | None = None)
     t.add_column("#" if params is not None else "case", no_wrap=True,
                  min_width=min(24, max([len(x) for x in first] + [2])))
     short = [p.rsplit(".", 1)[-1] for p in params or []]
-    for p, h in zip(params or [], short):
+    for p, h in zip(params or [], short, strict=True):
         t.add_column(escape(h if short.count(h) == 1 else p), justify="right", overflow="fold",
                      min_width=min(12, max([len(str(r.get(p, ""))) for r in rows] + [3])))
     t.add_column("status", no_wrap=True, min_width=max(len(r["status"]) for r in rows) if rows else 6)
@@ -78,7 +78,7 @@ def _progress(quiet: bool, total_of):
     return on_result
 
 
-def _jobs(jobs: Optional[int], scheduler: Optional[str], quiet: bool) -> int:
+def _jobs(jobs: int | None, scheduler: str | None, quiet: bool) -> int:
     if scheduler and jobs is not None and not quiet:
         err.print("note: --jobs is ignored with --scheduler (the cluster's workers run the cases)")
     return 2 if jobs is None else jobs
@@ -92,20 +92,17 @@ def _resumable(run):
 
 # Options shared by `batch` and `sweep`.
 JOBS = typer.Option(None, "--jobs", "-j", min=1, help="Worker processes (default 2; 1: in this process).")
-SCHEDULER = typer.Option(None, "--scheduler", help="Dask scheduler address (tcp://host:8786) or local:N.")
-TRIALS = typer.Option(None, "--trials", help="Trials per decision stream (simulation.trials).")
-SEED = typer.Option(None, "--seed", help="Random seed (simulation.seed).")
 QUIET = typer.Option(False, "--quiet", "-q", help="No progress or table.")
 
 
-def batch(cases: List[Path] = typer.Argument(..., help="Case files (YAML)."),
-          jobs: Optional[int] = JOBS,
-          scheduler: Optional[str] = SCHEDULER,
-          output_root: Optional[Path] = typer.Option(None, "--output-root",
+def batch(cases: list[Path] = typer.Argument(..., help="Case files (YAML)."),
+          jobs: int | None = JOBS,
+          scheduler: str | None = SCHEDULER,
+          output_root: Path | None = typer.Option(None, "--output-root",
                                                      help="Root of the outputs (default ./margin-batch)."),
           redo: bool = typer.Option(False, "--redo", help="Plan again even cases whose outputs are complete."),
-          trials: Optional[int] = TRIALS,
-          seed: Optional[int] = SEED,
+          trials: int | None = TRIALS,
+          seed: int | None = SEED,
           quiet: bool = QUIET):
     """Plan many cases in parallel (processes or a Dask cluster); each into <output-root>/<case name>/."""
     from margins.studies.batch import run_batch, table_rows
@@ -125,15 +122,15 @@ def batch(cases: List[Path] = typer.Argument(..., help="Case files (YAML)."),
 
 
 def sweep(case: Path = typer.Argument(..., help="The case file (YAML)."),
-          sets: List[str] = typer.Option(..., "--set",
+          sets: list[str] = typer.Option(..., "--set",
                                          help="<source name or type>.<key>=v1,v2,... or simulation.<key>=..."),
-          jobs: Optional[int] = JOBS,
-          scheduler: Optional[str] = SCHEDULER,
-          output_root: Optional[Path] = typer.Option(None, "--output-root",
+          jobs: int | None = JOBS,
+          scheduler: str | None = SCHEDULER,
+          output_root: Path | None = typer.Option(None, "--output-root",
                                                      help="Root of the outputs (default ./margin-sweep)."),
           redo: bool = typer.Option(False, "--redo", help="Plan again even variants already done."),
-          trials: Optional[int] = TRIALS,
-          seed: Optional[int] = SEED,
+          trials: int | None = TRIALS,
+          seed: int | None = SEED,
           quiet: bool = QUIET):
     """Plan the grid of variants of a case's error budget or simulation settings; tabulate and plot."""
     from margins.studies.batch import table_rows

@@ -6,8 +6,8 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.markup import escape
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 
@@ -15,11 +15,11 @@ from rich.table import Table
 def progress(console: Console, quiet: bool, n_structures: int = 1, sequential: bool = True, workers: int = 1):
     """Yield tick(name, iteration, preservation, level); shows one line per structure with the time
     it has taken and about how long it has left, and a line for the whole case
-    (margins.engine.eta)."""
+    (cli.eta)."""
     if quiet:
         yield None
         return
-    from margins.engine.eta import CaseEta, say
+    from .eta import CaseEta, say
     eta = CaseEta(n_structures, sequential, workers=workers)
     with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[status]}"),
                   TimeElapsedColumn(), TextColumn("{task.fields[left]}"), console=console, transient=False) as prog:
@@ -51,7 +51,7 @@ def figure_table(console: Console, title: str, heads: list[str], rows: list[list
     widths = [max([len(w) for w in heads[i].split()] + [len(r[i]) for r in rows]) for i in range(len(heads))]
     if sum(w + 3 for w in widths) + 1 <= console.width:
         t = Table(title=title)
-        for i, (h, w) in enumerate(zip(heads, widths)):
+        for i, (h, w) in enumerate(zip(heads, widths, strict=True)):
             t.add_column(h, justify="left" if i == 0 else "right", overflow="fold", width=w)
         for r in rows:
             t.add_row(*[escape(c) if c != "NO" else "[bold red]NO[/]" for c in r])
@@ -60,7 +60,7 @@ def figure_table(console: Console, title: str, heads: list[str], rows: list[list
     console.print(f"[bold]{title}[/]")
     for r in rows:
         console.print(f"[bold]{escape(r[0])}[/]")
-        for h, c in zip(heads[1:], r[1:]):
+        for h, c in zip(heads[1:], r[1:], strict=True):
             console.print(f"  {escape(h)}: " + ("[bold red]NO[/]" if c == "NO" else escape(c)), soft_wrap=True)
 
 
@@ -85,8 +85,8 @@ def summary(console: Console, report: dict, out: Path) -> None:
                           f"target left undrilled); one of this margin's volume ({eq['thickness_mm']:.2f} mm) gives "
                           f"{eq['estimate']:.5f}")
     ok = report["all_reached"]
-    console.print(("[green]every structure reached its preservation[/]" if ok else
-                   "[bold red]at least one structure did NOT reach its preservation (exit 3)[/]"))
+    console.print("[green]every structure reached its preservation[/]" if ok else
+                   "[bold red]at least one structure did NOT reach its preservation (exit 3)[/]")
     console.print(f"outputs: {escape(str(out))}  ({report['runtime_s']:.1f} s)", soft_wrap=True)
     ct = report["inputs"].get("image", {}).get("path", "ct")
     console.print(escape(f"open: itksnap -g {ct} -s {out / 'margins.nii.gz'}"), soft_wrap=True)
@@ -124,7 +124,7 @@ def check_summary(console: Console, case, work: dict, mem: dict, place: dict | N
                       + (f", FLE {place['fle_rms_mm']:.3f} mm RMS" if place["fle_rms_mm"] is not None else ""))
         if place["robot_base"] is not None:
             rb = place["robot_base"]
-            axes = "; ".join(f"{n} [{', '.join(f'{v:+.3f}' for v in ax)}]" for n, ax in zip("xyz", rb["axes"]))
+            axes = "; ".join(f"{n} [{', '.join(f'{v:+.3f}' for v in ax)}]" for n, ax in zip("xyz", rb["axes"], strict=True))
             console.print(f"[bold]robot base[/] origin {', '.join(f'{v:.2f}' for v in rb['origin_mm'])} mm, axes {axes}")
             an = rb.get("anatomy")
             if an is not None:
@@ -181,8 +181,8 @@ def verify_table(console: Console, report: dict) -> None:
     console.print(preservation_table(f"plan verified: {escape(report['case'])} ({report['plan_voxels']} voxels, "
                                      f"{report['plan_volume_mm3']:.1f} mm³)", report["structures"],
                                      ("closest mm", "closest_mm"), ("voxels inside", "plan_voxels_inside")))
-    console.print(("[green]every structure is preserved as wanted[/]" if report["all_passed"] else
-                   "[bold red]at least one structure is NOT preserved as wanted (exit 3)[/]"))
+    console.print("[green]every structure is preserved as wanted[/]" if report["all_passed"] else
+                   "[bold red]at least one structure is NOT preserved as wanted (exit 3)[/]")
     console.print(f"outputs: {escape(report['output'])} (verify.json, risk_<structure>.nii.gz)", soft_wrap=True)
 
 
@@ -215,8 +215,8 @@ def trajectory_tables(console: Console, report: dict) -> None:
          for r in t0["structures"]], ("clearance mm", "wall_clearance_mm"), ("voxels inside", "inside")))
     console.print(f"risk share {t0['risk_share']:.3f} (worst structure's 1 - lower bound over its allowed risk; "
                   "<= 1 passes)")
-    console.print(("[green]the trajectory preserves every structure as wanted[/]" if report["all_passed"] else
-                   "[bold red]the trajectory does NOT preserve every structure as wanted (exit 3)[/]"))
+    console.print("[green]the trajectory preserves every structure as wanted[/]" if report["all_passed"] else
+                   "[bold red]the trajectory does NOT preserve every structure as wanted (exit 3)[/]")
     console.print(f"outputs: {escape(report['output'])} (trajectory.json, tunnel.nii.gz, trajectory.mrk.json, "
                   "risk_<structure>.nii.gz)", soft_wrap=True)
 

@@ -10,7 +10,7 @@
 # rationale. Calibrated so that the simulated mean free-space tip error at mastoid targets is
 # 0.3-0.5 mm (the published system measured <= 0.50 mm free space and 0.38 mm at the milled
 # cavity border; Dillon et al., J Med Devices 2015); `margin errors CASE.yaml` prints the figures
-# and tests/test_presets.py checks them.
+# and tests/errormodels/test_presets.py checks them.
 #
 # Frames: image space = the CT's physical frame (LPS, mm). The patient's side is the case's
 # `placement:` - the fiducials (sample_cases/temporal_bone/fiducials.mrk.json for the sample) and

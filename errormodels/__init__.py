@@ -3,9 +3,14 @@
 Importing this package registers every source type (see `source_types()`).
 """
 
-from . import generic  # noqa: F401  (registers gaussian, uniform)
-from . import registration, distortion  # noqa: F401,E402  (registers registration, image_distortion)
-from . import robot, navigation, segmentation  # noqa: F401
+from . import (  # noqa: F401,E402  (registers registration, image_distortion)  # noqa: F401
+    distortion,
+    generic,  # noqa: F401  (registers gaussian, uniform)
+    navigation,
+    registration,
+    robot,
+    segmentation,
+)
 from .base import ErrorSource, PointTerm, SourceContext, source_types
 
 __all__ = ["ErrorSource", "PointTerm", "SourceContext", "source_types"]

@@ -59,19 +59,19 @@ class Section:
     J: float
 
     @staticmethod
-    def rectangle(E: float, G: float, b: float, h: float) -> "Section":
+    def rectangle(E: float, G: float, b: float, h: float) -> Section:
         """Solid b (local y) x h (local z) rectangle; J by the Saint-Venant series approximation."""
         a, c = max(b, h), min(b, h)
         beta = (1.0 / 3.0) * (1.0 - 0.63 * c / a + 0.052 * (c / a) ** 5)
         return Section(E, G, b * h, b * h ** 3 / 12.0, h * b ** 3 / 12.0, beta * a * c ** 3)
 
     @staticmethod
-    def round(E: float, G: float, d: float) -> "Section":
+    def round(E: float, G: float, d: float) -> Section:
         i = np.pi * d ** 4 / 64.0
         return Section(E, G, np.pi * d ** 2 / 4.0, i, i, 2.0 * i)
 
     @staticmethod
-    def tube(E: float, G: float, d_out: float, d_in: float) -> "Section":
+    def tube(E: float, G: float, d_out: float, d_in: float) -> Section:
         i = np.pi * (d_out ** 4 - d_in ** 4) / 64.0
         return Section(E, G, np.pi * (d_out ** 2 - d_in ** 2) / 4.0, i, i, 2.0 * i)
 
@@ -272,7 +272,7 @@ class Attachment:
                     raise ValueError(f"beam node {v} is not a node")
             L = np.linalg.norm(nodes[j] - nodes[i])
             self.frame.add(i, j, self.frame.element_matrix(i, j, local_stiffness(L, b.section), b.ref))
-        for s, j in zip(screws, self.interface_nodes):
+        for s, j in zip(screws, self.interface_nodes, strict=True):
             sec = Section.round(s.E, s.E / 2.6, s.diameter)      # Ti-6Al-4V: G = E / 2.6
             self.frame.add(s.node, j, self.frame.element_matrix(s.node, j, local_stiffness(s.free_length, sec)))
         self._K0 = self.frame.assemble()

@@ -114,7 +114,7 @@ class ErrorSource:
         """The CT's axes in image space (its direction matrix), or None where they are the image
         axes. The scanner's distortion, FLE and the robot's following error and force direction
         are taken along them, so they turn with the patient's image (a rigidly moved case plans
-        the same margins, tests/test_rigid_move.py). The generic gaussian / uniform sources keep
+        the same margins, tests/case/test_rigid_move.py). The generic gaussian / uniform sources keep
         the image (LPS) axes: their per-axis figures are the user's, given in LPS."""
         grid = getattr(self.context, "grid", None)
         if grid is None:
@@ -199,7 +199,7 @@ class ErrorSource:
         shape (T, P, d_j). The default is the linear form itself (exact for affine sources)."""
         points = np.asarray(points, dtype=float)
         out = np.einsum("pim,tm->tpi", self.shared_sensitivity(points), theta)
-        for term, x in zip(self.point_terms(points), xi):
+        for term, x in zip(self.point_terms(points), xi, strict=True):
             out = out + np.einsum("pid,tpd->tpi", term.L, x)
         return out
 

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Literal, Optional, Union
+from typing import Literal
 
 import numpy as np
 from pydantic import field_validator, model_validator
@@ -45,12 +45,12 @@ _MEAN_KEY = {"unknown": "A_mean", "rectified": "characteristic_A"}
 class DistortionConfig(SourceConfig):
     type: Literal["image_distortion"]
     mode: Literal["unknown", "rectified"]
-    scanner: Optional[str] = None
-    A_mean: Optional[Mat3] = None
-    characteristic_A: Optional[Mat3] = None
-    A_std: Optional[Mat3] = None
-    fiducials: Optional[Union[str, list[Vec3]]] = None
-    centre_mm: Optional[Vec3] = None
+    scanner: str | None = None
+    A_mean: Mat3 | None = None
+    characteristic_A: Mat3 | None = None
+    A_std: Mat3 | None = None
+    fiducials: str | list[Vec3] | None = None
+    centre_mm: Vec3 | None = None
 
     @field_validator("A_mean", "characteristic_A")
     @classmethod

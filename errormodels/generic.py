@@ -6,14 +6,14 @@ For budgets measured elsewhere and for the closed-form tests. Axes are the CT's 
 
 from __future__ import annotations
 
-from typing import Literal, Union
+from typing import Literal
 
 import numpy as np
 from pydantic import field_validator
 
 from .base import ErrorSource, PointTerm, SourceConfig, register
 
-Vec3 = Union[float, tuple[float, float, float]]
+Vec3 = float | tuple[float, float, float]
 
 
 def _check_vec(value, key: str):

@@ -44,45 +44,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from .rotations import axis_angle_matrix, matrix_to_rotvec, rotvec_to_matrix, skew
+
 PRISMATIC, REVOLUTE = "prismatic", "revolute"
-
-
-# --- small rotation helpers -------------------------------------------------------------------
-
-def skew(v: np.ndarray) -> np.ndarray:
-    """[v]x for v (..., 3): skew(v) @ w == cross(v, w)."""
-    v = np.asarray(v, dtype=float)
-    out = np.zeros(v.shape[:-1] + (3, 3))
-    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
-    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
-    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
-    return out
-
-
-def rotvec_to_matrix(v: np.ndarray) -> np.ndarray:
-    """Rodrigues: rotation matrices (..., 3, 3) of rotation vectors v (..., 3) (rad)."""
-    v = np.asarray(v, dtype=float)
-    theta = np.linalg.norm(v, axis=-1)[..., None, None]
-    k = skew(v)
-    small = theta < 1e-8
-    safe = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0 - theta ** 2 / 6.0, np.sin(safe) / safe)
-    b = np.where(small, 0.5 - theta ** 2 / 24.0, (1.0 - np.cos(safe)) / safe ** 2)
-    return np.eye(3) + a * k + b * (k @ k)
-
-
-def axis_angle_matrix(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """Rotation by `angle` (...,) about unit `axis` (..., 3) or (3,)."""
-    axis = np.asarray(axis, dtype=float)
-    angle = np.asarray(angle, dtype=float)
-    return rotvec_to_matrix(axis * angle[..., None])
-
-
-def matrix_to_rotvec(r: np.ndarray) -> np.ndarray:
-    """Rotation vector of one rotation matrix (used for reports / configs)."""
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_matrix(np.asarray(r, dtype=float)).as_rotvec()
 
 
 def _unit(v, what: str) -> np.ndarray:
@@ -183,14 +147,14 @@ class Chain:
         return np.concatenate([np.concatenate([j.origin for j in self.joints]), self.tip,
                                self.axis_rotations.ravel()])
 
-    def with_geometric_vector(self, g: np.ndarray) -> "Chain":
+    def with_geometric_vector(self, g: np.ndarray) -> Chain:
         g = np.asarray(g, dtype=float)
         n = self.n
         joints = tuple(replace(j, origin=g[3 * i:3 * i + 3]) for i, j in enumerate(self.joints))
         return replace(self, joints=joints, tip=g[3 * n:3 * n + 3], spindle=self.spindle,
                        axis_rotations=g[3 * n + 3:].reshape(n, 3))
 
-    def perturbed(self, d_origins=None, d_tip=None, d_axes=None) -> "Chain":
+    def perturbed(self, d_origins=None, d_tip=None, d_axes=None) -> Chain:
         """Chain with additive length errors and small axis rotations (composed with existing ones)."""
         n = self.n
         dg = np.zeros(self.n_geometric())
@@ -365,7 +329,7 @@ class Chain:
         return out
 
     # -- inverse kinematics ------------------------------------------------------------------
-    def inverse(self, points: np.ndarray, rule: "RedundancyRule", check: bool = True) -> np.ndarray:
+    def inverse(self, points: np.ndarray, rule: RedundancyRule, check: bool = True) -> np.ndarray:
         """Joint values (P, n) that place the tip at `points` (P, 3) (see module docstring); with
         `check` a point beyond a joint's limits is a ValueError naming it."""
         points = np.atleast_2d(np.asarray(points, dtype=float))
@@ -404,7 +368,7 @@ class Chain:
         return ok
 
     def check_limits(self, q: np.ndarray, points: np.ndarray) -> None:
-        for i, (j, bad) in enumerate(zip(self.joints, (~self.within_limits(q)).T)):
+        for i, (j, bad) in enumerate(zip(self.joints, (~self.within_limits(q)).T, strict=True)):
             if np.any(bad):
                 k, (lo, hi) = int(np.argmax(bad)), j.limits
                 p = points[k]

@@ -26,29 +26,31 @@ Convention. The chain maps the tool tip into image space: T = T_1 T_2 ... T_n, t
 origin of frame n, tip_image = T [0 0 0 1]^T. The nominal chain places the tip at the target p: the
 translation of the `moving` transform T_k (the tool's pose) is solved per point,
 t_k(p) = A^T (p - a) - R_k y_k with (A, a) = T_1..T_(k-1) and y_k = T_(k+1)..T_n 0, so that
-T(p) 0 = p (its configured translation is ignored); all rotations are fixed. Noise: T~_i = T_i Exp(w_i, d_i), a small rotation w_i (about frame i's origin, in frame i's
-axes) and translation d_i, both Gaussian with the configured per-axis std; for `inverse: true`
+T(p) 0 = p (its configured translation is ignored); all rotations are fixed. Noise:
+T~_i = T_i Exp(w_i, d_i), a small rotation w_i (about frame i's origin, in frame i's axes) and
+translation d_i, both Gaussian with the configured per-axis std; for `inverse: true`
 T~_i = (M_i Exp(w_i, d_i))^-1 with M_i the configured (measured) transform, i.e. the noise lives in
 the frame of the measured body. e(p) = T~ 0 - p.
 
 Base form (first order in the noise): with y_i = P_i^-1 p the tip in frame i (P_i = T_1..T_i) and
 R_Pi the rotation of P_i, a transform contributes R_Pi (w_i x y_i + d_i); an inverse one
--R_P(i-1) (w_i x z_i + d_i), z_i = T_i y_i the tip in frame i-1 (see `_sensitivity`). Shared transforms give G columns (theta = std * N(0, 1)), per-point ones a
-'normal' PointTerm L = sensitivity * std. `exact_displacement` composes the exact noisy matrices.
+-R_P(i-1) (w_i x z_i + d_i), z_i = T_i y_i the tip in frame i-1 (see `_sensitivity`).
+Shared transforms give G columns (theta = std * N(0, 1)), per-point ones a 'normal' PointTerm
+L = sensitivity * std. `exact_displacement` composes the exact noisy matrices.
 """
 
 from __future__ import annotations
 
-from typing import Literal, Optional, Union
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, field_validator, model_validator
 
 from .base import ErrorSource, PointTerm, SourceConfig, register
-from .kinematics import rotvec_to_matrix, skew
+from .rotations import rotvec_to_matrix, skew
 
 Vec3 = tuple[float, float, float]
-ScalarOrVec3 = Union[float, Vec3]
+ScalarOrVec3 = float | Vec3
 DEG = np.pi / 180.0
 
 
@@ -78,7 +80,7 @@ class TransformConfig(BaseModel):
 class NavigationConfig(SourceConfig):
     type: Literal["navigation_chain"]
     transforms: list[TransformConfig]
-    moving: Optional[str] = None
+    moving: str | None = None
 
     @model_validator(mode="after")
     def _check(self):

@@ -28,14 +28,14 @@ that one registration moves all points together.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal, Optional, Union
+from typing import Literal
 
 import numpy as np
 from pydantic import field_validator, model_validator
 
 from margins.core.exceptions import InputError
-from margins.core.points import read_points
 from margins.core.pointreg import check_fiducials, psd_factor, registration_errors, tre_covariance
+from margins.core.points import read_points
 
 from .base import ErrorSource, PointTerm, SourceConfig, register
 
@@ -63,7 +63,8 @@ def check_matrix(value, key: str, *, symmetric: bool = False, nonneg: bool = Fal
 
 
 def resolve_points(value, base_dir: Path) -> tuple[np.ndarray, str | None]:
-    """Points given inline, or a point file (CSV, 3D Slicer .mrk.json or .fcsv) relative to the budget's folder: (array, its path or None)."""
+    """Points given inline, or a point file (CSV, 3D Slicer .mrk.json or .fcsv) relative to the budget's
+    folder: (array, its path or None)."""
     if isinstance(value, str):
         path = Path(base_dir) / value
         return read_points(path)[1], str(path)
@@ -108,10 +109,10 @@ def affine_theta(m: np.ndarray, u: np.ndarray) -> np.ndarray:
 
 class RegistrationConfig(SourceConfig):
     type: Literal["registration"]
-    fiducials: Optional[Union[str, list[Vec3]]] = None     # None: the case's placement.fiducials
-    fle_rms_mm: Optional[float] = None
-    fle_sigma_mm: Optional[Union[float, Vec3]] = None
-    fle_covariance: Optional[list[Mat3]] = None
+    fiducials: str | list[Vec3] | None = None     # None: the case's placement.fiducials
+    fle_rms_mm: float | None = None
+    fle_sigma_mm: float | Vec3 | None = None
+    fle_covariance: list[Mat3] | None = None
     method: Literal["simulate", "tre_gaussian"] = "simulate"
 
     @field_validator("fiducials")

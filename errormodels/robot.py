@@ -80,8 +80,31 @@ from .base import ErrorSource, PointTerm, register
 from .kinematics import PRISMATIC, REVOLUTE, Chain, Joint
 from .robot_config import RobotConfig
 
+
 def _vec3(v) -> np.ndarray:
     return np.broadcast_to(np.asarray(v, dtype=float), (3,)).copy()
+
+
+def _placed_chain(c: RobotConfig, context) -> tuple[Chain, np.ndarray, np.ndarray]:
+    """The configured chain on its base pose: the case's placement.robot_base, else the config's
+    own (refused when both give one). (chain, base rotation, base origin)."""
+    joints = []
+    for i, jc in enumerate(c.joints):
+        lim = None if jc.limits is None else (jc.limits[0] * jc.unit, jc.limits[1] * jc.unit)
+        joints.append(Joint(jc.type, np.asarray(jc.axis, float), np.asarray(jc.origin_mm, float), lim,
+                            jc.name or f"{i + 1}"))
+    placed = getattr(context, "robot_base", None)
+    if placed is not None and c.gives_base:
+        raise ValueError(f"the robot base pose is given twice: here and in the case's placement.robot_base "
+                         f"({context.robot_base_from}); keep the case's")
+    if placed is not None:
+        rot, origin = (np.asarray(v, float) for v in placed)
+    else:
+        rot = c.base_rotation()
+        origin = np.asarray(c.base_translation_mm if c.base_translation_mm is not None else (0.0, 0.0, 0.0), float)
+    chain = Chain(tuple(joints), np.asarray(c.tool_tip_mm, float),
+                  None if c.spindle_axis is None else np.asarray(c.spindle_axis, float), rot, origin)
+    return chain, rot, origin
 
 
 @register
@@ -93,52 +116,15 @@ class Robot(ErrorSource):
     def __init__(self, config: RobotConfig, context):
         super().__init__(config, context)
         c = config
-        joints = []
-        for i, jc in enumerate(c.joints):
-            lim = None if jc.limits is None else (jc.limits[0] * jc.unit, jc.limits[1] * jc.unit)
-            joints.append(Joint(jc.type, np.asarray(jc.axis, float), np.asarray(jc.origin_mm, float), lim,
-                                jc.name or f"{i + 1}"))
-        placed = getattr(context, "robot_base", None)
-        if placed is not None and c.gives_base:
-            raise ValueError(f"the robot base pose is given twice: here and in the case's placement.robot_base "
-                             f"({context.robot_base_from}); keep the case's")
-        if placed is not None:
-            rot, origin = (np.asarray(v, float) for v in placed)
-        else:
-            rot = c.base_rotation()
-            origin = np.asarray(c.base_translation_mm if c.base_translation_mm is not None else (0.0, 0.0, 0.0), float)
-        self.chain = Chain(tuple(joints), np.asarray(c.tool_tip_mm, float),
-                           None if c.spindle_axis is None else np.asarray(c.spindle_axis, float), rot, origin)
+        self.chain, rot, origin = _placed_chain(c, context)
         self.rule = c.redundancy.build()
-        n = self.chain.n
         if self.chain.kinds.count(PRISMATIC) != 3:
             raise ValueError("robot: inverse kinematics needs exactly 3 prismatic joints (the revolute "
                              f"ones are set by `redundancy`), got {self.chain.kinds.count(PRISMATIC)}")
         probe = np.array([[1.0e4, 0.0, 0.0]])  # any point away from an approach point
         self.rule.revolute_values(self.chain, probe, [i for i, k in enumerate(self.chain.kinds)
                                                       if k == REVOLUTE])  # validates the rule
-        # stiffness (full vector, D 11)
-        k = []
-        for jc in c.joints:
-            k.append(math.inf if jc.stiffness is None else float(jc.stiffness))
-            k += jc.virtual_list()
-        self.stiffness = np.asarray(k)
-        self.has_compliance = bool(np.any(np.isfinite(self.stiffness)))
-        if self.has_compliance:
-            self.chain._virtual_axes(np.zeros((1, n)))  # u_phi defined?
-        # joint errors (internal units)
-        unit = np.array([jc.unit for jc in c.joints])
-        self.backlash = np.array([jc.backlash for jc in c.joints]) * unit
-        self.homing_std = np.array([jc.homing_std for jc in c.joints]) * unit
-        self.encoder_half = 0.5 * np.array([jc.encoder_resolution for jc in c.joints]) * unit
-        self.async_bound = _vec3(c.async_control_mm)
-        # geometric calibration: [o_1..o_n, c, delta_1..delta_n]
-        geo_std = np.concatenate([np.concatenate([_vec3(jc.origin_calibration_std_mm) for jc in c.joints]),
-                                  _vec3(c.tip_calibration_std_mm),
-                                  np.concatenate([_vec3(jc.axis_calibration_std_rad) for jc in c.joints])])
-        self.geo_index = np.flatnonzero(geo_std > 0)
-        self.geo_std = geo_std[self.geo_index]
-        self.home_index = np.flatnonzero(self.homing_std > 0)
+        self._joint_errors(c)
         # force
         self.force = float(c.tip_force_n * c.safety_factor)
         if c.force_from_density is not None:
@@ -150,7 +136,35 @@ class Robot(ErrorSource):
                              f"placement.gravity_direction ({context.gravity_from}); keep the case's")
         self.attachment = c.attachment.build(rot, origin, gravity) if c.attachment is not None else None
         self.has_weight = self.attachment is not None and self.attachment.robot_mass_kg > 0
-        # theta layout
+        self._layout()
+        self._cache_key = None
+        self._cache_val = None
+
+    def _joint_errors(self, c: RobotConfig) -> None:
+        """Stiffness (the full joint vector, D 11), the joints' own errors (internal units) and the
+        geometric calibration's standard deviations [o_1..o_n, c, delta_1..delta_n]."""
+        k = []
+        for jc in c.joints:
+            k.append(math.inf if jc.stiffness is None else float(jc.stiffness))
+            k += jc.virtual_list()
+        self.stiffness = np.asarray(k)
+        self.has_compliance = bool(np.any(np.isfinite(self.stiffness)))
+        if self.has_compliance:
+            self.chain._virtual_axes(np.zeros((1, self.chain.n)))  # u_phi defined?
+        unit = np.array([jc.unit for jc in c.joints])
+        self.backlash = np.array([jc.backlash for jc in c.joints]) * unit
+        self.homing_std = np.array([jc.homing_std for jc in c.joints]) * unit
+        self.encoder_half = 0.5 * np.array([jc.encoder_resolution for jc in c.joints]) * unit
+        self.async_bound = _vec3(c.async_control_mm)
+        geo_std = np.concatenate([np.concatenate([_vec3(jc.origin_calibration_std_mm) for jc in c.joints]),
+                                  _vec3(c.tip_calibration_std_mm),
+                                  np.concatenate([_vec3(jc.axis_calibration_std_rad) for jc in c.joints])])
+        self.geo_index = np.flatnonzero(geo_std > 0)
+        self.geo_std = geo_std[self.geo_index]
+        self.home_index = np.flatnonzero(self.homing_std > 0)
+
+    def _layout(self) -> None:
+        """Where each part lives: the shared parameters' slices and the per-point terms."""
         n_att = self.attachment.n_factors if self.attachment is not None else 0
         self._slices = {}
         pos = 0
@@ -159,7 +173,6 @@ class Robot(ErrorSource):
             self._slices[key] = slice(pos, pos + size)
             pos += size
         self.shared_dim = pos
-        # point-term layout
         self._terms = []
         if np.any(self.backlash > 0):
             self._terms.append("backlash")
@@ -171,8 +184,6 @@ class Robot(ErrorSource):
             self._terms.append("force")
         self.has_point_terms = bool(self._terms)
         self.has_mount = "force" in self._terms and self.attachment is not None
-        self._cache_key = None
-        self._cache_val = None
 
     # --- helpers -----------------------------------------------------------------------------
     def joint_values(self, points: np.ndarray) -> np.ndarray:
@@ -324,7 +335,7 @@ class Robot(ErrorSource):
         theta = np.atleast_2d(np.asarray(theta, dtype=float))
         T, P, n = len(theta), len(points), self.chain.n
         q0 = self._linear(points)["q"]
-        xi_by = dict(zip(self._terms, xi))
+        xi_by = dict(zip(self._terms, xi, strict=True))
         s = self._slices
         if self.attachment is not None:
             fac = self.stiffness_factors(theta)

@@ -5,17 +5,18 @@ block's full example and the model."""
 from __future__ import annotations
 
 import math
-from typing import Literal, Optional, Union
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, field_validator, model_validator
 
 from .attachment import Attachment, Beam, Screw, Section
 from .base import SourceConfig
-from .kinematics import RedundancyRule, rotvec_to_matrix
+from .kinematics import RedundancyRule
+from .rotations import rotvec_to_matrix
 
 Vec3 = tuple[float, float, float]
-ScalarOrVec3 = Union[float, Vec3]
+ScalarOrVec3 = float | Vec3
 DEG = math.pi / 180.0
 
 
@@ -31,16 +32,16 @@ def _nonneg(v, key):
 
 
 class JointConfig(_Strict):
-    name: Optional[str] = None
+    name: str | None = None
     type: Literal["prismatic", "revolute"]
     axis: Vec3
     origin_mm: Vec3 = (0.0, 0.0, 0.0)
-    limits: Optional[tuple[float, float]] = None  # mm | deg
+    limits: tuple[float, float] | None = None  # mm | deg
     backlash: float = 0.0  # +-b, mm | deg
     homing_std: float = 0.0  # mm | deg
     encoder_resolution: float = 0.0  # one count, mm | deg (error uniform +-res/2)
-    stiffness: Optional[float] = None  # along/about the motion; None = rigid
-    virtual_stiffness: Union[None, float, list[Optional[float]]] = None  # prismatic: 3 values, revolute: 1
+    stiffness: float | None = None  # along/about the motion; None = rigid
+    virtual_stiffness: None | float | list[float | None] = None  # prismatic: 3 values, revolute: 1
     origin_calibration_std_mm: ScalarOrVec3 = 0.0
     axis_calibration_std_rad: ScalarOrVec3 = 0.0
 
@@ -96,9 +97,9 @@ class JointConfig(_Strict):
 
 class RedundancyConfig(_Strict):
     rule: Literal["fixed", "spindle_direction", "aim_from_point"] = "fixed"
-    angle_deg: Union[float, list[float]] = 0.0  # 'fixed' (and fallback of the other rules)
-    direction: Optional[Vec3] = None  # 'spindle_direction', image space
-    point_mm: Optional[Vec3] = None  # 'aim_from_point', image space
+    angle_deg: float | list[float] = 0.0  # 'fixed' (and fallback of the other rules)
+    direction: Vec3 | None = None  # 'spindle_direction', image space
+    point_mm: Vec3 | None = None  # 'aim_from_point', image space
 
     @model_validator(mode="after")
     def _check(self):
@@ -138,14 +139,14 @@ class SectionConfig(_Strict):
     """Either explicit properties or a shape (explicit values override the shape's)."""
 
     E_mpa: float
-    G_mpa: Optional[float] = None  # default E / (2 (1 + 0.33))
-    rect_mm: Optional[tuple[float, float]] = None  # width along local y, height along local z
-    round_mm: Optional[float] = None  # solid round, diameter
-    tube_mm: Optional[tuple[float, float]] = None  # outer, inner diameter
-    A_mm2: Optional[float] = None
-    Iy_mm4: Optional[float] = None
-    Iz_mm4: Optional[float] = None
-    J_mm4: Optional[float] = None
+    G_mpa: float | None = None  # default E / (2 (1 + 0.33))
+    rect_mm: tuple[float, float] | None = None  # width along local y, height along local z
+    round_mm: float | None = None  # solid round, diameter
+    tube_mm: tuple[float, float] | None = None  # outer, inner diameter
+    A_mm2: float | None = None
+    Iy_mm4: float | None = None
+    Iz_mm4: float | None = None
+    J_mm4: float | None = None
 
     def build(self) -> Section:
         E = self.E_mpa
@@ -174,7 +175,7 @@ class SectionConfig(_Strict):
 class BeamConfig(_Strict):
     nodes: tuple[int, int]
     section: str
-    y_ref: Optional[Vec3] = None  # reference for the local y axis
+    y_ref: Vec3 | None = None  # reference for the local y axis
 
 
 class ScrewPropsConfig(_Strict):
@@ -212,9 +213,9 @@ class AttachmentConfig(_Strict):
     stiffness_range: tuple[float, float] = (0.75, 1.0)
     factor_mode: Literal["per_screw", "per_kind", "single"] = "per_screw"
     robot_mass_kg: float = 0.0
-    gravity_direction: Optional[Vec3] = None    # image space; None: the case's placement.gravity_direction
+    gravity_direction: Vec3 | None = None    # image space; None: the case's placement.gravity_direction
     skull_inward_normal: Vec3 = (1.0, 0.0, 0.0)
-    robot_com_mm: Optional[Vec3] = None
+    robot_com_mm: Vec3 | None = None
 
     @model_validator(mode="after")
     def _check(self):
@@ -269,17 +270,17 @@ class RobotConfig(SourceConfig):
     type: Literal["robot"]
     joints: list[JointConfig]
     tool_tip_mm: Vec3
-    spindle_axis: Optional[Vec3] = None
+    spindle_axis: Vec3 | None = None
     tip_calibration_std_mm: ScalarOrVec3 = 0.0
-    base_translation_mm: Optional[Vec3] = None     # None: the case's placement.robot_base (or the origin)
-    base_rotation_deg: Optional[Vec3] = None
-    base_axes: Optional[tuple[Vec3, Vec3, Vec3]] = None
+    base_translation_mm: Vec3 | None = None     # None: the case's placement.robot_base (or the origin)
+    base_rotation_deg: Vec3 | None = None
+    base_axes: tuple[Vec3, Vec3, Vec3] | None = None
     redundancy: RedundancyConfig = RedundancyConfig()
     async_control_mm: ScalarOrVec3 = 0.0
     tip_force_n: float = 0.0
     safety_factor: float = 1.0
-    force_from_density: Optional[DensityConfig] = None
-    attachment: Optional[AttachmentConfig] = None
+    force_from_density: DensityConfig | None = None
+    attachment: AttachmentConfig | None = None
 
     @field_validator("tip_calibration_std_mm", "async_control_mm")
     @classmethod

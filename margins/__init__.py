@@ -22,7 +22,8 @@ __version__ = "0.1.0"
 
 # public name -> module that defines it
 _API = {
-    "load_case": "margins.case.model", "Case": "margins.case.model", "Structure": "margins.case.model",
+    "load_case": "margins.case.model", "Case": "margins.case.model", "PreparedCase": "margins.case.model",
+    "Structure": "margins.case.model",
     "Settings": "margins.case.settings",
     "prepare": "margins.service", "plan_case": "margins.service",
     "run_plan": "margins.engine.plan", "PlanResult": "margins.engine.plan", "StructurePlan": "margins.engine.plan",

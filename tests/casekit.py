@@ -21,10 +21,14 @@ import numpy as np
 import SimpleITK as sitk
 import yaml
 
+# The repository (this file stays at the top of tests/, so the tests in its sub-folders need not
+# count their own depth: `casekit.ROOT / "configs"`).
+ROOT = Path(__file__).resolve().parents[1]
+
 # The project's real data (a CT with organ labels, a DICOM series): beside the repository, not in
-# it (README, Development). MARGIN_SHARED_DATA points elsewhere. Tests that read it are marked
+# it (docs/development.md). MARGIN_SHARED_DATA points elsewhere. Tests that read it are marked
 # `needs_data` and skip with a reason where it is absent (tests/conftest.py).
-SHARED_DATA = Path(os.environ.get("MARGIN_SHARED_DATA") or Path(__file__).resolve().parents[2] / "shared" / "data")
+SHARED_DATA = Path(os.environ.get("MARGIN_SHARED_DATA") or ROOT.parent / "shared" / "data")
 
 SIZE = (24, 24, 24)
 SPACING = (0.5, 0.5, 0.5)
@@ -45,7 +49,7 @@ DEFAULT_SIMULATION = {"trials": 400, "validation_trials": 1000, "seed": 0, "add_
 def label_array() -> np.ndarray:
     """The label map in the Grid convention (array[i, j, k], i = image x)."""
     i, j, k = np.indices(SIZE)
-    r2 = sum(((a - c) * s) ** 2 for a, c, s in zip((i, j, k), CENTRE, SPACING))
+    r2 = sum(((a - c) * s) ** 2 for a, c, s in zip((i, j, k), CENTRE, SPACING, strict=True))
     lab = np.zeros(SIZE, dtype=np.uint8)
     lab[(i >= 17) & (i < 22) & (j >= 6) & (j < 18) & (k >= 6) & (k < 18)] = TARGET_LABEL
     lab[r2 <= RADIUS_MM ** 2] = SPHERE_LABEL

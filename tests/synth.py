@@ -19,7 +19,7 @@ IDENTITY = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
 def cube_grid(n, h, direction=IDENTITY) -> Grid:
     n = (n, n, n) if np.isscalar(n) else tuple(n)
     h = (h, h, h) if np.isscalar(h) else tuple(h)
-    origin = tuple(-0.5 * (ni - 1) * hi for ni, hi in zip(n, h))
+    origin = tuple(-0.5 * (ni - 1) * hi for ni, hi in zip(n, h, strict=True))
     return Grid(n, h, origin, direction)
 
 
@@ -82,6 +82,7 @@ def sample_placement() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The sample case's robot base (R, origin), as its case file derives it from the CT, and its
     gravity direction."""
     import yaml
+
     from margins.case.placement import placement_robot_base
     from margins.case.spec import PlacementSpec
     from margins.io.images import read_image

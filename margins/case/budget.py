@@ -8,7 +8,6 @@ validated by that source's own schema. Paths inside a budget resolve against the
 from __future__ import annotations
 
 import dataclasses
-
 from dataclasses import dataclass
 from pathlib import Path
 

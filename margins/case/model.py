@@ -8,8 +8,9 @@ flipped axes is reordered exactly (no interpolation) and a note says so.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -25,9 +26,30 @@ from .schema import load_yaml, validate
 from .settings import Settings
 from .spec import CaseSpec
 
+if TYPE_CHECKING:
+    from margins.io.dicomseg_reader import SegLabels
+
 
 @dataclass
 class Structure:
+    """A vital structure of a case and what it needs.
+
+    Parameters
+    ----------
+    name : str
+        Its name in the case file (output files are named after it).
+    index : int
+        Its position in the case file's `structures:`.
+    label : int
+        The value that stands for it in combined outputs (margins.nii.gz).
+    levels : list of float
+        Wanted preservation per nested level, ascending (a list of one for a single level).
+    mask : numpy.ndarray
+        bool on the CT's grid, index order (i, j, k).
+    weights : list of float
+        Haidegger's penalty weight per level.
+    """
+
     name: str
     index: int                 # position in the case file
     label: int                 # value used in combined outputs
@@ -45,8 +67,37 @@ class Structure:
         return int(self.mask.sum())
 
 
-@dataclass
+@dataclass(frozen=True)
 class Case:
+    """A loaded case (`load_case`): what `run_plan` plans.
+
+    Parameters
+    ----------
+    path : Path
+        The case file.
+    spec : CaseSpec
+        The validated file.
+    name : str
+        The case's name (the default output folder's).
+    grid : Grid
+        The CT's grid; every output lies on it.
+    image : numpy.ndarray
+        The CT in HU, index order (i, j, k).
+    structures : list of Structure
+        The vital structures, in file order.
+    target : numpy.ndarray or None
+        bool: the bone to drill, if the case names one.
+    budget : Budget
+        The error sources.
+    settings : Settings
+        The `simulation:` block with the command line's overrides.
+    output : Path
+        The output folder.
+    notes, inputs, fiducials, robot_base, gravity, robot_base_info, calibration, dicom_series
+        What loading and `prepare` found: notes for the report, every input file by role, the
+        placement, the calibration check and the DICOM series the SEG output refers to.
+    """
+
     path: Path
     spec: CaseSpec
     name: str
@@ -57,14 +108,41 @@ class Case:
     budget: Budget
     settings: Settings
     output: Path
-    notes: list[str] = field(default_factory=list)
+    notes: tuple[str, ...] = ()
     inputs: dict = field(default_factory=dict)    # role -> resolved path
     fiducials: np.ndarray | None = None           # placement.fiducials (LPS mm), if the case gives them
     robot_base: tuple | None = None               # placement.robot_base: (R, origin), if the case gives it
     gravity: np.ndarray | None = None             # placement.gravity_direction (image space)
     robot_base_info: dict | None = None           # an anchored base: the surface point, normal, anchor
-    calibration: list = field(default_factory=list)   # per structure: the budget's calibration check
+    calibration: tuple[dict, ...] = ()            # per structure: the budget's calibration check (prepare)
     dicom_series: Path | None = None              # the CT's DICOM series, when margins.seg.dcm can reference it
+
+
+@dataclass(frozen=True)
+class PreparedCase(Case):
+    """A case `margins.service.prepare` checked for planning: its output folder, memory, the
+    linearisation of its sources, the budget's calibration and the DICOM series found usable,
+    with what those checks noted. A new object: the loaded case is never changed.
+
+    Parameters
+    ----------
+    path, spec, name, grid, image, structures, target, budget, settings, output, inputs, fiducials, robot_base
+        As the loaded `Case`'s.
+    gravity, robot_base_info
+        As the loaded `Case`'s.
+    notes : tuple of str
+        The loaded case's notes and those of the checks.
+    calibration : tuple of dict
+        Per structure: the simulated mean tip error against the budget's calibrated range.
+    dicom_series : Path or None
+        The CT's DICOM series, when margins.seg.dcm can refer to its instances.
+    """
+
+    @classmethod
+    def of(cls, case: Case, **checked: Any) -> PreparedCase:
+        """The loaded `case` with what the checks found (`notes`, `calibration`, `dicom_series`)."""
+        values: dict[str, Any] = {f.name: getattr(case, f.name) for f in fields(Case)}
+        return cls(**(values | checked))
 
 
 def _resolve(base: Path, value: str) -> Path:
@@ -88,11 +166,11 @@ def _on_ct_grid(array: np.ndarray, grid: Grid, ct: Grid, what: str, source: str,
 def read_labels(path: Path, ct_grid: Grid, source: str, notes: list[str], wanted: set | None = None,
                 ct_frame_of_reference: str = ""):
     """(the label map on the CT's grid, the DICOM SEG's segments or None) of the case's `labels`:
-    a label image, or a DICOM SEG (margins.io.dicomseg; only the `wanted` segments, by number or
+    a label image, or a DICOM SEG (margins.io.dicomseg_reader; only the `wanted` segments, by number or
     label) placed exactly on the CT's grid, its segment numbers the label map's values (the lowest
     number where segments overlap; each segment keeps its own mask)."""
     from margins.core.geometry import embed_on_grid
-    from margins.io.dicomseg import SegLabels, is_dicom_seg, read_seg
+    from margins.io.dicomseg_reader import SegLabels, is_dicom_seg, read_seg
     if is_dicom_seg(path):
         grid, arrays, names = read_seg(path, source, "labels", wanted, ct_frame_of_reference)
         masks = {}
@@ -118,8 +196,9 @@ def _wanted_segments(spec) -> set:
     items = list(spec.structures) + ([spec.target] if spec.target is not None else [])
     out = {v for it in items for v in (it.label, it.segment) if v is not None}
     fid = getattr(spec.placement, "fiducials", None) if spec.placement is not None else None
-    if getattr(fid, "label", None) is not None:
-        out.add(fid.label)
+    label = getattr(fid, "label", None)
+    if label is not None:
+        out.add(label)
     return out
 
 
@@ -143,18 +222,92 @@ def _default_output(spec: CaseSpec, path: Path) -> Path:
     return _resolve(path.parent, spec.output) if spec.output else path.parent / "out" / (spec.name or path.stem)
 
 
+def case_spec(path: Path) -> CaseSpec:
+    """The validated case file alone (no image read)."""
+    path = Path(path)
+    return validate(CaseSpec, load_yaml(path, "case file"), str(path))
+
+
 def case_output(path: Path) -> Path:
     """The case's own output folder, from its file alone (no image read): for commands whose
     default output sits beside it (`<case output>-verify`, `-trajectory`)."""
-    path = Path(path)
-    return _default_output(validate(CaseSpec, load_yaml(path, "case file"), str(path)), path)
+    return _default_output(case_spec(path), Path(path))
+
+
+@dataclass
+class VoxelSets:
+    """Where a case's voxel sets (structures, target) come from: a label of the label map, a
+    segment of a DICOM SEG, or a mask file of their own. Messages name the case file's field."""
+
+    src: str                         # the case file, as messages name it
+    base: Path                       # its folder (relative paths)
+    grid: Grid                       # the CT's
+    labels: np.ndarray | None        # the label map on the CT's grid
+    seg: SegLabels | None            # the DICOM SEG's segments
+    inputs: dict                     # every file read, by role (a mask file joins it)
+    notes: list[str]
+
+    def mask(self, item, where: str, what: str, named: str | None = None) -> np.ndarray:
+        """The item's mask; messages name the field as `where` (with the structure's name: `named`)."""
+        said = f"{where} ({named})" if named else where
+        if item.segment is not None:
+            if self.seg is None:
+                raise InputError(self.src, "a 'segment' needs a DICOM SEG as the case's 'labels'", f"{said}.segment")
+            if item.segment not in self.seg.labels:
+                raise InputError(self.src, f"segment '{item.segment}' is not in the DICOM SEG {self.seg.path} "
+                                           f"(segments: {', '.join(self.seg.present())})", f"{said}.segment")
+            numbers = self.seg.labels[item.segment]
+            if len(numbers) > 1:
+                raise InputError(self.src, f"segment label '{item.segment}' names segments {numbers} of the DICOM "
+                                           f"SEG {self.seg.path}: give the one meant as label: N", f"{said}.segment")
+            if not self.seg.masks[numbers[0]].any():
+                raise InputError(self.src, f"segment '{item.segment}' of the DICOM SEG {self.seg.path} is empty",
+                                 f"{said}.segment")
+            return self.seg.masks[numbers[0]]
+        if item.label is not None and self.seg is not None:
+            if item.label not in self.seg.masks:           # (every wanted segment is read: it has none)
+                raise InputError(self.src, f"segment {item.label} is not in the DICOM SEG {self.seg.path} "
+                                           f"(segments: {', '.join(self.seg.present())})", f"{said}.label")
+            if not self.seg.masks[item.label].any():
+                raise InputError(self.src, f"segment {item.label} of the DICOM SEG {self.seg.path} is empty",
+                                 f"{said}.label")
+            return self.seg.masks[item.label]
+        if item.label is not None:
+            if self.labels is None:
+                raise InputError(self.src, "a 'label' needs the case's 'labels' map", f"{said}.label")
+            m = self.labels == item.label
+            if not m.any():
+                present = [int(v) for v in np.unique(self.labels) if v != 0][:30]
+                raise InputError(self.src, f"label {item.label} does not occur in the label map "
+                                           f"(present: {present})", f"{said}.label")
+            return m
+        fpath = _resolve(self.base, item.file)
+        self.inputs[f"{where}.file"] = fpath
+        return read_mask(fpath, self.grid, what, self.src, f"{said}.file", self.notes)
 
 
 def load_case(path: Path, output: Path | None = None, overrides: dict | None = None) -> Case:
-    """Validate the case file and everything it names; load images. Writes nothing.
+    """Validate the case file and everything it names, and load its images. Writes nothing.
 
-    `overrides`: simulation settings given on the command line ({'trials': 5000, 'seed': None,
-    ...}; None means not given), validated like the file's (`Settings.merged`)."""
+    Parameters
+    ----------
+    path : Path
+        The case file (YAML).
+    output : Path, optional
+        The output folder; default: the case file's `output:`, else `out/<case name>` beside it.
+    overrides : dict, optional
+        Simulation settings given on the command line (``{'trials': 5000, 'seed': None}``; None
+        means not given), validated like the file's (`Settings.merged`).
+
+    Returns
+    -------
+    Case
+        The loaded case: images on the CT's grid, structures, budget and settings.
+
+    Raises
+    ------
+    InputError
+        Anything wrong in the file or what it names (file, field and what is wrong)."""
     path = Path(path)
     src = str(path)
     data = load_yaml(path, "case file")
@@ -177,52 +330,17 @@ def load_case(path: Path, output: Path | None = None, overrides: dict | None = N
     if spec.labels is not None:
         labels_path = _resolve(base, spec.labels)
         inputs["labels"] = labels_path
-        from margins.io.dicomseg import frame_of_reference
+        from margins.io.dicomseg_reader import frame_of_reference
         labels, seg = read_labels(labels_path, ct_grid, src, notes, _wanted_segments(spec),
                                   frame_of_reference(image_path) if image_path.is_dir() else "")
 
-    def mask_of(item, where: str, what: str, named: str | None = None) -> np.ndarray:
-        """The item's mask; messages name the field as `where` (with the structure's name: `named`)."""
-        said = f"{where} ({named})" if named else where
-        if item.segment is not None:
-            if seg is None:
-                raise InputError(src, "a 'segment' needs a DICOM SEG as the case's 'labels'", f"{said}.segment")
-            if item.segment not in seg.labels:
-                raise InputError(src, f"segment '{item.segment}' is not in the DICOM SEG {seg.path} "
-                                      f"(segments: {', '.join(seg.present())})", f"{said}.segment")
-            numbers = seg.labels[item.segment]
-            if len(numbers) > 1:
-                raise InputError(src, f"segment label '{item.segment}' names segments {numbers} of the DICOM SEG "
-                                      f"{seg.path}: give the one meant as label: N", f"{said}.segment")
-            if not seg.masks[numbers[0]].any():
-                raise InputError(src, f"segment '{item.segment}' of the DICOM SEG {seg.path} is empty",
-                                 f"{said}.segment")
-            return seg.masks[numbers[0]]
-        if item.label is not None and seg is not None:
-            if item.label not in seg.masks:           # (every wanted segment is read: it has none)
-                raise InputError(src, f"segment {item.label} is not in the DICOM SEG {seg.path} "
-                                      f"(segments: {', '.join(seg.present())})", f"{said}.label")
-            if not seg.masks[item.label].any():
-                raise InputError(src, f"segment {item.label} of the DICOM SEG {seg.path} is empty", f"{said}.label")
-            return seg.masks[item.label]
-        if item.label is not None:
-            if labels is None:
-                raise InputError(src, "a 'label' needs the case's 'labels' map", f"{said}.label")
-            m = labels == item.label
-            if not m.any():
-                present = [int(v) for v in np.unique(labels) if v != 0][:30]
-                raise InputError(src, f"label {item.label} does not occur in the label map "
-                                      f"(present: {present})", f"{said}.label")
-            return m
-        fpath = _resolve(base, item.file)
-        inputs[f"{where}.file"] = fpath
-        return read_mask(fpath, ct_grid, what, src, f"{said}.file", notes)
+    sets = VoxelSets(src, base, ct_grid, labels, seg, inputs, notes)
 
     structures = []
     used = {s.label for s in spec.structures if s.label is not None}
     next_label = max(used, default=0) + 1
     for i, s in enumerate(spec.structures):
-        m = mask_of(s, f"structures[{i}]", f"structure '{s.name}'", s.name)
+        m = sets.mask(s, f"structures[{i}]", f"structure '{s.name}'", s.name)
         if s.label is not None:
             lab = s.label
         else:
@@ -230,7 +348,7 @@ def load_case(path: Path, output: Path | None = None, overrides: dict | None = N
         levels = s.levels()
         structures.append(Structure(s.name, i, lab, levels, m, list(s.penalty_weights or [1.0] * len(levels))))
 
-    target = mask_of(spec.target, "target", "target") if spec.target is not None else None
+    target = sets.mask(spec.target, "target", "target") if spec.target is not None else None
 
     fiducials, fiducials_from = placement_fiducials(spec.placement, base, labels, ct_grid, src, inputs)
     robot_base, robot_base_from, robot_base_info = placement_robot_base(spec.placement, src, ct, ct_grid, target,
@@ -249,11 +367,12 @@ def load_case(path: Path, output: Path | None = None, overrides: dict | None = N
             inputs[f"errors.sources[{i}].file{k + 1}"] = Path(f)
 
     settings = spec.simulation.merged(src, **(overrides or {}))
-    for i, s in enumerate(structures):
-        if not settings.certifiable(s.strictest):
-            raise InputError(src, f"{settings.validation_count(s.strictest)} validation trials can never certify "
-                                  f"{s.strictest} (even with no failure; at least "
-                                  f"{trials_to_certify(s.strictest, settings.confidence)} are needed)",
+    for structure in structures:
+        level = structure.strictest
+        if not settings.certifiable(level):
+            raise InputError(src, f"{settings.validation_count(level)} validation trials can never certify "
+                                  f"{level} (even with no failure; at least "
+                                  f"{trials_to_certify(level, settings.confidence)} are needed)",
                              "simulation.validation_trials")
     if min(ct_grid.size) < 2:
         raise InputError(src, f"the CT must be 3-D with at least 2 voxels along every axis (size {ct_grid.size})",
@@ -262,5 +381,5 @@ def load_case(path: Path, output: Path | None = None, overrides: dict | None = N
         raise InputError(src, "region 'target' needs a 'target' in the case", "simulation.region")
     name = spec.name or path.stem
     out = output if output is not None else _default_output(spec, path)
-    return Case(path, spec, name, ct_grid, ct, structures, target, budget, settings, Path(out), notes, inputs,
+    return Case(path, spec, name, ct_grid, ct, structures, target, budget, settings, Path(out), tuple(notes), inputs,
                 fiducials, robot_base, gravity, robot_base_info)

@@ -51,7 +51,9 @@ def placement_robot_base(spec: PlacementSpec | None, source: str, ct=None, grid=
         point = grid.index_to_physical(np.argwhere(mask).mean(axis=0, keepdims=True))[0]
     else:
         point = np.asarray(anchor, dtype=float)
-    R, origin, info = surface_pose(ct, grid, point, base.standoff_mm, base.bone_hu, base.normal_radius_mm,
+    standoff = base.standoff_mm
+    assert standoff is not None         # RobotBaseSpec's validator asks for it with an anchor
+    R, origin, info = surface_pose(ct, grid, point, standoff, base.bone_hu, base.normal_radius_mm,
                                    base.search_mm, base.outward, base.x_axis, source, field, base.normal_from)
     info["anchor"] = anchor if isinstance(anchor, str) else "point"
     info["standoff_mm"] = base.standoff_mm
@@ -120,5 +122,6 @@ def placement_report(case) -> dict | None:
             "robot_base": None if base is None else {"origin_mm": base[1].tolist(), "axes": base[0].T.tolist(),
                                                      "anatomy": case.robot_base_info},
             "gravity": None if case.gravity is None else (case.gravity / np.linalg.norm(case.gravity)).tolist(),
-            "source": "the case's placement.fiducials" if case.fiducials is not None else f"budget source {reg.name}",
+            "source": "the case's placement.fiducials" if reg is None or case.fiducials is not None
+            else f"budget source {reg.name}",
             "fle_rms_mm": reg.fle_rms_mm if reg is not None else None, "hull": hull is not None, "structures": rows}

@@ -131,7 +131,8 @@ def validate(model: type[BaseModel], data, source: str, prefix: str = ""):
     try:
         return model.model_validate(data)
     except ValidationError as exc:
-        errors = [{**e, "loc": tuple(p for p in e["loc"] if not _is_union_tag(p))} for e in exc.errors()]
+        errors: list[dict[str, typing.Any]] = [{**e, "loc": tuple(p for p in e["loc"] if not _is_union_tag(p))}
+                                               for e in exc.errors()]
         # An unknown key explains a "missing" one next to it (a misspelling): report it first.
         # Otherwise the first error, or a deeper one at the same field (the union member that fits).
         err = next((e for e in errors if e["type"] == "extra_forbidden"), None)

@@ -20,7 +20,22 @@ from .schema import validate
 
 
 class Settings(BaseModel):
-    """Validated simulation settings (every key optional in the case file)."""
+    """Validated simulation settings: the case file's `simulation:` block (every key optional).
+
+    Parameters
+    ----------
+    trials : int
+        Trials per decision stream (ranking and stopping).
+    validation_trials : int, optional
+        Trials of each certification round (default: sized to certify the wanted level).
+    seed : int
+        The seed of every random stream; the same seed gives bit-identical margins.
+    add_fraction, max_iterations, connectivity, burr_radius_mm, certify, region, confidence, method
+        The growth and certification options (docs/guide/case-file.md).
+    compare_uniform, adaptive_ranking, layered_growth
+        The uniform-margin comparison, ranking on a prefix of the trials, voxels that surely fail
+        joining at once: on by default; every certified figure holds with or without them.
+    """
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
 
@@ -54,7 +69,7 @@ class Settings(BaseModel):
         """Whether the validation trials for `level` can certify it at all (zero failures)."""
         return self.validation_count(level) >= trials_to_certify(level, self.confidence)
 
-    def merged(self, source: str, **overrides) -> "Settings":
+    def merged(self, source: str, **overrides) -> Settings:
         """These settings with `overrides` (None values ignored; command-line options), validated
         like the case file: a bad value is the file's message, naming the option it came from."""
         given = {k: v for k, v in overrides.items() if v is not None}
@@ -66,4 +81,4 @@ class Settings(BaseModel):
             key = (exc.field or "").rsplit(".", 1)[-1]
             if key not in given:
                 raise
-            raise InputError(exc.source, exc.message, f"{exc.field} (--{key.replace('_', '-')})") from None
+            raise InputError(exc.source, exc.message, f"{exc.field} ({{param:{key}}})") from None

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import re
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -43,7 +43,7 @@ class VoxelSet(_Strict):
 
 class StructureSpec(VoxelSet):
     name: str
-    preservation: Union[Probability, list[Probability]]   # one level, or nested levels
+    preservation: Probability | list[Probability]   # one level, or nested levels
     penalty_weights: list[Annotated[float, Field(ge=0.0)]] | None = None
 
     @field_validator("preservation")
@@ -99,7 +99,7 @@ class RobotBaseSpec(_Strict):
     origin_mm: Vec3 | None = None
     axes: Annotated[list[Vec3], Field(min_length=3, max_length=3)] | None = None
     rotation_deg: Vec3 | None = None
-    anchor: Union[str, Vec3] | None = None
+    anchor: str | Vec3 | None = None
     standoff_mm: float | None = Field(default=None, gt=0)
     bone_hu: float = 300.0
     normal_radius_mm: float = Field(default=10.0, gt=0)
@@ -132,7 +132,7 @@ class RobotBaseSpec(_Strict):
 class PlacementSpec(_Strict):
     """Where the system sits on this patient (README, "The case file"); the budget's sources read it."""
 
-    fiducials: Union[str, LabelFiducials, list[Vec3]] | None = None
+    fiducials: str | LabelFiducials | list[Vec3] | None = None
     robot_base: RobotBaseSpec | None = None
     gravity_direction: Vec3 | None = None      # image space (LPS): how the patient lies on the table
 
@@ -162,7 +162,7 @@ class CaseSpec(_Strict):
     structures: list[StructureSpec] = Field(min_length=1)
     target: TargetSpec | None = None
     placement: PlacementSpec | None = None
-    errors: Union[str, dict]
+    errors: str | dict
     simulation: Settings = Field(default_factory=Settings)
     output: str | None = None
 

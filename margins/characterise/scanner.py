@@ -32,7 +32,7 @@ def phantom_points(shape=PHANTOM_SHAPE, spacing_mm=PHANTOM_SPACING_MM) -> tuple[
 
     The seed gives 59.27 / 59.27 / 50.8 mm as the separation of neighbouring spheres (a head-sized
     177.8 x 177.8 x 152.4 mm grid); pass other `spacing_mm` for another phantom."""
-    axes = [(np.arange(n) - (n - 1) / 2.0) * s for n, s in zip(shape, spacing_mm)]
+    axes = [(np.arange(n) - (n - 1) / 2.0) * s for n, s in zip(shape, spacing_mm, strict=True)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
     idx = np.stack(np.meshgrid(*[np.arange(n) + 1 for n in shape], indexing="ij"), -1).reshape(-1, 3)
     names = [f"s{i}-{j}-{k}" for i, j, k in idx]
@@ -103,7 +103,7 @@ def scanner_report(phantom, scans, sources=None, phantom_source: str = "phantom"
     if len(x) < 4 or np.linalg.matrix_rank(x - x.mean(0)) < 3:
         raise InputError(phantom_source, "the phantom needs at least 4 points that are not coplanar "
                                          "(an affine fit needs a 3-D layout)")
-    fits = [fit_scan(x, y, src) for y, src in zip(scans, sources)]
+    fits = [fit_scan(x, y, src) for y, src in zip(scans, sources, strict=True)]
     a_all = np.stack([f.A for f in fits])
     a_c = a_all.mean(axis=0)
     spread = len(fits) > 1
@@ -116,7 +116,7 @@ def scanner_report(phantom, scans, sources=None, phantom_source: str = "phantom"
         fre.append(float(fre_rms(yr, xt)))
     fre_pooled = math.sqrt(float(np.mean(np.square(fre))))
     return {
-        "scans": [{"A": f.A.tolist(), "p_d": f.p_d, "fre_rms_mm": e} for f, e in zip(fits, fre)],
+        "scans": [{"A": f.A.tolist(), "p_d": f.p_d, "fre_rms_mm": e} for f, e in zip(fits, fre, strict=True)],
         "characteristic_A": a_c.tolist(),
         "A_std": a_all.std(axis=0, ddof=1).tolist() if spread else None,
         "p_d_mean": float(pd.mean()),
@@ -148,13 +148,13 @@ def budget_snippet(rep: dict, phantom: Path, scans: list[Path]) -> str:
     ])
 
 
-def write_budget_snippet(rep: dict, phantom: Path, scans: list[Path], path: Path) -> None:
-    """Write `budget_snippet` to `path`; a write error is an InputError naming the file. Refused
+def write_budget_snippet(rep: dict, phantom: Path, scans: list[Path], budget_out: Path) -> None:
+    """Write `budget_snippet` to `budget_out`; a write error is an InputError naming the file. Refused
     (nothing written) without a spread: a rectified budget's A_std needs two scans or more."""
     if rep["A_std"] is None:
-        raise InputError(str(path), f"the scan-to-scan spread (A_std) needs at least 2 scans, {len(scans)} given: "
-                                    "nothing written", "--budget-out")
+        raise InputError(str(budget_out), f"the scan-to-scan spread (A_std) needs at least 2 scans, {len(scans)} "
+                                          "given: nothing written", param="budget_out")
     try:
-        Path(path).write_text(budget_snippet(rep, phantom, scans), encoding="utf-8")
+        Path(budget_out).write_text(budget_snippet(rep, phantom, scans), encoding="utf-8")
     except OSError as exc:
-        raise InputError(path, f"cannot write: {exc.strerror or exc}") from None
+        raise InputError(budget_out, f"cannot write: {exc.strerror or exc}", param="budget_out") from None

@@ -31,7 +31,7 @@ def tre_report(fid_path: Path, fle_rms: float, targets_path: Path, simulate: int
         "fre_rms_expected_mm": pointreg.expected_fre_rms(len(fid), fle_rms),
         "targets": [{"name": n, "point_mm": p.tolist(), "tre_rms_mm": float(e),
                      "tre_rms_simulated_mm": None if s is None else float(s)}
-                    for n, p, e, s in zip(names, tg, pred, sim)],
+                    for n, p, e, s in zip(names, tg, pred, sim, strict=True)],
     }
 
 

@@ -1,5 +1,5 @@
 """A robot base pose from the anatomy: the bone surface nearest an anchor, its outward normal, and
-a stand-off along it (issue 16: a preset placed on any patient's CT without hand-made coordinates).
+a stand-off along it (a preset placed on any patient's CT without hand-made coordinates).
 
 * bone: voxels of HU >= `bone_hu`, in the box of half-width `search_mm` around the anchor;
 * outside: the non-bone voxels connected (6-neighbours) to the box's faces - air and soft tissue

@@ -15,12 +15,35 @@ from dataclasses import dataclass
 
 import numpy as np
 
+
 @dataclass(frozen=True)
 class Grid:
+    """A CT's voxel grid in SimpleITK's physical frame (LPS, mm): the one geometry type.
+
+    Parameters
+    ----------
+    size : tuple of 3 int
+        Voxels along i, j, k (SimpleITK's x, y, z index).
+    spacing : tuple of 3 float
+        mm between voxel centres along i, j, k.
+    origin : tuple of 3 float
+        The physical point (LPS, mm) of voxel (0, 0, 0)'s centre.
+    direction : tuple of 9 float
+        The index axes' directions, row-major, as SimpleITK's GetDirection().
+    """
+
     size: tuple[int, int, int]
     spacing: tuple[float, float, float]
     origin: tuple[float, float, float]
     direction: tuple[float, ...]  # 9 values, row-major, as SimpleITK's GetDirection()
+
+    @classmethod
+    def of(cls, size, spacing, origin, direction) -> Grid:
+        """A grid from any sequences (numpy arrays, SimpleITK's tuples), as plain ints and floats."""
+        n0, n1, n2 = (int(v) for v in size)
+        s0, s1, s2 = (float(v) for v in spacing)
+        o0, o1, o2 = (float(v) for v in origin)
+        return cls((n0, n1, n2), (s0, s1, s2), (o0, o1, o2), tuple(float(v) for v in direction))
 
     @property
     def direction_matrix(self) -> np.ndarray:
@@ -54,15 +77,14 @@ class Grid:
         nx, ny, _ = self.size
         return (index[..., 0] + nx * (index[..., 1] + ny * index[..., 2])).astype(np.uint64)
 
-    def sub_grid(self, lo: np.ndarray, hi: np.ndarray) -> "Grid":
+    def sub_grid(self, lo: np.ndarray, hi: np.ndarray) -> Grid:
         """The grid of the index box [lo, hi) (a crop), same physical frame."""
         lo = np.asarray(lo, dtype=int)
         hi = np.asarray(hi, dtype=int)
         origin = self.index_to_physical(lo[None, :].astype(float))[0]
-        return Grid(tuple(int(v) for v in hi - lo), self.spacing, tuple(float(v) for v in origin),
-                    self.direction)
+        return Grid.of(hi - lo, self.spacing, origin, self.direction)
 
-    def matches(self, other: "Grid", tol: float = 1e-4) -> bool:
+    def matches(self, other: Grid, tol: float = 1e-4) -> bool:
         """Same physical grid within `tol` (relative for spacing, mm for origin, absolute for direction)."""
         if tuple(self.size) != tuple(other.size):
             return False
@@ -116,9 +138,8 @@ def reorient_to(array: np.ndarray, source: Grid, target: Grid, tol: float = 1e-4
             first[perm[b]] = n[perm[b]] - 1
     origin = source.index_to_physical(first[None, :])[0]
     new_dir = ds[:, perm] * signs[None, :]
-    candidate = Grid(tuple(int(n[perm[b]]) for b in range(3)),
-                     tuple(float(source.spacing[perm[b]]) for b in range(3)),
-                     tuple(float(v) for v in origin), tuple(float(v) for v in new_dir.ravel()))
+    candidate = Grid.of([n[perm[b]] for b in range(3)], [source.spacing[perm[b]] for b in range(3)], origin,
+                        new_dir.ravel())
     return out if candidate.matches(target, tol) else None
 
 

@@ -66,7 +66,8 @@ def read_mrk_json(path) -> tuple[list[str], np.ndarray]:
     markups = doc.get("markups") if isinstance(doc, dict) else None
     if not isinstance(markups, list) or not markups:
         raise InputError(path, "no 'markups' list: not a 3D Slicer markups file")
-    names, pts = [], []
+    names: list[str] = []
+    pts: list[list[float]] = []
     for m, mk in enumerate(markups):
         if not isinstance(mk, dict):
             raise InputError(path, "a markup is not a JSON object", field=f"markups[{m}]")
@@ -133,7 +134,7 @@ def write_mrk_json(path, points, names=None, kind: str = "Fiducial") -> None:
     cps = [{"id": str(i + 1), "label": str(n), "description": "", "associatedNodeID": "",
             "position": [float(v) for v in p], "orientation": [-1.0, -0.0, -0.0, -0.0, -1.0, -0.0, 0.0, 0.0, 1.0],
             "selected": True, "locked": False, "visibility": True, "positionStatus": "defined"}
-           for i, (n, p) in enumerate(zip(names, points))]
+           for i, (n, p) in enumerate(zip(names, points, strict=True))]
     doc = {"@schema": SCHEMA, "markups": [{"type": kind, "coordinateSystem": "LPS", "coordinateUnits": "mm",
                                            "locked": False, "labelFormat": "%N-%d",
                                            "lastUsedControlPointNumber": len(cps), "controlPoints": cps,

@@ -46,7 +46,7 @@ def read_points_csv(path) -> tuple[list[str], np.ndarray]:
             raise InputError(path, f"has {len(row)} fields, the header has {len(cols)}",
                              field=f"line {line}")
         point = []
-        for axis, j in zip("xyz", idx):
+        for axis, j in zip("xyz", idx, strict=True):
             cell = row[j].strip()
             try:
                 value = float(cell)
@@ -69,7 +69,7 @@ def write_points_csv(path, points, names=None) -> None:
     with open(path, "w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
         w.writerow(["name", "x", "y", "z"])
-        for name, p in zip(names, points):
+        for name, p in zip(names, points, strict=True):
             w.writerow([name] + [repr(float(v)) for v in p])
 
 

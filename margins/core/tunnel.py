@@ -1,4 +1,4 @@
-"""A straight drill tunnel and the skull-surface entry points around a planned one (issue 17, item 3).
+"""A straight drill tunnel and the skull-surface entry points around a planned one.
 
 The tunnel of a drill of radius r from `entry` to `target` is the volume its spherical burr sweeps
 along the segment: every point within r of the segment (a capsule; nothing beyond the entry is
@@ -40,7 +40,7 @@ def tunnel_box(grid, a, b, radius: float) -> tuple[slice, ...] | None:
     hi = np.minimum(np.ceil(ends.max(0) + pad).astype(int) + 1, np.asarray(grid.size))
     if np.any(hi <= lo):
         return None
-    return tuple(slice(int(x), int(y)) for x, y in zip(lo, hi))
+    return tuple(slice(int(x), int(y)) for x, y in zip(lo, hi, strict=True))
 
 
 def tunnel_mask(grid, a, b, radius: float) -> np.ndarray:
@@ -55,12 +55,13 @@ def tunnel_mask(grid, a, b, radius: float) -> np.ndarray:
     return mask
 
 
-def check_inside(grid, point, source: str, field: str) -> np.ndarray:
-    """The point (mm) as an array, or an InputError when its voxel lies outside the grid."""
+def check_inside(grid, point, source: str, param: str) -> np.ndarray:
+    """The point (mm) as an array, or an InputError (naming the argument `param`) when its voxel
+    lies outside the grid."""
     p = np.asarray(point, dtype=float)
     i = np.rint(grid.physical_to_index(p[None])[0])
     if np.any(i < 0) or np.any(i > np.asarray(grid.size) - 1):
-        raise InputError(source, f"the point {np.round(p, 3).tolist()} mm lies outside the CT", field)
+        raise InputError(source, f"the point {np.round(p, 3).tolist()} mm lies outside the CT", param=param)
     return p
 
 

@@ -11,7 +11,7 @@ reproduces G to rounding (TOL of G's largest entry). A voxel then takes the coll
 where its own G agrees with the fit to that tolerance (`voxel_form`), so a voxel's arithmetic
 depends on the voxel alone, never on the batch it is evaluated in (its failing trials are the
 same in every call). The two forms are the same linear form of the budget up to rounding
-(tests/test_affine.py compares their displacements on every voxel of a crop): the same law, other
+(tests/engine/test_affine.py compares their displacements on every voxel of a crop): the same law, other
 arithmetic.
 
 In the crop's index units (p = o + M i, the kernel's frame) trial k's collapsed parameters are
@@ -41,7 +41,7 @@ class AffineShared:
         self._theta: dict = {}
 
     @classmethod
-    def fit(cls, model, crop_grid) -> "AffineShared | None":
+    def fit(cls, model, crop_grid) -> AffineShared | None:
         """The affine fit of the budget's shared form over the crop, or None (too few shared
         parameters to gain from it, too few evaluable probes, or a form that is not affine)."""
         m = model.shared_dim

@@ -57,7 +57,7 @@ from scipy.stats import chi2
 from errormodels.base import MOUNT, NORMAL, SIGN, SPHERE, UNIFORM
 
 from .montecarlo import SURE_FACTOR, BandScorer
-from .whitened import nearest_cell_scan, box_distance2
+from .whitened import box_distance2, nearest_cell_scan
 
 FAMILY_VARIANCE = {NORMAL: 1.0, UNIFORM: 1.0 / 3.0, SIGN: 1.0, SPHERE: 1.0 / 3.0, MOUNT: 1.0 / 3.0}
 CHUNK = 200_000          # voxels per linear-form evaluation
@@ -225,8 +225,8 @@ class AnalyticScorer(BandScorer):
         self.dw = np.full(S.size, np.inf)
         self.risk_v = np.zeros(S.size)
         self.member = np.zeros(S.size, dtype=bool)
-        self._value = None
-        self.rho = None                                   # the last best rho (Newton's start)
+        self._value: float | None = None
+        self.rho: float | None = None                     # the last best rho (Newton's start)
         self._add(np.flatnonzero((band & ~occupied).ravel()))
 
     # --- per-voxel moments ------------------------------------------------------------------------

@@ -77,7 +77,7 @@ class SharedBound:
         self._sorted = np.zeros(0, np.float32)     # per table: T keys sorted descending
         self._order = np.zeros(0, np.int32)        # their trials
         self._trial = np.zeros(0, np.float32)      # the keys in trial order
-        self._G = []
+        self._G: list[np.ndarray] = []
 
     def tile_ids(self, crop_idx: np.ndarray) -> np.ndarray:
         t = np.asarray(crop_idx, dtype=np.int64) // self.tile
@@ -101,7 +101,7 @@ class SharedBound:
                     old = getattr(self, name)
                     grown[:len(old)] = old
                     setattr(self, name, grown)
-            for tid, g in zip(new, G):
+            for tid, g in zip(new, G, strict=True):
                 self._where[tid] = self._count
                 s = np.sqrt(((self.theta @ g.T) ** 2).sum(axis=1)) if g.shape[1] else np.zeros(self.T)
                 key = ((s + self.extra) * _UP + 1e-9).astype(np.float32)   # never below the true key

@@ -30,7 +30,7 @@ import numpy as np
 try:
     import numba as nb
 except ImportError:  # pragma: no cover
-    nb = None
+    nb = None  # type: ignore[assignment]
 
 INF = np.inf
 

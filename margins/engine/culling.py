@@ -20,7 +20,7 @@ key_k = s_k + t_k (+ the cell diagonal where t_k != 0) and r = r_j, or the excee
 Keys are kept sorted per tile, so a voxel's candidates are a prefix found by binary search (with
 n_k <= max n), filtered exactly; a voxel with many candidates scans its trials in order instead.
 No per-point number is drawn to select (the exceedances are a few gaps per voxel). Every other
-pair provably gives False: the fail sets are the unculled ones, bit for bit (tests/test_culling.py).
+pair provably gives False: the fail sets are the unculled ones, bit for bit (tests/engine/test_culling.py).
 
 The level j of a voxel (`levels`) is chosen once per stream from the sorted keys of its tile
 (the whole stream's, so every window agrees): the one minimising the expected work, candidates
@@ -41,7 +41,7 @@ from .preservation import ranges
 try:
     import numba as nb
 except ImportError:  # pragma: no cover
-    nb = None
+    nb = None  # type: ignore[assignment]
 
 EPS = 1e-9                                                     # mm, as the kernel's
 
@@ -98,7 +98,7 @@ class Candidates:
             return c[self.pair_ptr[1:]] - c[self.pair_ptr[:-1]], self.trials()[hits]
         return _failing_nb(self.count, self.off, self.cand, self.pair_ptr, np.ascontiguousarray(hits, dtype=np.bool_))
 
-    def subset(self, p0: int, p1: int) -> "Candidates":
+    def subset(self, p0: int, p1: int) -> Candidates:
         return Candidates(self.count[p0:p1], self.off[p0:p1], self.cand, self.level[p0:p1], self.flag)
 
 
@@ -116,7 +116,8 @@ class VoxelTerms:
             self.delta = np.sqrt((diff ** 2).sum(axis=(1, 2))) * (1.0 + 1e-9)
         else:
             self.delta = np.zeros(len(crop_idx))
-        bounded, self.normal, _ = point if point is not None else point_parts(L_mm, fam)
+        parts = point if point is not None else point_parts(L_mm, fam)
+        bounded, self.normal = parts[0], parts[1]
         self.room = np.asarray(D, dtype=float) - bounded - EPS
         if slots.n == 0 or len(crop_idx) == 0:
             self.level = np.zeros(len(crop_idx), np.int64)
@@ -204,7 +205,9 @@ def _select_py(pos, room, normal, delta, level, keys_sorted, order, keys_trial, 
         flags.append(f)
     count = np.array([len(x) for x in lists], dtype=np.int64)
     off = np.concatenate([[0], np.cumsum(count)[:-1]]).astype(np.int64)
-    cat = (lambda xs, dt: np.concatenate(xs).astype(dt) if xs else np.zeros(0, dt))
+    def cat(xs, dt):
+        return np.concatenate(xs).astype(dt) if xs else np.zeros(0, dt)
+
     return count, off, cat(lists, np.int32), cat(flags, np.uint8)
 
 

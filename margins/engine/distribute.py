@@ -3,7 +3,7 @@
 Structures are planned independently (own crop, own streams), so one case's structures can grow
 side by side: `margin plan --jobs N` (a local pool) or `--scheduler ADDRESS|local:N` (Dask). The
 answer does not depend on where a structure grew: every random number is keyed by seed, stream,
-source, voxel and trial, and the kernel's result by pair, not by thread (tests/test_distribute.py
+source, voxel and trial, and the kernel's result by pair, not by thread (tests/engine/test_distribute.py
 compares the outputs bit for bit). A pool worker gets `cpus / workers` numba threads.
 
 Progress: pool workers send their growth ticks through their pipes (margins.engine.pool, where
@@ -15,9 +15,13 @@ the Dask mechanics of `margins.studies.executors`.
 from __future__ import annotations
 
 import os
-from typing import Callable
+from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 from margins.core.exceptions import InputError
+
+if TYPE_CHECKING:
+    from .growth import GrowJob
 
 
 def cpus() -> int:
@@ -35,7 +39,7 @@ def parse_scheduler(scheduler: str | None) -> tuple[str, int | str | None]:
     if s == "local" or s.startswith("local:"):
         n = s.partition(":")[2] or "2"
         if not n.isdigit() or int(n) < 1:
-            raise InputError("--scheduler", f"'{scheduler}': local:N needs a positive number of workers")
+            raise InputError("", f"'{scheduler}': local:N needs a positive number of workers", param="scheduler")
         return "local", int(n)
     return "address", s
 
@@ -46,8 +50,8 @@ def dask_client(kind: str, arg):
     try:
         import distributed
     except ImportError:
-        raise InputError("--scheduler", "a Dask scheduler needs dask.distributed: "
-                                        "pip install 'margin[cluster]'") from None
+        raise InputError("", "a Dask scheduler needs dask.distributed: pip install 'margin[cluster]'",
+                         param="scheduler") from None
     if kind == "local":
         import signal
         # The workers inherit an ignored SIGINT: Ctrl-C is the driver's, which closes the cluster.
@@ -62,17 +66,17 @@ def dask_client(kind: str, arg):
     try:
         return distributed.Client(arg, timeout="20s"), None
     except (OSError, TimeoutError, ValueError) as exc:
-        raise InputError("--scheduler", f"cannot connect to the Dask scheduler at {arg}: "
-                                        f"{' '.join(str(exc).split())}") from None
+        raise InputError("", f"cannot connect to the Dask scheduler at {arg}: {' '.join(str(exc).split())}",
+                         param="scheduler") from None
 
 
-def _grow_in_worker(index: int, args: tuple):
+def _grow_in_worker(index: int, args: GrowJob):
     from .growth import grow
     from .pool import send_tick
     return index, grow(*args, progress=send_tick)
 
 
-def grow_all(jobs: list[tuple], workers: int = 1, scheduler: str | None = None,
+def grow_all(jobs: list[GrowJob], workers: int = 1, scheduler: str | None = None,
              progress: Callable | None = None, work: list[float] | None = None) -> list:
     """`growth.grow(*job)` for every job, in job order. workers 1 without a scheduler: in this
     process. `work` (one figure per job) orders the submissions, largest first, so the longest

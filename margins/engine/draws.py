@@ -16,8 +16,9 @@ threshold s_j with ``p_j = P(S > s_j)`` (about 2^-j), and splits the voxel's tri
   trials, drawn by geometric gaps (``1 + floor(log u / log(1 - p_j))``) from the voxel's own keys,
   block by block of EXC_BLOCK trials (a Bernoulli process restarted at a fixed trial is the same
   process), so the same trials whatever window is asked for, at a cost proportional to the
-  window. Their S is drawn from the tail exactly, without rejection: ``S = s_j + X``, X a Gamma(i + 1) with probability proportional to
-  ``s_j^(m-1-i) / (m-1-i)!`` (the binomial expansion of ``(s_j + x)^(m-1) e^(-x)``), then split
+  window. Their S is drawn from the tail exactly, without rejection: ``S = s_j + X``, X a
+  Gamma(i + 1) with probability proportional to ``s_j^(m-1-i) / (m-1-i)!`` (the binomial
+  expansion of ``(s_j + x)^(m-1) e^(-x)``), then split
   ``E_l = S Y_l / sum Y`` with Y_l standard exponentials (the split of a Gamma(m) sum into iid
   exponentials is uniform on the simplex and independent of the sum);
 * the others, ``S <= s_j``: their normal part is at most ``sqrt(2 s_j) ||L_N||``, so a pair whose
@@ -28,7 +29,7 @@ threshold s_j with ``p_j = P(S > s_j)`` (about 2^-j), and splits the voxel's tri
 
 Every pair's normal columns therefore have exactly the law of independent standard normals,
 independent across columns, voxels and trials, whatever the level: the level changes which pairs
-need any arithmetic, not the law (tests/test_kernel_fallback.py checks moments, KS, tails and
+need any arithmetic, not the law (tests/engine/test_kernel_fallback.py checks moments, KS, tails and
 independence at several levels, and the conditional laws). The largest |z| the transforms can
 give is about 13 (52-bit uniforms in a tail draw), far beyond any probability that matters.
 
@@ -45,13 +46,32 @@ import numpy as np
 
 from errormodels.base import NORMAL, SIGN, UNIFORM
 
-from .hashing import (_G, _INV53, _M1, _M2, _MASK, _ONE, _S11, _S63, _cos_sin_np, _exp1_np, _log01_np, _mix_int,
-                      _mix_np, _pm1_np, _sphere_np, _u52_np, second_keys, trial_bases, voxel_keys)
+from .hashing import (
+    _G,
+    _INV53,
+    _M1,
+    _M2,
+    _MASK,
+    _ONE,
+    _S11,
+    _S63,
+    _cos_sin_np,
+    _exp1_np,
+    _log01_np,
+    _mix_int,
+    _mix_np,
+    _pm1_np,
+    _sphere_np,
+    _u52_np,
+    second_keys,
+    trial_bases,
+    voxel_keys,
+)
 
 try:  # numba is a dependency; the numpy path does not need it
     import numba as nb
 except ImportError:  # pragma: no cover
-    nb = None
+    nb = None  # type: ignore[assignment]
 
 # Salts of the normal slots' keys (any fixed odd constants; they only separate the streams of hashes).
 _K_TAIL = 0xD1B54A32D192ED03
@@ -93,7 +113,7 @@ class Ladder:
             self.cumw[j] = cw
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def ladder(m: int) -> Ladder:
     return Ladder(m)
 
@@ -107,7 +127,7 @@ class NormalSlots:
         self.cols = np.flatnonzero(fam == NORMAL)
         self.n = len(self.cols)
         self.m = (self.n + 1) // 2
-        first = [int(colkey[self.cols[2 * l]]) for l in range(self.m)]
+        first = [int(colkey[self.cols[2 * sl]]) for sl in range(self.m)]
         self.ky = np.array(first, dtype=np.uint64)
         self.kph = second_keys(self.ky) if self.m else np.zeros(0, np.uint64)
         self.kg = np.array([_mix_int(k ^ _K_TAIL) for k in first], dtype=np.uint64)
@@ -133,10 +153,10 @@ def slot_sums_np(base, kind, level, slots: NormalSlots):
     lad, m = slots.ladder, slots.m
     N = len(base)
     s0 = lad.s[level]
-    E = np.stack([_exp1_np(_mix_np(base ^ slots.ky[l])) for l in range(m)]) if m else np.zeros((0, N))
+    E = np.stack([_exp1_np(_mix_np(base ^ slots.ky[sl])) for sl in range(m)]) if m else np.zeros((0, N))
     S = np.zeros(N)
-    for l in range(m):
-        S = S + E[l]
+    for sl in range(m):
+        S = S + E[sl]
     exc = kind == 1
     if exc.any():
         b, s = base[exc], s0[exc]
@@ -164,10 +184,10 @@ def slot_sums_np(base, kind, level, slots: NormalSlots):
             S[low] = s0[low]
             break
         b = base[low]
-        Ea = np.stack([_exp1_np(_mix_np(b ^ _attempt_key(slots.ky[l], a))) for l in range(m)])
+        Ea = np.stack([_exp1_np(_mix_np(b ^ _attempt_key(slots.ky[sl], a))) for sl in range(m)])
         Sa = np.zeros(len(b))
-        for l in range(m):
-            Sa = Sa + Ea[l]
+        for sl in range(m):
+            Sa = Sa + Ea[sl]
         E[:, low], S[low] = Ea, Sa
         low = low[Sa > s0[low]]
     return S, E
@@ -177,11 +197,11 @@ def normals_np(base, kind, level, slots: NormalSlots) -> list:
     """The normal columns (list of n arrays) of the pairs (hash bases, kinds, their voxels' levels)."""
     _, E = slot_sums_np(base, kind, level, slots)
     out = []
-    for l in range(slots.m):
-        rad = np.sqrt(2.0 * E[l])
-        c, s = _cos_sin_np(_mix_np(base ^ slots.kph[l]))
+    for sl in range(slots.m):
+        rad = np.sqrt(2.0 * E[sl])
+        c, s = _cos_sin_np(_mix_np(base ^ slots.kph[sl]))
         out.append(rad * c)
-        if 2 * l + 1 < slots.n:
+        if 2 * sl + 1 < slots.n:
             out.append(rad * s)
     return out
 
@@ -190,7 +210,7 @@ def point_columns_np(base, kind, level, fam, colkey, slots: NormalSlots) -> list
     """xi for an array of hash bases: one array per column of `fam`."""
     cols: list = [None] * len(fam)
     if slots.n:
-        for c, z in zip(slots.cols, normals_np(base, kind, level, slots)):
+        for c, z in zip(slots.cols, normals_np(base, kind, level, slots), strict=True):
             cols[c] = z
     d = len(fam)
     c = 0
@@ -298,31 +318,31 @@ if nb is not None:
             tail = s0 + x
             if m > 1:
                 sy = 0.0
-                for l in range(m):
-                    y = _exp1(_mix(base ^ ky[l]))
-                    E[l, t] = y
+                for sl in range(m):
+                    y = _exp1(_mix(base ^ ky[sl]))
+                    E[sl, t] = y
                     sy += y
-                for l in range(m):
-                    E[l, t] = tail * (E[l, t] / sy)
+                for sl in range(m):
+                    E[sl, t] = tail * (E[sl, t] / sy)
             else:
                 E[0, t] = tail
             return tail
         S = 0.0
-        for l in range(m):
-            y = _exp1(_mix(base ^ ky[l]))
-            E[l, t] = y
+        for sl in range(m):
+            y = _exp1(_mix(base ^ ky[sl]))
+            E[sl, t] = y
             S += y
         if kind == 0 or S <= s0:
             return S
         for a in range(1, MAX_ATTEMPTS + 1):
             if a == MAX_ATTEMPTS:                   # probability < 2^-128: onto the threshold
-                for l in range(m):
-                    E[l, t] = E[l, t] * (s0 / S)
+                for sl in range(m):
+                    E[sl, t] = E[sl, t] * (s0 / S)
                 return s0
             S = 0.0
-            for l in range(m):
-                y = _exp1(_mix(base ^ _attempt(ky[l], a)))
-                E[l, t] = y
+            for sl in range(m):
+                y = _exp1(_mix(base ^ _attempt(ky[sl], a)))
+                E[sl, t] = y
                 S += y
             if S <= s0:
                 return S
@@ -331,12 +351,12 @@ if nb is not None:
     @_jit
     def slot_normals(base, E, t, n, m, kph, Z, zt):
         """The n normal columns of a pair into Z[:, zt] from its slots' exponentials E[:, t]."""
-        for l in range(m):
-            rad = math.sqrt(2.0 * E[l, t])
-            C, S, sel, sgn_c, sgn_s = _phase(_mix(base ^ kph[l]))
-            Z[2 * l, zt] = rad * (sgn_c * (S if sel == _ONE else C))
-            if 2 * l + 1 < n:
-                Z[2 * l + 1, zt] = rad * (sgn_s * (C if sel == _ONE else S))
+        for sl in range(m):
+            rad = math.sqrt(2.0 * E[sl, t])
+            C, S, sel, sgn_c, sgn_s = _phase(_mix(base ^ kph[sl]))
+            Z[2 * sl, zt] = rad * (sgn_c * (S if sel == _ONE else C))
+            if 2 * sl + 1 < n:
+                Z[2 * sl + 1, zt] = rad * (sgn_s * (C if sel == _ONE else S))
 
     @nb.njit(cache=True, parallel=True)
     def _exceedances_count(xkey, levels, lo, hi, log1m, out):
@@ -369,14 +389,14 @@ if nb is not None:
                 cn = 0
                 while c < d:
                     f = fam[c]
-                    if f == 0:
+                    if f == NORMAL:
                         out[t, p, c] = Z[cn, 0]
                         cn += 1
                         c += 1
-                    elif f == 1:
+                    elif f == UNIFORM:
                         out[t, p, c] = _pm1(_mix(base ^ colkey[c]))
                         c += 1
-                    elif f == 2:
+                    elif f == SIGN:
                         out[t, p, c] = 1.0 if (_mix(base ^ colkey[c]) >> _S63) == _ONE else -1.0
                         c += 1
                     else:

@@ -10,7 +10,8 @@ xi are made by the kernel from the stream's key.
 from __future__ import annotations
 
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 
@@ -29,10 +30,11 @@ class Stream:
     thresh: np.ndarray      # (T,) burr radius + boundary shift
     key: int                # per-point stream key
     trial0: int = 0         # the trial number of its first trial (0: a whole stream)
-    mount: np.ndarray | None = None    # (T, 36) each trial's mount compliance S_k, row-major; (T, 0) none
+    mount: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    # (T, 36) each trial's mount compliance S_k, row-major; (T, 0) none
 
     def __post_init__(self):
-        if self.mount is None:
+        if self.mount.size == 0:
             self.mount = np.zeros((self.n_trials, 0))
 
 
@@ -41,7 +43,7 @@ class DrawMemo:
     kept for the next request of the same stream: every structure of a plan asks for the same
     streams, and so does every variant of a sensitivity study that keeps the source. A source's
     draws are a function of (source, seed, stream, source id, round, trials) alone, so a kept
-    answer is the answer (tests/test_errormodel_memo.py compares streams bit for bit). The least
+    answer is the answer (tests/engine/test_errormodel_memo.py compares streams bit for bit). The least
     recently used are dropped beyond `cap_bytes`; callers get copies."""
 
     CAP_BYTES = 512 << 20
@@ -85,9 +87,10 @@ class ErrorModel:
         self.source_ids = list(source_ids) if source_ids is not None else list(range(len(sources)))
         self.seed = int(seed)
         self.burr = float(burr_radius)
-        fam, keys = [], []
+        fam: list[int] = []
+        keys: list[int] = []
         self.mount_col, self.mount_source = -1, None     # the mount term's first column, its source
-        for sid, src in zip(self.source_ids, self.sources):
+        for sid, src in zip(self.source_ids, self.sources, strict=True):
             for j, (family, width) in enumerate(src.point_layout()):
                 if family == "mount":
                     if self.mount_source is not None:
@@ -111,19 +114,22 @@ class ErrorModel:
             return (th,)
         return th, np.ascontiguousarray(src.mount_compliances(th).reshape(n_trials, 36))
 
+    def _shift_draws(self, src, sid: int, name: str, n_trials: int, round_: int) -> tuple:
+        return (src.draw_boundary_shift(streams.shared_rng(self.seed, name, 10_000 + sid, round_), n_trials),)
+
     def stream(self, name: str, n_trials: int, round_: int = 0) -> Stream:
         thetas, shift, mount = [], np.zeros(n_trials), np.zeros((n_trials, 0))
-        for sid, src in zip(self.source_ids, self.sources):
+        for sid, src in zip(self.source_ids, self.sources, strict=True):
             if src.shared_dim:
                 mounted = src is self.mount_source
                 drawn = self.draws.get(src, ("shared", self.seed, name, sid, round_, n_trials, mounted),
-                                       lambda: self._shared_draws(src, sid, name, n_trials, round_))
+                                       partial(self._shared_draws, src, sid, name, n_trials, round_))
                 thetas.append(drawn[0])
                 if mounted:
                     mount = drawn[1]
             if src.has_boundary_shift:
-                drawn_shift = self.draws.get(src, ("shift", self.seed, name, sid, round_, n_trials), lambda: (
-                    src.draw_boundary_shift(streams.shared_rng(self.seed, name, 10_000 + sid, round_), n_trials),))
+                drawn_shift = self.draws.get(src, ("shift", self.seed, name, sid, round_, n_trials),
+                                             partial(self._shift_draws, src, sid, name, n_trials, round_))
                 shift = shift + drawn_shift[0]
         theta = np.concatenate(thetas, axis=1) if thetas else np.zeros((n_trials, 0))
         return Stream(name, round_, n_trials, np.ascontiguousarray(theta), self.burr + shift,

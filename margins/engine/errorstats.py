@@ -35,7 +35,7 @@ def source_stats(model: ErrorModel, grid, points: np.ndarray, n_trials: int = 40
     points = np.asarray(points, dtype=float).reshape(-1, 3)
     vids = grid.linear_ids(np.round(grid.physical_to_index(points)).astype(int))
     rows = []
-    for sid, src in zip(model.source_ids, model.sources):
+    for sid, src in zip(model.source_ids, model.sources, strict=True):
         one = ErrorModel([src], model.seed, model.burr, source_ids=[sid])
         stream = one.stream("pilot", n_trials)
         e = one.displacements(points, stream, vids)

@@ -20,11 +20,15 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from scipy import ndimage
 
+from margins.case.model import Case, Structure
 from margins.case.settings import Settings
+from margins.core.exceptions import InputError
+from margins.core.geometry import Grid
 
 from . import shell as shell_mod
 from . import uniform
@@ -32,12 +36,33 @@ from .errormodel import ErrorModel
 from .errorstats import structure_points
 from .montecarlo import Certification, MonteCarloScorer
 from .region import Crop, make_crop
+from .scorer import Scorer
 from .trial import TrialModel
 
 
 @dataclass
 class LevelResult:
-    """One preservation level of a structure's (possibly nested) margin."""
+    """One preservation level of a structure's (possibly nested) margin.
+
+    Parameters
+    ----------
+    level : float
+        The wanted preservation of this level.
+    margin : numpy.ndarray
+        bool, crop-shaped: the margin up to this level.
+    shell : numpy.ndarray
+        (K, 3) crop indices of the level's final shell (the drillable voxels bounding it).
+    iterations, converged, stop_reason
+        How the growth of this level ended (`stop_reason`: 'certified', 'max_iterations', ...).
+    in_sample_rank, in_sample_stop : float
+        The preservation on the ranking and on the stopping stream (decided on; never certified).
+    validation : Certification or None
+        The last certification round (trials no decision has seen).
+    certification_rounds : int
+        Rounds it took; every round's bound holds at the case's confidence.
+    rank_trials : int or None
+        Trials the final shell was ranked on (None: the analytic engine).
+    """
 
     level: float                  # the wanted preservation of this level
     margin: np.ndarray            # bool, crop-shaped (everything up to this level)
@@ -58,7 +83,27 @@ class LevelResult:
 
 @dataclass
 class StructureResult:
-    """The grown margin of one structure: its levels (the last is the outer margin) and the run."""
+    """The grown margin of one structure: its levels (the last is the outer margin) and the run.
+
+    Parameters
+    ----------
+    name : str
+        The structure's name.
+    levels : list of float
+        The wanted preservation per level, ascending.
+    crop : Crop
+        The region around the structure all work happened in (index box on the CT's grid).
+    structure, sdf : numpy.ndarray
+        Crop-shaped: the structure (bool) and its signed distance (mm).
+    level_results : list of LevelResult
+        One per level grown (fewer when an inner level failed: the outer ones are not grown).
+    iterations : int
+        Growth iterations over all levels.
+    history, reach_mm, region, method, timings, evaluations, culled, drawn, uniform
+        The run: per-iteration figures, the error reach (mm), 'structure' or 'target', the
+        engine, seconds per phase, voxel-trial pairs evaluated / culled / drawn, and the
+        uniform-margin comparison of the outer level.
+    """
 
     name: str
     levels: list[float]           # wanted preservation per level, ascending
@@ -146,9 +191,25 @@ def structure_reach(mask: np.ndarray, grid, model: ErrorModel, settings: Setting
             centre = grid.index_to_physical(idx.mean(0, keepdims=True))[0]
             probe = pts[np.argsort(np.linalg.norm(pts - centre, axis=1), kind="stable")[:16]]
         if not len(probe):
-            raise ValueError("it lies wholly outside the workspace of the budget's robot, and so does every "
+            raise OutOfReach("it lies wholly outside the workspace of the budget's robot, and so does every "
                              "drillable voxel near it (use region: target with a reachable target)")
     return model.reach_mm(probe) + settings.burr_radius_mm + 2 * max(grid.spacing)
+
+
+class OutOfReach(ValueError):
+    """No voxel of a structure, nor a drillable voxel near it, lies in the budget robot's workspace."""
+
+
+def case_structure_reach(case: Case, structure: Structure, model: ErrorModel,
+                         drillable: np.ndarray | None = None) -> float:
+    """`structure_reach` of a structure of a loaded case (`drillable` stands in with `region:
+    target`); out of reach is the InputError naming the case file and the structure."""
+    st = case.settings
+    try:
+        return structure_reach(structure.mask, case.grid, model, st, drillable if st.region == "target" else None)
+    except OutOfReach as exc:
+        i = next(i for i, s in enumerate(case.structures) if s.name == structure.name)
+        raise InputError(str(case.path), f"structure '{structure.name}': {exc}", f"structures[{i}]") from None
 
 
 def validation_band(scorer) -> int:
@@ -156,76 +217,102 @@ def validation_band(scorer) -> int:
     return int(np.count_nonzero(scorer.band & ~scorer.occupied))
 
 
-def _scorer(tm: TrialModel, settings: Settings, occupied: np.ndarray, band: np.ndarray):
+def _scorer(tm: TrialModel, settings: Settings, occupied: np.ndarray, band: np.ndarray) -> Scorer:
     if settings.method == "analytic":
         from .analytic import AnalyticScorer
         return AnalyticScorer(tm, settings, occupied, band)
     return MonteCarloScorer(tm, settings, occupied, band)
 
 
-def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, levels: list[float], settings: Settings,
+GrowJob = tuple[str, np.ndarray, Grid, ErrorModel, list[float], Settings, "np.ndarray | None"]
+"""The positional arguments of `grow` for one structure (a job of `distribute.grow_all`)."""
+
+
+def grow(name: str, mask: np.ndarray, grid: Grid, model: ErrorModel, levels: list[float], settings: Settings,
          target: np.ndarray | None = None, progress=None) -> StructureResult:
     """Plan the margin of one structure (`mask` on the image grid) for nested `levels` (inner =
     less strict; a list of one for a single level); each level is grown from the previous one and
     certified on its own. `settings.method` is the one engine switch: 'monte_carlo' or 'analytic'
     (margins.engine.analytic; certification stays Monte Carlo, sized by `Settings.validation_count`
     for that engine). `progress(name, iteration, preservation, level)` is called every iteration."""
-    levels = sorted(float(p) for p in levels)
-    t0 = time.perf_counter()
-    timings = {}
-    reach = structure_reach(mask, grid, model, settings, target if settings.region == "target" else None)
-    crop = make_crop(mask, grid, reach)
-    S = np.ascontiguousarray(mask[crop.slices])
-    tm = TrialModel(model, crop, S, grid)
-    sdf = tm.sd
-    timings["sdf_s"] = time.perf_counter() - t0
-    allowed = np.ones(S.shape, dtype=bool)
-    region_note = "structure"
-    if settings.region == "target" and target is not None:
-        tgt = target[crop.slices]
-        allowed = ndimage.distance_transform_edt(~tgt, sampling=grid.spacing) <= reach if tgt.any() \
-            else np.zeros_like(tgt)
-        region_note = "target"
+    g = Growth(name, mask, grid, model, sorted(float(p) for p in levels), settings, target, progress)
+    while len(g.results) < len(g.levels):
+        if not g.grow_level(g.levels[len(g.results)]).converged:
+            break          # an outer level cannot be grown from an inner one that failed
+    g.timings["growth_s"] = time.perf_counter() - g.t1 - g.timings.get("certification_s", 0.0)
+    uniform_cmp = g.uniform_comparison()
+    g.timings["total_s"] = time.perf_counter() - g.t0
+    return StructureResult(name=name, levels=g.levels, crop=g.crop, structure=g.S, sdf=g.sdf,
+                           level_results=g.results, iterations=g.iteration, history=g.history, reach_mm=g.reach,
+                           region=g.region_note, method=g.scorer.method, timings=g.timings,
+                           evaluations=g.scorer.evaluations, culled=g.tm.culled, drawn=g.tm.drawn, uniform=uniform_cmp)
 
-    t1 = time.perf_counter()
-    occupied = S.copy()
-    band = allowed & ~S & (sdf < reach)                   # drillable voxels within the error reach
-    in_shell = shell_mod.initial_shell(occupied, allowed, settings.connectivity)
-    band |= in_shell
-    scorer = _scorer(tm, settings, occupied, band)
-    scorer.level = levels[0]                              # the level the first shell is grown for
-    if settings.compare_uniform:
-        # the certification rounds also give each trial's outermost failing distance shell, so
-        # the uniform-margin comparison re-evaluates only the margin's own voxels
-        scorer.values = uniform.distance_bins(S, tm.crop.grid.spacing)
-    shell_idx = np.argwhere(in_shell)                     # rows in flat order
-    scorer.enter(shell_idx, np.ravel_multi_index(shell_idx.T, S.shape))
-    timings["first_shell_s"] = time.perf_counter() - t1
-    history: list[dict] = []
-    results: list[LevelResult] = []
-    iteration = 0
-    level_start = 0
 
-    def add_to_margin(chosen: np.ndarray, chosen_flat: np.ndarray) -> np.ndarray:
+class Growth:
+    """The state of one structure's growth: its crop, the drillable band, the shell, the margin
+    (`occupied` minus the structure) and the scorer; `grow` runs it level by level."""
+
+    def __init__(self, name: str, mask: np.ndarray, grid: Grid, model: ErrorModel, levels: list[float],
+                 settings: Settings, target: np.ndarray | None, progress) -> None:
+        self.name, self.grid, self.model, self.levels = name, grid, model, levels
+        self.settings, self.target, self.progress = settings, target, progress
+        self.t0 = time.perf_counter()
+        self.timings: dict[str, float] = {}
+        self.reach = structure_reach(mask, grid, model, settings, target if settings.region == "target" else None)
+        self.crop = crop = make_crop(mask, grid, self.reach)
+        self.S = S = np.ascontiguousarray(mask[crop.slices])
+        self.tm = tm = TrialModel(model, crop, S, grid)
+        self.sdf = tm.sd
+        self.timings["sdf_s"] = time.perf_counter() - self.t0
+        self.allowed = np.ones(S.shape, dtype=bool)
+        self.region_note = "structure"
+        if settings.region == "target" and target is not None:
+            tgt = target[crop.slices]
+            self.allowed = ndimage.distance_transform_edt(~tgt, sampling=grid.spacing) <= self.reach if tgt.any() \
+                else np.zeros_like(tgt)
+            self.region_note = "target"
+
+        self.t1 = time.perf_counter()
+        self.occupied = S.copy()
+        self.band = self.allowed & ~S & (self.sdf < self.reach)     # drillable voxels within the error reach
+        self.in_shell = shell_mod.initial_shell(self.occupied, self.allowed, settings.connectivity)
+        self.band |= self.in_shell
+        self.scorer = _scorer(tm, settings, self.occupied, self.band)
+        self.scorer.level = levels[0]                               # the level the first shell is grown for
+        if settings.compare_uniform:
+            # the certification rounds also give each trial's outermost failing distance shell, so
+            # the uniform-margin comparison re-evaluates only the margin's own voxels
+            self.scorer.values = uniform.distance_bins(S, tm.crop.grid.spacing)
+        self.shell_idx = np.argwhere(self.in_shell)                 # rows in flat order
+        self.scorer.enter(self.shell_idx, np.asarray(np.ravel_multi_index(self.shell_idx.T, S.shape)))
+        self.timings["first_shell_s"] = time.perf_counter() - self.t1
+        self.history: list[dict] = []
+        self.results: list[LevelResult] = []
+        self.iteration = 0
+
+    def add_to_margin(self, chosen: np.ndarray, chosen_flat: np.ndarray) -> np.ndarray:
         """Shell voxels `chosen` join the margin; the voxels that enter the shell (ranked)."""
-        occupied[tuple(chosen.T)] = True
-        in_shell[tuple(chosen.T)] = False
-        scorer.leave(chosen_flat)
-        new = shell_mod.new_neighbours(chosen, occupied, in_shell, allowed, settings.connectivity)
+        self.occupied[tuple(chosen.T)] = True
+        self.in_shell[tuple(chosen.T)] = False
+        self.scorer.leave(chosen_flat)
+        new = shell_mod.new_neighbours(chosen, self.occupied, self.in_shell, self.allowed, self.settings.connectivity)
         if len(new):
-            in_shell[tuple(new.T)] = True
-            band[tuple(new.T)] = True
-        scorer.enter(new, np.ravel_multi_index(new.T, S.shape) if len(new) else np.zeros(0, int))
+            self.in_shell[tuple(new.T)] = True
+            self.band[tuple(new.T)] = True
+        self.scorer.enter(new, np.ravel_multi_index(new.T, self.S.shape) if len(new) else np.zeros(0, int))
         return new
 
-    def certify_band(round_: int, level: float) -> Certification:
+    def certify_band(self, round_: int, level: float) -> Certification:
         tc = time.perf_counter()
-        cert = scorer.certify(settings.validation_count(level), level, len(results) * 1000 + round_)
-        timings["certification_s"] = timings.get("certification_s", 0.0) + time.perf_counter() - tc
+        cert = self.scorer.certify(self.settings.validation_count(level), level, len(self.results) * 1000 + round_)
+        self.timings["certification_s"] = self.timings.get("certification_s", 0.0) + time.perf_counter() - tc
         return cert
 
-    while len(results) < len(levels):
-        level = levels[len(results)]
+    def grow_level(self, level: float) -> LevelResult:
+        """Grow the margin until it certifies `level` (or the region or the iterations run out),
+        then report the final shell's independent estimate; the level's result is kept."""
+        settings, scorer = self.settings, self.scorer
+        level_start = self.iteration
         n_valid = settings.validation_count(level)
         validation: Certification | None = None
         rounds = 0
@@ -233,14 +320,15 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, levels: list[floa
         converged = False
         stop_reason = "max_iterations"
         while True:
-            hist = {"iteration": iteration, "level": len(results), "margin_voxels": int(occupied.sum() - S.sum()),
-                    "shell_voxels": int(len(shell_idx))}
-            history.append(hist)
-            ready = len(shell_idx) > 0 and scorer.ready(level, n_valid)
+            hist: dict[str, Any] = {"iteration": self.iteration, "level": len(self.results),
+                                    "margin_voxels": int(self.occupied.sum() - self.S.sum()),
+                                    "shell_voxels": int(len(self.shell_idx))}
+            self.history.append(hist)
+            ready = len(self.shell_idx) > 0 and scorer.ready(level, n_valid)
             hist["preservation_stop"], hist["stop_trials"] = scorer.stop_estimate
-            if progress:
-                progress(name, iteration, hist["preservation_stop"], level)
-            if len(shell_idx) == 0:
+            if self.progress:
+                self.progress(self.name, self.iteration, hist["preservation_stop"], level)
+            if len(self.shell_idx) == 0:
                 stop_reason = "region_exhausted"
                 break
             if ready:
@@ -248,74 +336,80 @@ def grow(name: str, mask: np.ndarray, grid, model: ErrorModel, levels: list[floa
                     converged, stop_reason = True, "stop_estimate_reached_target"
                     break
                 rounds += 1
-                validation = certify_band(rounds, level)
-                validated_at = iteration
+                validation = self.certify_band(rounds, level)
+                validated_at = self.iteration
                 hist["certification"] = {"round": rounds, "estimate": validation.estimate,
                                          "lower_bound": validation.lower_bound,
                                          "confidence": validation.confidence, "band_voxels": validation_band(scorer)}
                 if validation.certified:
                     converged, stop_reason = True, "certified"
                     break
-            if iteration >= settings.max_iterations:
+            if self.iteration >= settings.max_iterations:
                 break
-            # rank: risk desc, then distance to S asc, then flat index asc (deterministic ties)
-            flat = np.ravel_multi_index(shell_idx.T, S.shape)
-            order = np.lexsort((flat, sdf[tuple(shell_idx.T)], -scorer.risk(flat)))
-            k = max(1, int(math.ceil(settings.add_fraction * len(shell_idx))))
-            if settings.layered_growth:
-                # every voxel that surely fails too often joins now (a prefix of the ranking)
-                k = max(k, int(np.count_nonzero(scorer.sure(flat, level))))
-            chosen, chosen_flat = shell_idx[order[:k]], flat[order[:k]]
-            keep = np.ones(len(shell_idx), dtype=bool)
-            keep[order[:k]] = False
-            shell_idx = shell_idx[keep]
-            while True:
-                new = add_to_margin(chosen, chosen_flat)
-                if not settings.layered_growth or not len(new):
-                    break
-                # several layers in one iteration: new shell voxels that surely fail too often
-                new_flat = np.ravel_multi_index(new.T, S.shape)
-                sure = scorer.sure(new_flat, level)
-                shell_idx = np.concatenate([shell_idx, new[~sure]])
-                if not sure.any():
-                    new = np.zeros((0, 3), dtype=np.int64)
-                    break
-                chosen, chosen_flat = new[sure], new_flat[sure]
-            # the shell's row order does not matter (ranking ties end on the flat index)
-            shell_idx = np.concatenate([shell_idx, new.reshape(-1, 3)])
-            iteration += 1
+            self.step(level)
+            self.iteration += 1
         scorer.finish()
-        history[-1]["preservation_stop"], history[-1]["stop_trials"] = scorer.stop_estimate
-        if validated_at != iteration:
+        self.history[-1]["preservation_stop"], self.history[-1]["stop_trials"] = scorer.stop_estimate
+        if validated_at != self.iteration:
             # Growth ended without certifying this final shell (iteration cap, region exhausted,
             # or certification off): report its independent estimate anyway; nothing decides on it.
             rounds += 1
-            validation = certify_band(rounds, level)
-        results.append(LevelResult(level, occupied & ~S, shell_idx.copy(), iteration - level_start, converged,
-                                   stop_reason, scorer.in_sample_rank(shell_idx), scorer.preservation, validation, rounds,
-                                   scorer.rank_trials))
+            validation = self.certify_band(rounds, level)
+        result = LevelResult(level, self.occupied & ~self.S, self.shell_idx.copy(), self.iteration - level_start,
+                             converged, stop_reason, scorer.in_sample_rank(self.shell_idx), scorer.preservation,
+                             validation, rounds, scorer.rank_trials)
+        self.results.append(result)
         scorer.level_done()
-        level_start = iteration
-        if not converged:
-            break          # an outer level cannot be grown from an inner one that failed
-    timings["growth_s"] = time.perf_counter() - t1 - timings.get("certification_s", 0.0)
-    uniform_cmp = None
-    last = results[-1] if results else None
-    if settings.compare_uniform and len(results) == len(levels) and last.validation is not None:
-        # the outer level only, when it was grown (an inner level that failed stops the growth)
-        tu = time.perf_counter()      # on the trials of the outer level's last certification round
-        stream = model.stream("certify", last.validation.trials, (len(results) - 1) * 1000 + last.certification_rounds)
-        uniform_cmp = uniform.comparison(tm, np.argwhere(scorer.band & ~S), last.margin, S,
-                                         None if target is None else target[crop.slices], stream, last.level,
-                                         last.validation.confidence, grid.voxel_volume_mm3, scorer.values,
-                                         scorer.worst)
-        tm.forget(stream)
-        timings["uniform_s"] = time.perf_counter() - tu
-    timings["total_s"] = time.perf_counter() - t0
-    return StructureResult(name=name, levels=levels, crop=crop, structure=S, sdf=sdf, level_results=results,
-                           iterations=iteration, history=history, reach_mm=reach, region=region_note,
-                           method=scorer.method, timings=timings, evaluations=scorer.evaluations,
-                           culled=tm.culled, drawn=tm.drawn, uniform=uniform_cmp)
+        return result
+
+    def step(self, level: float) -> None:
+        """One iteration: the riskiest shell voxels join the margin (with layered growth, also
+        every voxel that surely fails too often, layer after layer); their neighbours enter."""
+        settings, scorer, S = self.settings, self.scorer, self.S
+        shell_idx = self.shell_idx
+        # rank: risk desc, then distance to S asc, then flat index asc (deterministic ties)
+        flat = np.asarray(np.ravel_multi_index(shell_idx.T, S.shape))
+        order = np.lexsort((flat, self.sdf[tuple(shell_idx.T)], -scorer.risk(flat)))
+        k = max(1, int(math.ceil(settings.add_fraction * len(shell_idx))))
+        if settings.layered_growth:
+            # every voxel that surely fails too often joins now (a prefix of the ranking)
+            k = max(k, int(np.count_nonzero(scorer.sure(flat, level))))
+        chosen, chosen_flat = shell_idx[order[:k]], flat[order[:k]]
+        keep = np.ones(len(shell_idx), dtype=bool)
+        keep[order[:k]] = False
+        shell_idx = shell_idx[keep]
+        while True:
+            new = self.add_to_margin(chosen, chosen_flat)
+            if not settings.layered_growth or not len(new):
+                break
+            # several layers in one iteration: new shell voxels that surely fail too often
+            new_flat = np.ravel_multi_index(new.T, S.shape)
+            sure = scorer.sure(new_flat, level)
+            shell_idx = np.concatenate([shell_idx, new[~sure]])
+            if not sure.any():
+                new = np.zeros((0, 3), dtype=np.int64)
+                break
+            chosen, chosen_flat = new[sure], new_flat[sure]
+        # the shell's row order does not matter (ranking ties end on the flat index)
+        self.shell_idx = np.concatenate([shell_idx, new.reshape(-1, 3)])
+
+    def uniform_comparison(self) -> dict | None:
+        """The outer level against uniform margins, on the trials of its last certification round;
+        None when it was not grown (an inner level that failed stops the growth) or not asked for."""
+        last = self.results[-1] if self.results else None
+        if self.scorer.values is None or last is None or len(self.results) < len(self.levels) \
+                or last.validation is None:
+            return None
+        tu = time.perf_counter()
+        stream = self.model.stream("certify", last.validation.trials,
+                                   (len(self.results) - 1) * 1000 + last.certification_rounds)
+        out = uniform.comparison(self.tm, np.argwhere(self.scorer.band & ~self.S), last.margin, self.S,
+                                 None if self.target is None else self.target[self.crop.slices], stream, last.level,
+                                 last.validation.confidence, self.grid.voxel_volume_mm3, self.scorer.values,
+                                 self.scorer.worst)
+        self.tm.forget(stream)
+        self.timings["uniform_s"] = time.perf_counter() - tu
+        return out
 
 
 def thickness(result: StructureResult, level: LevelResult | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -34,7 +34,7 @@ try:  # numba is a dependency; the numpy path does not need it
     from numba.core import types as _nbt
     from numba.extending import intrinsic as _intrinsic
 except ImportError:  # pragma: no cover
-    nb = None
+    nb = None  # type: ignore[assignment]
 
 # --- constants -----------------------------------------------------------------------------------
 _MASK = (1 << 64) - 1
@@ -65,7 +65,7 @@ _HALFPI = 1.5707963267948966
 # --- elementary functions in plain arithmetic ----------------------------------------------------
 # fdlibm's (musl's) log kernel and sin/cos kernels on |a| <= pi/4, written once and used by both
 # implementations (numba compiles these very functions, numpy runs them on arrays), so both round
-# alike. Each is within 1 ulp (tests/test_kernel_fallback.py checks them against libm).
+# alike. Each is within 1 ulp (tests/engine/test_kernel_fallback.py checks them against libm).
 _LN2HI = 6.93147180369123816490e-01
 _LN2LO = 1.90821492927058770002e-10
 _LG1, _LG2, _LG3 = 6.666666666666735130e-01, 3.999999999940941908e-01, 2.857142874366239149e-01

@@ -28,7 +28,7 @@ sd(c) + |q_s - c|, and the per-point part moves it at most by its bounded famili
 plus ||L_N|| sqrt(2 S) for the normal columns: S the pair's own sum (drawn plainly at level 0, its
 tail draw for an exceedance) or the level's threshold for a pair below it (nothing drawn). Pairs
 this decides either way skip the per-point draws; the others are evaluated in full. The decisions
-are those of the full evaluation (tests/test_culling.py compares every boolean).
+are those of the full evaluation (tests/engine/test_culling.py compares every boolean).
 
 Two implementations
 -------------------
@@ -37,7 +37,7 @@ into SIMD code (shared part, hashes and draws, the cell test). With ``MARGIN_KER
 numpy implementation of the same arithmetic runs instead (no numba on that path, much slower; it
 evaluates every candidate in full). Both evaluate every floating-point operation in the same order
 with the same elementary functions (margins.engine.hashing), so the damage booleans of the two are
-bit-identical (tests/test_kernel_fallback.py).
+bit-identical (tests/engine/test_kernel_fallback.py).
 
 Keep numba's parallel alias analysis happy: the prange body must not read boolean arrays or unpack
 tuples holding booleans, or numba drops the `noalias` flag of the parallel body and LLVM no longer
@@ -60,7 +60,7 @@ from .hashing import _M1, _ONE, _S63, _mix_np, second_keys, voxel_keys
 try:  # numba is a dependency; the numpy path does not need it
     import numba as nb
 except ImportError:  # pragma: no cover
-    nb = None
+    nb = None  # type: ignore[assignment]
 
 # Candidate trials per block of the numba kernel (its scratch is ~16 x block numbers, in L1).
 BLOCK = 512
@@ -307,12 +307,18 @@ if nb is not None:
             v3 = F * (r1 * z - r2 * y)
             v4 = F * (r2 * x - r0 * z)
             v5 = F * (r0 * y - r1 * x)
-            w0 = ((((mount[k, 0] * v0 + mount[k, 1] * v1) + mount[k, 2] * v2) + mount[k, 3] * v3) + mount[k, 4] * v4) + mount[k, 5] * v5
-            w1 = ((((mount[k, 6] * v0 + mount[k, 7] * v1) + mount[k, 8] * v2) + mount[k, 9] * v3) + mount[k, 10] * v4) + mount[k, 11] * v5
-            w2 = ((((mount[k, 12] * v0 + mount[k, 13] * v1) + mount[k, 14] * v2) + mount[k, 15] * v3) + mount[k, 16] * v4) + mount[k, 17] * v5
-            w3 = ((((mount[k, 18] * v0 + mount[k, 19] * v1) + mount[k, 20] * v2) + mount[k, 21] * v3) + mount[k, 22] * v4) + mount[k, 23] * v5
-            w4 = ((((mount[k, 24] * v0 + mount[k, 25] * v1) + mount[k, 26] * v2) + mount[k, 27] * v3) + mount[k, 28] * v4) + mount[k, 29] * v5
-            w5 = ((((mount[k, 30] * v0 + mount[k, 31] * v1) + mount[k, 32] * v2) + mount[k, 33] * v3) + mount[k, 34] * v4) + mount[k, 35] * v5
+            w0 = ((((mount[k, 0] * v0 + mount[k, 1] * v1) + mount[k, 2] * v2) + mount[k, 3] * v3)
+                  + mount[k, 4] * v4) + mount[k, 5] * v5
+            w1 = ((((mount[k, 6] * v0 + mount[k, 7] * v1) + mount[k, 8] * v2) + mount[k, 9] * v3)
+                  + mount[k, 10] * v4) + mount[k, 11] * v5
+            w2 = ((((mount[k, 12] * v0 + mount[k, 13] * v1) + mount[k, 14] * v2) + mount[k, 15] * v3)
+                  + mount[k, 16] * v4) + mount[k, 17] * v5
+            w3 = ((((mount[k, 18] * v0 + mount[k, 19] * v1) + mount[k, 20] * v2) + mount[k, 21] * v3)
+                  + mount[k, 22] * v4) + mount[k, 23] * v5
+            w4 = ((((mount[k, 24] * v0 + mount[k, 25] * v1) + mount[k, 26] * v2) + mount[k, 27] * v3)
+                  + mount[k, 28] * v4) + mount[k, 29] * v5
+            w5 = ((((mount[k, 30] * v0 + mount[k, 31] * v1) + mount[k, 32] * v2) + mount[k, 33] * v3)
+                  + mount[k, 34] * v4) + mount[k, 35] * v5
             t0 = w0 + (w4 * r2 - w5 * r1)
             t1 = w1 + (w5 * r0 - w3 * r2)
             t2 = w2 + (w3 * r1 - w4 * r0)
@@ -331,18 +337,18 @@ if nb is not None:
         while c < d:
             f = fam[c]
             k = colkey[c]
-            if f == 0:  # NORMAL
+            if f == NORMAL:
                 for t in range(n):
                     xs[t] = Z[cn, t]
                 _accumulate(e0, e1, e2, xs, Li[p, 0, c], Li[p, 1, c], Li[p, 2, c], n)
                 cn += 1
                 c += 1
-            elif f == 1:  # UNIFORM on [-1, 1]
+            elif f == UNIFORM:  # on [-1, 1]
                 for t in range(n):
                     xs[t] = _pm1(_mix(base[t] ^ k))
                 _accumulate(e0, e1, e2, xs, Li[p, 0, c], Li[p, 1, c], Li[p, 2, c], n)
                 c += 1
-            elif f == 2:  # SIGN
+            elif f == SIGN:
                 for t in range(n):
                     xs[t] = 1.0 if (_mix(base[t] ^ k) >> _S63) == _ONE else -1.0
                 _accumulate(e0, e1, e2, xs, Li[p, 0, c], Li[p, 1, c], Li[p, 2, c], n)
@@ -359,20 +365,20 @@ if nb is not None:
                 _accumulate(e0, e1, e2, xs, Li[p, 0, c], Li[p, 1, c], Li[p, 2, c], n)
                 _accumulate(e0, e1, e2, ys, Li[p, 0, c + 1], Li[p, 1, c + 1], Li[p, 2, c + 1], n)
                 _accumulate(e0, e1, e2, zs, Li[p, 0, c + 2], Li[p, 1, c + 2], Li[p, 2, c + 2], n)
-                if f == 4:
+                if f == MOUNT:
                     _mount(e0, e1, e2, xs, ys, zs, tr, arms, mount, minv, p, n)
                 c += 3
 
     @_jit
     def _exp_slots(base, ky, m, n, Y, S):
-        """Attempt 0 of every pair's slot exponentials (vectorised): Y[l, t], and their sums S[t]."""
+        """Attempt 0 of every pair's slot exponentials (vectorised): Y[sl, t], and their sums S[t]."""
         for t in range(n):
             S[t] = 0.0
-        for l in range(m):
-            k = ky[l]
+        for sl in range(m):
+            k = ky[sl]
             for t in range(n):
                 y = _exp1(_mix(base[t] ^ k))
-                Y[l, t] = y
+                Y[sl, t] = y
                 S[t] += y
 
     @_jit
@@ -384,23 +390,23 @@ if nb is not None:
         _exp_slots(base, ky, m, n, Y, S)
         for t in range(n):
             if drawn[t] != 0:
-                for l in range(m):
-                    Y[l, t] = Eb[l, t]
+                for sl in range(m):
+                    Y[sl, t] = Eb[sl, t]
             elif kind[t] == 1 or (kind[t] == 2 and S[t] > s0):
                 slot_sum(base[t], kind[t], s0, cumw_row, m, ky, kg, kmix, Y, t)
-        for l in range(m):
-            k = kph[l]
-            if 2 * l + 1 < n_normal:
+        for sl in range(m):
+            k = kph[sl]
+            if 2 * sl + 1 < n_normal:
                 for t in range(n):
-                    rad = math.sqrt(2.0 * Y[l, t])
+                    rad = math.sqrt(2.0 * Y[sl, t])
                     C, Sn, sel, sgn_c, sgn_s = _phase(_mix(base[t] ^ k))
-                    Z[2 * l, t] = rad * (sgn_c * (Sn if sel == _ONE else C))
-                    Z[2 * l + 1, t] = rad * (sgn_s * (C if sel == _ONE else Sn))
+                    Z[2 * sl, t] = rad * (sgn_c * (Sn if sel == _ONE else C))
+                    Z[2 * sl + 1, t] = rad * (sgn_s * (C if sel == _ONE else Sn))
             else:
                 for t in range(n):
-                    rad = math.sqrt(2.0 * Y[l, t])
+                    rad = math.sqrt(2.0 * Y[sl, t])
                     C, Sn, sel, sgn_c, sgn_s = _phase(_mix(base[t] ^ k))
-                    Z[2 * l, t] = rad * (sgn_c * (Sn if sel == _ONE else C))
+                    Z[2 * sl, t] = rad * (sgn_c * (Sn if sel == _ONE else C))
 
     @nb.njit(cache=True, parallel=True)
     def _damage_numba(idx, vkey, Gi, thetaT, Li, fam, colkey, colkey2, trial0, thresh, cells, sd,
@@ -582,8 +588,8 @@ if nb is not None:
                         kd2[k] = kd[t]
                         drawn2[k] = drawn[t]
                         if drawn[t] != 0:
-                            for l in range(m_slots):
-                                Eb2[l, k] = Eb[l, t]
+                            for sl in range(m_slots):
+                                Eb2[sl, k] = Eb[sl, t]
                     if n_normal > 0:
                         _normal_part(b2, kd2, sthr, lad_cumw[lev], n_normal, m_slots, ky, kph, kg, kmix, Eb2, Yb,
                                      Sb, Z, na, drawn2)

@@ -30,7 +30,7 @@ def source_differences(model: ErrorModel, grid, points: np.ndarray, n_trials: in
     source's own draws: those it has in the whole model)."""
     vids = grid.linear_ids(np.round(grid.physical_to_index(points)).astype(np.int64))
     out = []
-    for sid, src in zip(model.source_ids, model.sources):
+    for sid, src in zip(model.source_ids, model.sources, strict=True):
         if type(src).exact_displacement is ErrorSource.exact_displacement:   # exactly linear
             out.append(0.0)
             continue
@@ -58,7 +58,7 @@ def check_case(case: Case, model: ErrorModel, source: str) -> list[str]:
             notes.append(f"structure '{s.name}' lies outside the workspace of the budget's robot: the "
                          f"linearisation is not checked there (drillable voxels must be reachable)")
             continue
-        for i, (src, rel) in enumerate(zip(model.sources, source_differences(model, case.grid, pts))):
+        for i, (src, rel) in enumerate(zip(model.sources, source_differences(model, case.grid, pts), strict=True)):
             where = f"errors.sources[{i}] ({src.name})"
             if rel > REFUSE:
                 raise InputError(source, f"at structure '{s.name}' the linearised model differs from the exact "

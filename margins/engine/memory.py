@@ -21,7 +21,7 @@ from margins.core.binomial import trials_to_certify
 from margins.core.exceptions import InputError
 
 from . import bounds, cells
-from .growth import structure_reach
+from .growth import case_structure_reach
 from .montecarlo import MonteCarloScorer
 from .region import make_crop
 from .shell import structure_element
@@ -50,19 +50,9 @@ def available_bytes() -> int:
 
 
 def estimate(case: Case, model, workers: int = 1) -> dict:
-    """See `_estimate`; a structure whose error reach cannot be evaluated (beyond a robot's reach)
-    is an InputError naming it."""
-    try:
-        return _estimate(case, model, workers)
-    except ValueError as exc:
-        name = getattr(exc, "structure", None)
-        i = next(i for i, s in enumerate(case.structures) if s.name == name) if name else 0
-        raise InputError(str(case.path), f"structure '{name}': {exc}", f"structures[{i}]") from None
-
-
-def _estimate(case: Case, model, workers: int = 1) -> dict:
     """Estimated peak bytes of the plan, with each structure's share. With `workers` > 1 the
-    largest structures grow at once, each in its own process."""
+    largest structures grow at once, each in its own process. A structure whose error reach
+    cannot be evaluated (beyond a robot's reach) is an InputError naming it."""
     st = case.settings
     base = case.image.nbytes + sum(s.mask.nbytes for s in case.structures) * 2
     if case.target is not None:
@@ -70,11 +60,7 @@ def _estimate(case: Case, model, workers: int = 1) -> dict:
     m = model.shared_dim
     per_structure = {}
     for s in case.structures:
-        try:
-            reach = structure_reach(s.mask, case.grid, model, st, case.target if st.region == "target" else None)
-        except ValueError as exc:
-            exc.structure = s.name
-            raise
+        reach = case_structure_reach(case, s, model, case.target)
         crop = make_crop(s.mask, case.grid, reach)
         n_crop = int(np.prod(crop.shape))
         sub = s.mask[crop.slices]
@@ -108,8 +94,9 @@ def refusal(est: dict, workers: int = 1) -> str | None:
         return None
     worst = max(est["per_structure"], key=est["per_structure"].get)
     return (f"the plan needs about {est['bytes'] / 2**30:.2f} GB of memory but {est['available'] / 2**30:.2f} GB "
-            f"are available (largest: structure '{worst}'); use fewer trials (--trials), fewer validation_trials, "
-            "crop the images to the region of surgery, or `region: target`" + (", or fewer --jobs" if workers > 1 else ""))
+            f"are available (largest: structure '{worst}'); use fewer trials (simulation.trials), fewer "
+            "validation_trials, crop the images to the region of surgery, or `region: target`"
+            + (", or fewer worker processes" if workers > 1 else ""))
 
 
 def guard(case: Case, model, source: str, workers: int = 1) -> dict:

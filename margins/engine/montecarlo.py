@@ -33,6 +33,25 @@ from .trial import TrialModel
 
 @dataclass
 class Certification:
+    """One certification round: the structure's preservation on trials no decision has seen.
+
+    Parameters
+    ----------
+    trials, preserved : int
+        Trials of the round, and those in which the structure stays intact.
+    estimate : float
+        preserved / trials.
+    lower_bound : float
+        One-sided Clopper-Pearson lower bound at `confidence`.
+    confidence : float
+        This round's confidence, 1 - alpha / 2^round, so every round's figure holds at the
+        case's confidence however many rounds it took.
+    certified : bool
+        The lower bound reaches the wanted preservation.
+    round : int
+        The round's number (1 first).
+    """
+
     trials: int
     preserved: int
     estimate: float
@@ -85,6 +104,7 @@ class BandScorer:
         self.rounds = 0                                      # certification rounds of this level
         self.values: np.ndarray | None = None                # crop-shaped, > 0 on the band: see certify
         self.worst: np.ndarray | None = None                 # per trial of the last round: its largest value
+        self.level: float | None = None                      # the level being grown
     def drillable(self) -> np.ndarray:
         """Crop indices of the drillable band now: the band's voxels outside S u M."""
         return np.argwhere(self.band & ~self.occupied)
@@ -140,7 +160,7 @@ class MonteCarloScorer(BandScorer):
     Both bounds fall as the evaluation is completed, and the consult rule only rises with B, so
     when the rule fails at the bound it fails for B itself: B is completed (more voxels, then more
     trials) only while the rule could pass, and every decision is the one the whole band on all
-    of B's trials gives (tests/test_engine_reference.py)."""
+    of B's trials gives (tests/engine/test_engine_reference.py)."""
 
     method = "monte_carlo"
     FIRST_PREFIX = 256
@@ -165,7 +185,6 @@ class MonteCarloScorer(BandScorer):
         self.is_sure = np.zeros(occupied.size, dtype=bool)   # found sure on entry (layered growth)
         self.n_sure = 0                                      # ... and still in the shell
         self.pending: list[np.ndarray] = []                  # shell voxels not yet kept on B
-        self.level: float | None = None                      # the level being grown
 
     @property
     def nB(self) -> int:

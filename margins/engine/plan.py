@@ -17,18 +17,23 @@ import numpy as np
 
 from margins.case.model import Case, Structure
 from margins.case.settings import Settings
+from margins.core.geometry import Grid
 
 from .distribute import grow_all
-from .errormodel import ErrorModel
+from .errormodel import DrawMemo, ErrorModel
 from .errorstats import centre_point, source_stats
 from .growth import StructureResult, thickness
 
 
-def error_model(case: Case, keep: list[int] | None = None, settings: Settings | None = None) -> ErrorModel:
-    """The case's budget (or the sources at budget indices `keep`) as the engine's error model."""
+def error_model(case: Case, keep: list[int] | None = None, settings: Settings | None = None,
+                sources: list | None = None, draws: DrawMemo | None = None) -> ErrorModel:
+    """The case's budget (or the sources at budget indices `keep`) as the engine's error model.
+    `sources` stand in for the budget's, index for index (a what-if's scaled ones); `draws`
+    shares the sources' stream draws with other models of the same case (DrawMemo)."""
     settings = settings or case.settings
-    ids = list(range(len(case.budget.sources))) if keep is None else list(keep)
-    return ErrorModel([case.budget.sources[i] for i in ids], settings.seed, settings.burr_radius_mm, source_ids=ids)
+    budget = list(case.budget.sources) if sources is None else list(sources)
+    ids = list(range(len(budget))) if keep is None else list(keep)
+    return ErrorModel([budget[i] for i in ids], settings.seed, settings.burr_radius_mm, source_ids=ids, draws=draws)
 
 
 def _embed(crop_array: np.ndarray, crop, shape, dtype) -> np.ndarray:
@@ -39,11 +44,24 @@ def _embed(crop_array: np.ndarray, crop, shape, dtype) -> np.ndarray:
 
 @dataclass(eq=False)
 class StructurePlan:
-    """One structure's plan: the engine's result and the figures and maps derived from it."""
+    """One structure's plan: the engine's result and the figures and maps derived from it
+    (`margin`, `thickness_map`, `level_map` on the CT's grid; `error_sources`; `penalty`).
+
+    Parameters
+    ----------
+    structure : Structure
+        The case's structure.
+    result : StructureResult
+        What the engine grew.
+    grid : Grid
+        The CT's grid.
+    model : ErrorModel
+        The error model it grew under.
+    """
 
     structure: Structure
     result: StructureResult
-    grid: object                    # the CT's Grid
+    grid: Grid                      # the CT's
     model: ErrorModel
 
     @cached_property
@@ -105,6 +123,22 @@ class StructurePlan:
 
 @dataclass(eq=False)
 class PlanResult:
+    """The plan of a case: every structure's margin, before or after its outputs are written.
+
+    Parameters
+    ----------
+    case : Case
+        The case planned.
+    settings : Settings
+        The settings it ran with.
+    structures : list of StructurePlan
+        One per structure, in the case's order.
+    runtime_s : float
+        Seconds of planning.
+    report : dict or None
+        report.json's content, once `write_outputs` wrote the files.
+    """
+
     case: Case
     settings: Settings
     structures: list[StructurePlan]
@@ -146,10 +180,28 @@ class PlanResult:
 
 def run_plan(case: Case, progress=None, model: ErrorModel | None = None,
              settings: Settings | None = None, workers: int = 1, scheduler: str | None = None) -> PlanResult:
-    """Grow every structure's margin. `model` and `settings` default to the case's (a study passes
-    a variant of the budget or of the settings). `workers` > 1 grows structures side by side in a
-    pool of processes, `scheduler` ('local:N' or a Dask address) on Dask (margins.engine.distribute);
-    the result is the same wherever a structure grew."""
+    """Grow and certify every structure's margin; writes nothing.
+
+    Parameters
+    ----------
+    case : Case
+        A loaded (best: prepared) case.
+    progress : callable, optional
+        ``progress(name, iteration, preservation, level)``, called every growth iteration.
+    model : ErrorModel, optional
+        Default: the case's budget (a study passes a variant).
+    settings : Settings, optional
+        Default: the case's.
+    workers : int
+        > 1: structures grow side by side in worker processes.
+    scheduler : str, optional
+        'local:N' or a Dask scheduler's address: structures grow on Dask.
+
+    Returns
+    -------
+    PlanResult
+        The same wherever a structure grew (one process, a pool or a cluster).
+    """
     t0 = time.perf_counter()
     settings = settings or case.settings
     model = model or error_model(case, settings=settings)
@@ -157,5 +209,5 @@ def run_plan(case: Case, progress=None, model: ErrorModel | None = None,
     apart = workers > 1 or scheduler is not None        # only then does the order of submission matter
     grown = grow_all(jobs, workers, scheduler, progress,
                      work=[float(s.voxels) for s in case.structures] if apart else None)
-    plans = [StructurePlan(s, r, case.grid, model) for s, r in zip(case.structures, grown)]
+    plans = [StructurePlan(s, r, case.grid, model) for s, r in zip(case.structures, grown, strict=True)]
     return PlanResult(case, settings, plans, time.perf_counter() - t0)

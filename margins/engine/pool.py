@@ -4,7 +4,7 @@
 side) run their calls here. Each worker is a spawned process with a pipe of its own; the driver
 sends a call only to an idle worker and reads results and progress ticks from the pipes, so no
 queue feeder thread, lock or manager process exists that an interruption could leave blocked
-(concurrent.futures' pool could hang in its shutdown after a worker was terminated, issue 27).
+(concurrent.futures' pool could hang in its shutdown after a worker was terminated).
 
 On any exit of the driver - the calls done, an exception, Ctrl-C (SIGINT) or SIGTERM - every
 worker is told to stop (SIGTERM: a worker inside a call raises `Interrupted` there, so the call
@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import os
 import signal
-from typing import Callable
+from collections.abc import Callable
 
 from margins.core.exceptions import Interrupted
 
@@ -70,7 +70,7 @@ def _serve(conn, threads: int | None) -> None:
         try:
             if threads:
                 import numba
-                numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+                numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))  # type: ignore[attr-defined]
             reply = ("done", index, fn(*args))
         except Interrupted:
             os._exit(143)

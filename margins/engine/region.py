@@ -23,11 +23,13 @@ class Crop:
 
     @property
     def slices(self) -> tuple[slice, slice, slice]:
-        return tuple(slice(int(a), int(b)) for a, b in zip(self.lo, self.hi))
+        (a0, a1, a2), (b0, b1, b2) = (int(v) for v in self.lo), (int(v) for v in self.hi)
+        return slice(a0, b0), slice(a1, b1), slice(a2, b2)
 
     @property
     def shape(self) -> tuple[int, int, int]:
-        return tuple(int(v) for v in self.hi - self.lo)
+        n0, n1, n2 = (int(v) for v in self.hi - self.lo)
+        return n0, n1, n2
 
     def at_image_border(self, image_size) -> np.ndarray:
         """(3, 2): which crop faces are image faces."""

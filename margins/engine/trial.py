@@ -16,8 +16,8 @@ import numpy as np
 
 from . import bounds, cells, culling
 from .affine import AffineShared
-from .errormodel import ErrorModel, Stream
 from .draws import NormalSlots
+from .errormodel import ErrorModel, Stream
 from .hashing import voxel_keys
 from .kernel import COUNTS, PAIRS, UNION, damage_kernel
 
@@ -31,7 +31,7 @@ class FormCache:
     costly (the robot's inverse kinematics per point): a voxel is evaluated on stream A, on B's
     growing prefix and on every certification round, with the same form. Up to `cap_bytes`;
     beyond, forms are computed each time. A point's form does not depend on the other points
-    of its batch, so the answer is the same with or without the cache (tests/test_culling.py)."""
+    of its batch, so the answer is the same with or without the cache (tests/engine/test_culling.py)."""
 
     def __init__(self, model: ErrorModel, crop_grid, shape, cap_bytes: int = FORM_CACHE_BYTES):
         self.model, self.grid = model, crop_grid
@@ -225,7 +225,7 @@ class TrialModel:
             counts[w][v0:v0 + len(n)] = n
             parts[w].append((trials + windows[w][0]).astype(np.int32))
         out = []
-        for c, p in zip(counts, parts):
+        for c, p in zip(counts, parts, strict=True):
             ptr = np.zeros(len(crop_idx) + 1, dtype=np.int64)
             np.cumsum(c, out=ptr[1:])
             out.append((ptr, np.concatenate(p) if p else np.zeros(0, np.int32)))

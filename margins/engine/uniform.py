@@ -1,4 +1,4 @@
-"""What the variable margin buys over a uniform one (issue 17, item 2).
+"""What the variable margin buys over a uniform one.
 
 A uniform margin of MM millimetres keeps every drillable voxel whose centre lies within MM of the
 structure's voxel centres (a Euclidean dilation in physical space, as 3D Slicer's Margin effect

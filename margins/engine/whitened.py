@@ -144,7 +144,8 @@ def nearest_cell_scan(c, A, spread, start2, boundary, out):
                     if not boundary[x, y, z]:
                         continue
                     e0, e1, e2 = x - c[k, 0], y - c[k, 1], z - c[k, 2]
-                    cd = (e0 * (Ak[0, 0] * e0 + Ak[0, 1] * e1 + Ak[0, 2] * e2) + e1 * (Ak[1, 0] * e0 + Ak[1, 1] * e1 + Ak[1, 2] * e2)
+                    cd = (e0 * (Ak[0, 0] * e0 + Ak[0, 1] * e1 + Ak[0, 2] * e2)
+                          + e1 * (Ak[1, 0] * e0 + Ak[1, 1] * e1 + Ak[1, 2] * e2)
                           + e2 * (Ak[2, 0] * e0 + Ak[2, 1] * e1 + Ak[2, 2] * e2))
                     gap = math.sqrt(max(cd, 0.0)) - rad
                     if gap > 0.0 and gap * gap >= best:

@@ -21,8 +21,7 @@ IMAGE_SUFFIXES = (".nii", ".nii.gz", ".nrrd", ".nhdr", ".mha", ".mhd")
 def grid_of(image: sitk.Image) -> Grid:
     if image.GetDimension() != 3:
         raise ValueError(f"a 3-D image is needed, this one has {image.GetDimension()} dimensions")
-    return Grid(tuple(int(v) for v in image.GetSize()), tuple(float(v) for v in image.GetSpacing()),
-                tuple(float(v) for v in image.GetOrigin()), tuple(float(v) for v in image.GetDirection()))
+    return Grid.of(image.GetSize(), image.GetSpacing(), image.GetOrigin(), image.GetDirection())
 
 
 def read_sitk(path: Path, what: str, source: str) -> sitk.Image:

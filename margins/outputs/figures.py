@@ -1,5 +1,5 @@
 """Figures of the HTML pages (report.html, sensitivity.html): matplotlib without a display,
-rendered at twice the shown size (issue 18, item 17: sharp tick labels on high-density screens)
+rendered at twice the shown size (sharp tick labels on high-density screens)
 and embedded as base64 PNG, so each page stays one self-contained file."""
 
 from __future__ import annotations

@@ -29,7 +29,7 @@ def check_output_folder(out: Path, inputs: dict, force: bool, source: str) -> No
     if out.exists() and not out.is_dir():
         raise InputError(source, f"output {out} exists and is not a folder", "output")
     if out.exists() and any(out.iterdir()) and not force:
-        raise InputError(source, f"output folder {out} is not empty (use --force to replace it)", "output")
+        raise InputError(source, f"output folder {out} is not empty (use {{param:force}} to replace it)", "output")
     check_writable(out, source)
 
 

@@ -1,4 +1,4 @@
-"""`report.html`: a self-contained picture of the plan (issue 8), written beside report.md.
+"""`report.html`: a self-contained picture of the plan, written beside report.md.
 
 One page, no external files: every figure is a PNG embedded as base64, drawn by matplotlib's
 Agg renderer (no pyplot, no display, no browser). On top, the case summary table; then per
@@ -136,7 +136,7 @@ def slices_figure(plan, sp, view: LPSView, ct_l: np.ndarray, masks_l: list, wind
     shown: set[str] = {s.name, viewers.margin_name(s.name)}
     widths = [(hi[h] - lo[h]) * view.spacing[h] for _, _, h, _, _ in views]
     heights = [(hi[v] - lo[v]) * view.spacing[v] for _, _, _, v, _ in views]
-    gs = fig.add_gridspec(1, 3, width_ratios=[w / max(hh, 1e-9) for w, hh in zip(widths, heights)],
+    gs = fig.add_gridspec(1, 3, width_ratios=[w / max(hh, 1e-9) for w, hh in zip(widths, heights, strict=True)],
                           left=0.05, right=0.99, bottom=0.12, top=0.84, wspace=0.25)
     where = {"axial": f"z = {view.coord(2, cz):.2f} mm", "coronal": f"y = {view.coord(1, cy):.2f} mm",
              "sagittal": f"x = {view.coord(0, cx):.2f} mm"}
@@ -149,7 +149,7 @@ def slices_figure(plan, sp, view: LPSView, ct_l: np.ndarray, masks_l: list, wind
         ax.imshow(sel(ct_l), cmap="gray", vmin=vmin, vmax=vmax, extent=extent, origin=origin,
                   interpolation="nearest", aspect="equal")
         layers = [(sel(m), rgb, a) for m, rgb, a, _ in masks_l]
-        shown |= {name for (m2, _, _), (_, _, _, name) in zip(layers, masks_l) if m2.any()}
+        shown |= {name for (m2, _, _), (_, _, _, name) in zip(layers, masks_l, strict=True) if m2.any()}
         ax.imshow(_rgba_overlay(layers), extent=extent, origin=origin, interpolation="nearest", aspect="equal")
         outline = sel(box).astype(float)
         if outline.any() and outline.shape[0] > 1 and outline.shape[1] > 1:
@@ -252,7 +252,7 @@ def convergence_figure(sp, trials: int):
     ax.set_ylabel("preservation", fontsize=9)
     ax.set_title(f"{sp.structure.name}: convergence ({r.stop_reason})", fontsize=10)
     ax.tick_params(labelsize=7)
-    # below the axes, never over the curve (issue 18, item 7)
+    # below the axes, never over the curve
     ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.4, -0.16), ncol=1, frameon=False)
     fig.subplots_adjust(left=0.17, right=0.97, bottom=0.4, top=0.92)   # fixed: no second draw
     return fig
@@ -410,7 +410,8 @@ def render_html(plan, report: dict) -> str:
         parts.append(f"<section id='structure-{e(s.name)}'><h2>{_swatch(viewers.structure_colour(s.index))}"
                      f"{e(s.name)}</h2>")
         parts.append(f"<p>wanted {s.strictest}; independent estimate {_f(v.get('estimate'))} "
-                     f"(lower bound {_f(v.get('lower_bound'))} at {_f(v.get('confidence'), '{:.4g}')}, n = {v.get('trials', '-')}); "
+                     f"(lower bound {_f(v.get('lower_bound'))} at {_f(v.get('confidence'), '{:.4g}')}, "
+                     f"n = {v.get('trials', '-')}); "
                      f"{'certified' if rs['certified'] else '<span class=no>not certified</span>'}; "
                      f"stopped: {e(rs['stop_reason'])} after {rs['iterations']} iterations; margin "
                      f"{rs['margin_voxels']} voxels ({rs['margin_volume_mm3']:.2f} mm³).</p>")

@@ -12,6 +12,7 @@ from margins.engine.plan import PlanResult
 from margins.io.digest import sha256_of
 
 from . import tables
+from .schema import SCHEMA_VERSION, validated
 
 LIBRARIES = ("numpy", "scipy", "SimpleITK", "nibabel", "numba", "pydantic", "typer", "PyYAML", "pydicom", "highdicom")
 
@@ -91,7 +92,7 @@ FACE_NAMES = {(0, 1): "left", (0, -1): "right", (1, 1): "posterior", (1, -1): "a
 
 
 def extruded_faces(mask: np.ndarray, grid) -> list[str]:
-    """The image faces a structure touches (issue 18, item 15): the planner takes it to continue
+    """The image faces a structure touches: the planner takes it to continue
     straight beyond them (docs/method.md 2.9). Each named by its outward direction in the patient
     (LPS: +x left, +y posterior, +z superior) and its index plane."""
     out = []
@@ -140,7 +141,7 @@ def build_report(plan: PlanResult) -> dict:
     vv = case.grid.voxel_volume_mm3
     st = plan.settings
     rep = {
-        "case": case.name, "version": __version__, "seed": st.seed, "trials": st.trials,
+        "schema_version": SCHEMA_VERSION, "case": case.name, "version": __version__, "seed": st.seed, "trials": st.trials,
         "settings": st.model_dump(exclude={"trials", "seed", "method"}),   # method: per structure
         "all_reached": plan.all_certified,
         "structures": [structure_entry(p, case, st) for p in plan.structures],
@@ -157,7 +158,7 @@ def build_report(plan: PlanResult) -> dict:
         after = int(plan.target_trimmed.sum())
         rep["target"] = {"voxels_before": before, "voxels_after": after, "removed_voxels": before - after,
                          "removed_mm3": _r((before - after) * vv, 3)}
-    return rep
+    return validated("report", rep)
 
 
 def markdown(rep: dict) -> str:

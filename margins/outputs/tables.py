@@ -1,13 +1,13 @@
 """The plan's summary tables, once: report.md, report.html and the terminal render the same
-headings and cells (issue 18, items 3 and 8: every level of nested margins and its penalty, one
-wording and one unit for the target).
+headings and cells (every level of nested margins and its penalty, one wording and one unit for
+the target).
 
 * **target spared mm³**: the target's bone a structure's margin (and the structure) keeps from the
   drill - the target volume inside them; "-" when the case has no target. The case's total (the
   target before and after the margins) is one line under the table.
 * nested levels (`preservation: [0.9, 0.99]`): one row per level, then each structure's penalty
   eta = sum_k w_k P(level k violated) (Haidegger 2019, eq. 25).
-* **thickness** (issue 18, item 14): the distance to the structure of the drillable voxels that
+* **thickness**: the distance to the structure of the drillable voxels that
   bound the margin (its final shell). The thickness map gives each margin voxel its nearest
   bounding voxel's figure, so its maximum can be lower (a bounding voxel nearest to no margin
   voxel): THICKNESS_NOTE says so under every table, with the map's own min / median / max.

@@ -1,4 +1,4 @@
-"""Files that let viewers show a plan with names and colours (issue 8).
+"""Files that let viewers show a plan with names and colours.
 
 Written by `plan` beside the NIfTI outputs, all describing the CT's exact grid:
 
@@ -157,7 +157,7 @@ def _extent(mask: np.ndarray) -> str:
         return "0 -1 0 -1 0 -1"            # Slicer's spelling of an empty extent
     idx = np.argwhere(mask)
     lo, hi = idx.min(0), idx.max(0)
-    return " ".join(f"{int(a)} {int(b)}" for a, b in zip(lo, hi))
+    return " ".join(f"{int(a)} {int(b)}" for a, b in zip(lo, hi, strict=True))
 
 
 def _vec(v) -> str:
@@ -183,7 +183,7 @@ def seg_nrrd_bytes(segs: list[Segment], grid, compresslevel: int = 1) -> bytes:
             raise ValueError("more than 255 segments in one layer")
     shape = tuple(grid.size)
     data = np.zeros((n_layers,) + shape, dtype=np.uint8)
-    for s, lay, val in zip(segs, layer_of, values):
+    for s, lay, val in zip(segs, layer_of, values, strict=True):
         data[lay][s.mask] = val
     m = grid.index_to_physical_matrix
     dirs = " ".join(_vec(m[:, a]) for a in range(3))
@@ -204,7 +204,7 @@ def seg_nrrd_bytes(segs: list[Segment], grid, compresslevel: int = 1) -> bytes:
                  f"sizes: {n_layers} {shape[0]} {shape[1]} {shape[2]}",
                  f"space directions: none {dirs}", "kinds: list domain domain domain"]
     head += ["encoding: gzip", f"space origin: {_vec(grid.origin)}"]
-    for n, (s, lay, val) in enumerate(zip(segs, layer_of, values)):
+    for n, (s, lay, val) in enumerate(zip(segs, layer_of, values, strict=True)):
         tags = f"Segmentation.Status:completed|margin.kind:{s.kind}|"
         if s.structure:
             tags += f"margin.structure:{s.structure}|"

@@ -10,7 +10,7 @@ import numpy as np
 from margins.engine.plan import PlanResult
 from margins.io.images import write_image
 
-from .dicomseg import dicom_seg_bytes
+from .dicomseg_writer import dicom_seg_bytes
 from .folder import atomic_folder
 from .htmlreport import write_html_report
 from .report import build_report, markdown
@@ -18,8 +18,20 @@ from .viewers import write_viewer_files
 
 
 def write_outputs(plan: PlanResult, out: Path) -> dict:
-    """Write every output file of the plan into `out` (atomically); returns the report (also kept
-    as `plan.report`)."""
+    """Write every output file of the plan into `out`, atomically (all or nothing).
+
+    Parameters
+    ----------
+    plan : PlanResult
+        What `run_plan` returned.
+    out : Path
+        The output folder (replaced as a whole once every file is complete).
+
+    Returns
+    -------
+    dict
+        report.json's content (validated against its schema; also kept as `plan.report`).
+    """
     case = plan.case
     grid = case.grid
     report = build_report(plan)

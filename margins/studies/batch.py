@@ -9,8 +9,8 @@ import json
 import os
 import re
 import time
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Callable, Iterable
 
 from margins import __version__
 from margins.case.schema import load_yaml
@@ -44,8 +44,8 @@ def declared_name(path: Path) -> str:
 
 
 def output_names(paths: list[Path]) -> list[str]:
-    """Folder name per case, a function of the case alone (issue 18, item 5: never of what else
-    is in the batch, and the same wherever the tree is moved): `declared_name`. Two cases whose
+    """Folder name per case, a function of the case alone (never of what else is in
+    the batch, and the same wherever the tree is moved): `declared_name`. Two cases whose
     names differ only in letter case or not at all are refused (InputError naming both; case-
     insensitive file systems), before any work."""
     out, seen = [], {}
@@ -72,7 +72,7 @@ def make_tasks(cases: Iterable[Path], root: Path, trials=None, seed=None, redo=F
         seen.add(p)
         paths.append(p)
     names = output_names(paths)
-    return [Task(n, str(p), str(root / n), trials, seed, redo) for n, p in zip(names, paths)], notes
+    return [Task(n, str(p), str(root / n), trials, seed, redo) for n, p in zip(names, paths, strict=True)], notes
 
 
 def exit_code(results: list[dict]) -> int:
@@ -130,10 +130,10 @@ def write_json(doc: dict, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def check_root(root: Path) -> Path:
-    root = Path(root).expanduser().resolve()
+def check_root(output_root: Path) -> Path:
+    root = Path(output_root).expanduser().resolve()
     if root.exists() and not root.is_dir():
-        raise InputError("--output-root", f"{root} exists and is not a folder")
+        raise InputError("", f"{root} exists and is not a folder", param="output_root")
     return root                  # created by the first output written into it
 
 

@@ -7,7 +7,7 @@ submitted with `retries=2` and a lost worker's tasks are rescheduled by the sche
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 from margins.engine.distribute import cpus, dask_run, parse_scheduler
 from margins.engine.pool import run_calls

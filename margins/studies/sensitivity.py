@@ -1,4 +1,4 @@
-"""`margin sensitivity`: which error source drives the margins (issue 8).
+"""`margin sensitivity`: which error source drives the margins.
 
 The case is loaded once and re-planned per variant of its error budget:
 
@@ -35,9 +35,9 @@ import numpy as np
 from errormodels.base import ErrorSource, PointTerm
 from margins.core.exceptions import InputError, suggest
 from margins.engine.errormodel import DrawMemo, ErrorModel
-from margins.engine.plan import run_plan
+from margins.engine.plan import error_model, run_plan
 from margins.outputs.figures import img_tag, png_bytes
-from margins.outputs.folder import atomic_folder, check_output_folder
+from margins.outputs.folder import atomic_folder
 
 DEFAULT_TRIALS = 5000
 RESULT_FILES = ("sensitivity.html", "sensitivity.json")
@@ -116,26 +116,26 @@ def default_output(case) -> Path:
     return case.output.with_name(case.output.name + "-sensitivity")
 
 
-def parse_scales(items: list[str] | None, sources: list[ErrorSource], where: str) -> dict[int, float]:
+def parse_scales(scales: list[str] | None, sources: list[ErrorSource], where: str) -> dict[int, float]:
     """`SOURCE=FACTOR` items -> {budget index: factor}. SOURCE is a source's name, else its type
     (every source of that type)."""
     out: dict[int, float] = {}
-    for item in items or []:
+    for item in scales or []:
         if "=" not in item:
-            raise InputError(where, f"'{item}': use SOURCE=FACTOR (e.g. registration=0.5)", "--scale")
+            raise InputError(where, f"'{item}': use SOURCE=FACTOR (e.g. registration=0.5)", param="scales")
         key, value = (v.strip() for v in item.rsplit("=", 1))
         try:
             factor = float(value)
         except ValueError:
-            raise InputError(where, f"'{item}': FACTOR '{value}' is not a number", "--scale") from None
+            raise InputError(where, f"'{item}': FACTOR '{value}' is not a number", param="scales") from None
         if not math.isfinite(factor) or factor < 0:
-            raise InputError(where, f"'{item}': FACTOR must be a finite number >= 0", "--scale")
+            raise InputError(where, f"'{item}': FACTOR must be a finite number >= 0", param="scales")
         hit = [i for i, s in enumerate(sources) if s.name == key] or \
               [i for i, s in enumerate(sources) if s.type_name == key]
         if not hit:
             names = [s.name for s in sources] + [s.type_name for s in sources]
             raise InputError(where, f"no error source named '{key}'{suggest(key, names)}; sources: "
-                                    + ", ".join(f"{s.name} ({s.type_name})" for s in sources), "--scale")
+                                    + ", ".join(f"{s.name} ({s.type_name})" for s in sources), param="scales")
         for i in hit:
             out[i] = out.get(i, 1.0) * factor
     return out
@@ -200,8 +200,7 @@ def run_sensitivity(case, scales: dict[int, float] | None = None, trials: int | 
     draws = DrawMemo()              # a source's stream draws serve every variant that keeps it
     for k, var in enumerate(todo):
         srcs = scaled_src if var.scaled else base
-        model = ErrorModel([srcs[i] for i in var.keep], settings.seed, settings.burr_radius_mm,
-                           source_ids=var.keep, draws=draws)
+        model = error_model(case, var.keep, settings, srcs, draws)
         if progress:
             progress(k, len(todo), var.label, None)
         t0 = time.perf_counter()
@@ -238,7 +237,7 @@ def effects(result: dict) -> dict:
             alone_v = dict(drop)
         else:
             drop = {a["structure"]: round(a["margin_volume_mm3"] - b["margin_volume_mm3"], 4)
-                    for a, b in zip(ref["structures"], wo["structures"])}
+                    for a, b in zip(ref["structures"], wo["structures"], strict=True)}
             alone_v = {r["structure"]: r["margin_volume_mm3"] for r in alone["structures"]}
         rows.append({"source": nm, "type": src["type"], "scale": src["scale"],
                      "drop_when_removed_mm3": round(sum(drop.values()), 4),
@@ -283,7 +282,7 @@ def ranked_rows(result: dict, structure: str) -> list[dict]:
 
 def chart(result: dict):
     """Grouped bars: margin volume per structure and variant; and the effect of each source, its
-    two bars side by side (issue 18, item 7: neither hides the other)."""
+    two bars side by side (neither hides the other)."""
     from margins.outputs.figures import new_figure
     var = result["variants"]
     structures = [r["structure"] for r in var[0]["structures"]]
@@ -365,9 +364,22 @@ def write_sensitivity(result: dict, out: Path) -> None:
         (tmp / "sensitivity.html").write_text(render_html(result), encoding="utf-8")
 
 
-def check_sensitivity_folder(out: Path, inputs: dict, force: bool, source: str) -> None:
-    """Refuse an input's folder; replace a non-empty folder only when it holds a previous
-    sensitivity result (or with --force)."""
-    out = Path(out)
-    previous = out.is_dir() and all(p.name in RESULT_FILES for p in out.iterdir())
-    check_output_folder(out, inputs, force or previous, source)
+def sensitivity_case(path: Path, scales: list[str] | None = None, trials: int | None = None, seed: int | None = None,
+                     output: Path | None = None, force: bool = False, progress=None) -> tuple[dict, Path]:
+    """`margin sensitivity`: the case checked as for planning (`prepare`: its inputs, the output
+    folder, the memory and the sources' linearisation, with the trials the variants run with),
+    the what-if `scales` (SOURCE=FACTOR) parsed, every variant planned and sensitivity.json / .html
+    written into `output` (default: beside the plan's folder). (result, folder); InputError
+    before any long work."""
+    from margins.case.model import case_output, case_spec
+    from margins.service import prepare
+    path = Path(path)
+    base = case_output(path)
+    folder = Path(output) if output is not None else base.with_name(base.name + "-sensitivity")
+    previous = folder.is_dir() and all(p.name in RESULT_FILES for p in folder.iterdir())
+    n_trials = trials if trials else min(case_spec(path).simulation.trials, DEFAULT_TRIALS)
+    case = prepare(path, folder, {"seed": seed, "trials": n_trials}, force or previous)
+    factors = parse_scales(scales, case.budget.sources, str(path))
+    result = run_sensitivity(case, factors, n_trials, progress)
+    write_sensitivity(result, folder)
+    return result, folder

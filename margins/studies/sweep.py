@@ -35,7 +35,7 @@ from .batch import check_root, exit_code, safe_name, table_rows, write_json, wri
 from .executors import describe_executor, parse_scheduler, run_tasks
 from .tasks import STATUSES, Task, check_overrides
 
-SOURCE = "--set"
+SOURCE = "{param:sets}"          # the errors name the option (InputError.located)
 
 
 @dataclass
@@ -186,9 +186,9 @@ def derive(case_path: Path, params: list[Param], trials=None, seed=None) -> list
     for p in params:
         resolve(p, sources)
         if p.selector == "simulation" and p.key == ("trials",) and trials is not None:
-            raise InputError(SOURCE, f"'{p.text}' is swept: do not give --trials too")
+            raise InputError(SOURCE, f"'{p.text}' is swept: do not give {{param:trials}} too")
         if p.selector == "simulation" and p.key == ("seed",) and seed is not None:
-            raise InputError(SOURCE, f"'{p.text}' is swept: do not give --seed too")
+            raise InputError(SOURCE, f"'{p.text}' is swept: do not give {{param:seed}} too")
 
     derived = copy.deepcopy(data)
     derived.pop("output", None)
@@ -214,7 +214,7 @@ def derive(case_path: Path, params: list[Param], trials=None, seed=None) -> list
     for combo in itertools.product(*[p.values for p in params]):
         d = copy.deepcopy(derived)
         values = {}
-        for p, v in zip(params, combo):
+        for p, v in zip(params, combo, strict=True):
             values[p.text] = v
             if p.selector == "simulation":
                 _put(d["simulation"], p.key, v)
@@ -260,7 +260,7 @@ def run_sweep(case_path: Path, sets: list[str], output_root: Path, jobs: int = 2
               on_variants=None) -> dict:
     """Derive, write and plan every variant; write sweep.csv, sweep.json and sweep.png."""
     if not sets:
-        raise InputError(SOURCE, "give at least one --set <source>.<key>=v1,v2,...")
+        raise InputError(SOURCE, "give at least one {param:sets} <source>.<key>=v1,v2,...")
     parse_scheduler(scheduler)
     check_overrides(trials, seed)
     params = [parse_set(s) for s in sets]
@@ -275,7 +275,7 @@ def run_sweep(case_path: Path, sets: list[str], output_root: Path, jobs: int = 2
     wall = time.perf_counter() - t0
     texts = [p.text for p in params]
     rows_variants = []
-    for v, r in zip(variants, results):
+    for v, r in zip(variants, results, strict=True):
         rows_variants.append({"name": v.name, "values": v.values, **{k: x for k, x in r.items() if k != "name"}})
     code = exit_code(results)
     doc = {"version": __version__, "case": str(Path(case_path).resolve()), "output_root": str(root),
@@ -347,7 +347,7 @@ def plot_sweep(doc: dict, path: Path) -> None:
             ax.set_xticks(range(len(xs)), [value_text(x) for x in xs])
         ax.set_xlabel(first)
         ax.set_ylabel("volume (mm³)")
-        ax.set_title(", ".join(f"{k}={c}" for k, c in zip(others, combo)) or Path(doc["case"]).name,
+        ax.set_title(", ".join(f"{k}={c}" for k, c in zip(others, combo, strict=True)) or Path(doc["case"]).name,
                      fontsize=9)
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8)

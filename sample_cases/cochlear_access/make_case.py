@@ -26,8 +26,9 @@ surface across the path): a 1.5 mm drill on that path clears each by 0.5 mm. ``e
 in points.mrk.json is that path's entry on the bone surface; ``entry_planned`` is a hand-placed
 entry 1.24 mm off it, whose tunnel passes 0.25 mm nearer the nerve at the recess (the one a
 search should improve). The centred path is not the safest: the nerve is to be preserved at
-0.999 and the chorda at 0.95, so the safest path runs nearer the chorda (README). The CT: air -1000, soft tissue 40, mastoid 900 with a 1.5 mm lateral cortex of
-1600, the otic capsule 1900, the canal and the middle ear air; no noise (the file stays small).
+0.999 and the chorda at 0.95, so the safest path runs nearer the chorda (README). The CT: air -1000, soft tissue 40, mastoid 900
+with a 1.5 mm lateral cortex of 1600, the otic capsule 1900, the canal and the middle ear air; no
+noise (the file stays small).
 The field of view is the region around the path, as cropped from a scan that also holds the
 markers (they lie outside it, about 50 mm apart).
 """

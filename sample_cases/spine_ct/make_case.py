@@ -43,7 +43,6 @@ def physical(img: sitk.Image, idx: np.ndarray) -> np.ndarray:
 def main() -> None:
     if not DATA.is_dir():
         sys.exit(f"error: {DATA}: the shared data folder is missing")
-    ct = sitk.ReadImage(str(DATA / "ct.nii.gz"))
     lab_img = sitk.ReadImage(str(DATA / "labels.nii.gz"))
     lab = np.transpose(sitk.GetArrayFromImage(lab_img), (2, 1, 0))
     idx = np.indices(lab.shape).reshape(3, -1).T

@@ -16,8 +16,8 @@ sheet (label 4 as well) along the posterior fossa, so that one structure has a v
 Grid
 ----
 0.25 mm isotropic voxels (default; ``--spacing``), 160 x 168 x 152 voxels (40 x 42 x 38 mm),
-origin (-20, -21, -19) mm (the first voxel centre), identity direction. The three axes deliberately have different sizes and origins so that a
-swapped or transposed axis in a consumer shows up at once.
+origin (-20, -21, -19) mm (the first voxel centre), identity direction. The three axes deliberately have different sizes and
+origins so that a swapped or transposed axis in a consumer shows up at once.
 
 Frame and side
 --------------
@@ -164,7 +164,7 @@ class Field:
         """Exact distance (mm) to the polyline `curve` where it is below `reach`; elsewhere a value
         >= reach (or +inf). Each segment is evaluated on its own box grown by `reach`."""
         out = np.full(SIZE, np.inf)
-        for a, b in zip(curve[:-1], curve[1:]):
+        for a, b in zip(curve[:-1], curve[1:], strict=True):
             box = []
             for d in range(3):
                 lo = np.searchsorted(self.axes[d], min(a[d], b[d]) - reach)
@@ -351,7 +351,7 @@ def summary(ct: np.ndarray, labels: np.ndarray, info: dict, paths: list[Path]) -
         idx = np.argwhere(mask)
         lo = np.asarray(ORIGIN) + SPACING * idx.min(0)
         hi = np.asarray(ORIGIN) + SPACING * idx.max(0)
-        box = ", ".join(f"[{a:6.2f}, {b:6.2f}]" for a, b in zip(lo, hi))
+        box = ", ".join(f"[{a:6.2f}, {b:6.2f}]" for a, b in zip(lo, hi, strict=True))
         _, pieces = ndimage.label(mask, structure=np.ones((3, 3, 3)))
         print(f"{value:5d} {mask.sum():7d} {mask.sum() * voxel_mm3:7.1f}   {box}   {pieces}  {name}")
     for name, curve in info["curves"].items():

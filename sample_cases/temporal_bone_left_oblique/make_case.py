@@ -2,8 +2,8 @@
 
 Run ``python sample_cases/temporal_bone_left_oblique/make_case.py``. It reads the sample phantom
 (``../temporal_bone/ct.nii.gz``, ``labels.nii.gz``), and writes next to itself ``ct.nii.gz`` and
-``labels.nii.gz``: another patient for the same budget preset (issue 16, "the same preset on three
-anatomies"). Deterministic: running it again rewrites the same bytes.
+``labels.nii.gz``: another patient for the same budget preset (the same preset on three
+anatomies). Deterministic: running it again rewrites the same bytes.
 
 What differs from the sample
 ----------------------------

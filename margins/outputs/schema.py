@@ -1,0 +1,299 @@
+"""The contract of `report.json`: pydantic models of every field `margin plan` writes, the version
+scripts can rely on, and the JSON Schema generated from them (shipped beside this module as
+`schemas/report.schema.json`, and shown in the docs).
+
+`build_report` validates every report against `PlanReport` before anything is written, so a field
+the code adds, drops or retypes without changing these models fails at once; a change of the
+models without a new `SCHEMA_VERSION` fails a test (the committed schema would differ). Unknown
+keys are refused (`extra="forbid"`) so the schema says everything a report can hold.
+
+Versioning: the minor number grows when fields are added (old readers keep working), the major
+number when a field is removed, renamed or changes its meaning or type.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+SCHEMA_VERSION = "1.0"
+SCHEMA_DIR = Path(__file__).resolve().parent / "schemas"
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class Validation(_Strict):
+    """The independent estimate of one certification round (trials no decision has seen)."""
+
+    trials: int
+    preserved: int = Field(description="trials in which the structure stays intact")
+    estimate: float
+    lower_bound: float = Field(description="one-sided Clopper-Pearson lower bound at `confidence`")
+    confidence: float = Field(description="1 - alpha / 2^round: every round's figure holds at the case's confidence")
+    certified: bool
+    round: int
+
+
+class InSample(_Strict):
+    rank_stream: float | None
+    stop_stream: float | None
+    trials: int
+    rank_trials: int | None = Field(description="the prefix of the rank stream used for ranking (None: all)")
+
+
+class Thickness(_Strict):
+    """mm: the distance to the structure of the drillable voxels that bound the margin."""
+
+    min: float
+    median: float
+    max: float
+
+
+class SourceRow(_Strict):
+    """One error source (or a named part of it, or the total) at the structure's centre."""
+
+    name: str
+    type: str
+    coupling: str
+    rms_mm: float
+    mean_mm: float
+    principal_std_mm: list[float]
+    principal_axes: list[list[float]]
+    anisotropy: float
+    share_first_two: float
+    share: float | None = Field(default=None, description="this row's share of the total mean square error")
+
+
+class Calibration(_Strict):
+    structure: str
+    mean_error_mm: float | None = Field(description="None: not evaluable (outside the robot's workspace)")
+    range_mm: list[float]
+    within: bool
+
+
+class UniformEqualVolume(_Strict):
+    thickness_mm: float
+    voxels: int
+    estimate: float
+    lower_bound: float
+    reaches: bool
+
+
+class UniformSamePreservation(_Strict):
+    thickness_mm: float
+    voxels: int
+    volume_mm3: float
+    estimate: float
+    lower_bound: float
+    target_removed_beyond_ours_voxels: int
+    target_removed_beyond_ours_mm3: float
+
+
+class UniformMargin(_Strict):
+    """The variable margin against uniform ones, on the trials of its last certification round."""
+
+    level: float
+    trials: int
+    confidence: float
+    step_mm: float
+    variable_margin_voxels: int
+    equal_volume: UniformEqualVolume
+    same_preservation: UniformSamePreservation | None = Field(
+        description="the thinnest uniform margin that certifies the same level; None: none within the error reach")
+    curve: list[tuple[float, int]] = Field(description="[uniform thickness mm, trials preserved], mm descending")
+
+
+class Certification(_Strict):
+    round: int
+    estimate: float
+    lower_bound: float
+    confidence: float
+    band_voxels: int
+
+
+class Iteration(_Strict):
+    iteration: int
+    level: int = Field(description="index of the nested level being grown (0 = inner)")
+    margin_voxels: int
+    shell_voxels: int
+    preservation_stop: float | None = None
+    stop_trials: int | None = None
+    certification: Certification | None = None
+
+
+class Level(_Strict):
+    """One nested level of a structure (`preservation: [0.9, 0.99]`); one not grown has four fields."""
+
+    level: int
+    grown: bool
+    preservation_target: float
+    certified: bool
+    preservation_estimate: float | None = None
+    validation: Validation | None = None
+    certification_rounds: int | None = None
+    margin_voxels: int | None = None
+    margin_volume_mm3: float | None = None
+    thickness_mm: Thickness | None = None
+    iterations: int | None = None
+    converged: bool | None = None
+    stop_reason: str | None = None
+
+
+class Penalty(_Strict):
+    weights: list[float]
+    eta: float | None
+    definition: str
+    levels_not_grown: list[int]
+
+
+class StructureReport(_Strict):
+    """One structure's margin and its figures."""
+
+    name: str
+    label: int | None = Field(description="its value in margins.nii.gz")
+    preservation_target: float = Field(description="the strictest wanted preservation of the structure")
+    method: Literal["monte_carlo", "analytic"]
+    preservation_estimate: float | None = Field(description="the stopping stream's estimate (decided on; not certified)")
+    in_sample: InSample
+    validation: Validation | None = Field(description="the last certification round: the certified figure")
+    certified: bool
+    certification_rounds: int
+    structure_voxels: int
+    structure_volume_mm3: float
+    margin_voxels: int = Field(description="voxels of margin_<name>.nii.gz")
+    margin_volume_mm3: float
+    thickness_mm: Thickness = Field(description="over the final shell's voxels")
+    thickness_map_mm: Thickness = Field(description="over the margin's voxels (thickness_<name>.nii.gz)")
+    target_overlap_voxels: int = Field(description="target voxels inside the structure or its margin (kept from the drill)")
+    target_overlap_mm3: float
+    iterations: int
+    converged: bool
+    stop_reason: str = Field(description="certified, region_exhausted, max_iterations or stop_estimate_reached_target")
+    region: Literal["structure", "target"] = Field(description="where the drill may target: around the structure or the target")
+    reach_mm: float = Field(description="the largest plausible error reach around the structure (sizes its crop)")
+    shell_voxels: int
+    error_sources: list[SourceRow] = Field(description="each source and the total at the structure's centre")
+    calibration: Calibration | None = Field(description="the budget's calibration check; None without one")
+    uniform_margin: UniformMargin | None = Field(description="the comparison with uniform margins; None when off")
+    extruded_faces: list[str] = Field(description="image faces the structure touches (taken to continue beyond)")
+    history: list[Iteration] = Field(description="one row per growth iteration")
+    levels: list[Level] | None = Field(default=None, description="nested levels only: one per level")
+    shown_level: float | None = Field(default=None, description="the level the structure's summary figures are of")
+    penalty: Penalty | None = Field(default=None, description="nested levels only: Haidegger's penalty")
+
+
+class ReportSettings(_Strict):
+    """The case's `simulation:` block as it ran (trials, seed: top level; method: per structure)."""
+
+    validation_trials: int | None
+    add_fraction: float
+    max_iterations: int
+    connectivity: Literal[6, 18, 26]
+    burr_radius_mm: float
+    certify: bool
+    region: Literal["structure", "target"]
+    confidence: float
+    compare_uniform: bool
+    adaptive_ranking: bool
+    layered_growth: bool
+
+
+class GridReport(_Strict):
+    """The CT's grid in SimpleITK's LPS frame; every output lies on it."""
+
+    size: list[int]
+    spacing_mm: list[float]
+    origin_mm: list[float]
+    direction: list[float] = Field(description="9 values, row-major, as SimpleITK's GetDirection()")
+
+
+class BudgetSource(_Strict):
+    name: str
+    type: str
+    coupling: str
+    detail: str
+
+
+class ErrorBudget(_Strict):
+    file: str
+    sources: list[BudgetSource]
+
+
+class InputFile(_Strict):
+    path: str
+    sha256: str
+
+
+class TargetReport(_Strict):
+    voxels_before: int
+    voxels_after: int
+    removed_voxels: int
+    removed_mm3: float
+
+
+class PlanReport(_Strict):
+    """`report.json`: the plan of one case."""
+
+    schema_version: str = Field(description="MAJOR.MINOR of this schema (margins.outputs.schema)")
+    case: str = Field(description="the case's name (its output folder's)")
+    version: str = Field(description="the margin package's version")
+    seed: int = Field(description="the seed of every random stream: the same seed gives bit-identical margins")
+    trials: int = Field(description="trials per decision stream (ranking and stopping)")
+    settings: ReportSettings
+    all_reached: bool = Field(description="every structure certified its wanted preservation (exit 0, else 3)")
+    structures: list[StructureReport]
+    grid: GridReport
+    error_budget: ErrorBudget
+    notes: list[str] = Field(description="what loading, the checks and planning found worth saying")
+    inputs: dict[str, InputFile] = Field(description="every file the plan read, by role, with its content hash")
+    libraries: dict[str, str | None] = Field(description="python and the libraries' versions (None: not installed)")
+    runtime_s: float = Field(description="seconds of planning (differs run to run)")
+    target: TargetReport | None = Field(default=None, description="the target before and after the margins; absent without one")
+
+
+MODELS: dict[str, type[BaseModel]] = {"report": PlanReport}
+
+
+def json_schema(kind: str = "report") -> dict[str, Any]:
+    """The JSON Schema (draft 2020-12) of one output file, generated from its model."""
+    schema = MODELS[kind].model_json_schema()
+    schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+    schema["title"] = f"margin {kind}.json, schema {SCHEMA_VERSION}"
+    return schema
+
+
+def schema_text(kind: str = "report") -> str:
+    """The schema as the committed file holds it (sorted keys, so a diff shows what changed)."""
+    return json.dumps(json_schema(kind), indent=2, sort_keys=True) + "\n"
+
+
+def validated(kind: str, data: dict[str, Any]) -> dict[str, Any]:
+    """`data` unchanged, once it fits its model (pydantic.ValidationError otherwise)."""
+    MODELS[kind].model_validate(data)
+    return data
+
+
+def schema_digest(kind: str = "report") -> str:
+    import hashlib
+    return hashlib.sha256(schema_text(kind).encode()).hexdigest()
+
+
+def write_schemas(folder: Path = SCHEMA_DIR) -> list[Path]:
+    """Regenerate the shipped schema files (after a change of the models and of SCHEMA_VERSION)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    out = []
+    for kind in MODELS:
+        path = folder / f"{kind}.schema.json"
+        path.write_text(schema_text(kind))
+        out.append(path)
+    return out
+
+
+if __name__ == "__main__":          # python -m margins.outputs.schema
+    for p in write_schemas():
+        print(f"{p} ({schema_digest(p.name.split('.')[0])})")

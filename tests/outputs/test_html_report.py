@@ -1,0 +1,108 @@
+"""`report.html`: self-contained, one set of figures per structure, decodable PNGs."""
+
+from __future__ import annotations
+
+import base64
+import re
+import struct
+
+import numpy as np
+import pytest
+
+try:
+    from tests import casekit as ck
+except ImportError:  # tests/ run as plain folder
+    import casekit as ck
+from margins.case.model import load_case
+from margins.core.geometry import Grid
+from margins.engine.plan import run_plan
+from margins.outputs import htmlreport
+from margins.outputs.write import write_outputs
+
+pytestmark = pytest.mark.slow          # its fixture runs a plan
+
+KINDS = {"slices", "thickness", "convergence", "error"}
+IMG = re.compile(r'<img data-structure="([^"]+)" data-kind="(\w+)"[^>]*src="data:image/png;base64,([^"]+)"')
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("html")
+    structures = [{"name": "nerve", "label": ck.SPHERE_LABEL, "preservation": 0.9},
+                  {"name": "block", "label": ck.TARGET_LABEL, "preservation": 0.8}]
+    budget = {"sources": [{"type": "gaussian", "name": "setup", "sigma_mm": [0.3, 0.2, 0.1], "coupling": "shared"},
+                          {"type": "uniform", "name": "jitter", "half_width_mm": 0.05, "coupling": "per_point"}]}
+    plan = run_plan(load_case(ck.write_case(folder, structures=structures, budget=budget, target=False)))
+    out = folder / "out"
+    report = write_outputs(plan, out)
+    return plan, report, (out / "report.html").read_text(encoding="utf-8")
+
+
+def png_size(data: bytes) -> tuple[int, int]:
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    assert data[12:16] == b"IHDR"
+    return struct.unpack(">II", data[16:24])
+
+
+@pytest.mark.slow
+def test_each_structure_has_its_figures_as_valid_pngs(rendered):
+    plan, report, text = rendered
+    images = {}
+    for name, kind, b64 in IMG.findall(text):
+        data = base64.b64decode(b64)
+        w, h = png_size(data)
+        assert w > 0 and h > 0 and len(data) > 100
+        images[(name, kind)] = data
+    names = [p.structure.name for p in plan.structures]
+    assert set(images) == {(n, k) for n in names for k in KINDS}
+    for kind in KINDS:
+        assert images[("nerve", kind)] != images[("block", kind)], kind
+
+
+def test_page_is_self_contained_and_has_the_summary(rendered):
+    plan, report, text = rendered
+    assert text.startswith("<!DOCTYPE html>")
+    srcs = re.findall(r'(?:src|href)="([^"]*)"', text) + re.findall(r"(?:src|href)='([^']*)'", text)
+    assert srcs and all(s.startswith("data:") for s in srcs)     # nothing outside the file
+    assert "<script" not in text
+    for s in report["structures"]:
+        assert f"id='structure-{s['name']}'" in text
+        assert f"{s['validation']['lower_bound']:.5f}" in text
+        assert f"{s['margin_volume_mm3']:.2f}" in text
+    assert "bone window (W 4000 HU, L 700 HU)" in text           # casekit CT: air -800, bone 1200
+
+
+def test_ct_window_follows_the_hu_range():
+    air_bone = np.array([-1000.0] * 50 + [1500.0] * 50)
+    assert htmlreport.ct_window(air_bone)[:2] == (700.0, 4000.0)
+    soft = np.array([-1000.0] * 50 + [40.0] * 50)
+    assert htmlreport.ct_window(soft)[:2] == (40.0, 400.0)
+    level, width, text = htmlreport.ct_window(np.linspace(0, 255, 1000))   # not HU: percentiles
+    assert 120 < level < 135 and 240 < width < 256 and "percentile" in text
+
+
+def test_lps_view_reorders_exactly_onto_increasing_l_p_s():
+    # image axes: i along -P (so flipped), j along +S, k along -L; anisotropic spacing
+    direction = (0, 0, -1, -1, 0, 0, 0, 1, 0)
+    g = Grid((4, 5, 6), (0.5, 1.0, 2.0), (3.0, -1.0, 7.0), tuple(float(v) for v in direction))
+    view = htmlreport.LPSView(g)
+    idx = np.indices(g.size).transpose(1, 2, 3, 0)
+    phys = g.index_to_physical(idx.reshape(-1, 3)).reshape(*g.size, 3)
+    assert not view.oblique and np.allclose(view.spacing, (2.0, 0.5, 1.0))
+    for b in range(3):
+        lps = view(phys[..., b])
+        assert lps.shape == (6, 4, 5) == view.shape
+        coord = np.moveaxis(lps, b, 0)                   # physical coordinate b along LPS axis b
+        assert np.allclose(coord, view.coord(b, np.arange(lps.shape[b]))[:, None, None])
+
+
+def test_page_shows_the_uniform_margin_comparison_of_each_structure(rendered):
+    """report.html says what report.json holds of the uniform-margin comparison."""
+    plan, report, text = rendered
+    for s in report["structures"]:
+        u = s["uniform_margin"]
+        assert u is not None
+        eq = u["equal_volume"]
+        assert f"({eq['thickness_mm']:.2f} mm) preserves {eq['estimate']:.5f}" in text
+        if u["same_preservation"]:
+            assert f"is {u['same_preservation']['thickness_mm']:.2f} mm" in text
