@@ -234,6 +234,13 @@ def case_output(path: Path) -> Path:
     return _default_output(case_spec(path), Path(path))
 
 
+def beside_output(output: Path, what: str) -> Path:
+    """The folder of a command that writes beside a case's own output folder: `<output>-<what>`
+    (`-verify`, `-trajectory`, `-sensitivity`)."""
+    output = Path(output)
+    return output.with_name(f"{output.name}-{what}")
+
+
 @dataclass
 class VoxelSets:
     """Where a case's voxel sets (structures, target) come from: a label of the label map, a

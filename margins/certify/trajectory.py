@@ -214,7 +214,7 @@ def run_trajectory(path, entry: str, target: str, diameter: float, points_file=N
     choice) certified on `verify` and written; returns the report."""
     from pathlib import Path
 
-    from margins.case.model import case_output
+    from margins.case.model import beside_output, case_output
     from margins.outputs.folder import check_output_folder
     from margins.service import prepare
     path, src = Path(path), str(path)
@@ -223,8 +223,7 @@ def run_trajectory(path, entry: str, target: str, diameter: float, points_file=N
     a = parse_point(entry, names, src, "entry")
     b = parse_point(target, names, src, "target")
     if output is None:
-        base = case_output(path)
-        output = base.parent / f"{base.name}-trajectory"
+        output = beside_output(case_output(path), "trajectory")
     if points_file is not None:          # --force must not replace the folder that holds the points
         check_output_folder(Path(output), {"points": Path(points_file)}, True, src)
     # the tunnel holds the drill's radius: the hit test adds none (every check of prepare sees that)

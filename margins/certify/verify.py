@@ -204,13 +204,12 @@ def verify_plan(path, plan_file=None, plan_label: int | None = None, output=None
     the risk maps written; returns the report."""
     from pathlib import Path
 
-    from margins.case.model import case_output
+    from margins.case.model import beside_output, case_output
     from margins.outputs.folder import check_output_folder
     from margins.service import prepare
     path = Path(path)
     if output is None:
-        base = case_output(path)
-        output = base.parent / f"{base.name}-verify"
+        output = beside_output(case_output(path), "verify")
     if plan_file is not None:            # --force must not replace the folder that holds the plan
         check_output_folder(Path(output), {"plan": Path(plan_file)}, True, str(path))
     case = prepare(path, Path(output), overrides, force)

@@ -113,7 +113,8 @@ class ScaledSource(ErrorSource):
 
 def default_output(case) -> Path:
     """Where `margin sensitivity` writes without --output: beside the plan's folder, `<name>-sensitivity`."""
-    return case.output.with_name(case.output.name + "-sensitivity")
+    from margins.case.model import beside_output
+    return beside_output(case.output, "sensitivity")
 
 
 def parse_scales(scales: list[str] | None, sources: list[ErrorSource], where: str) -> dict[int, float]:
@@ -371,11 +372,10 @@ def sensitivity_case(path: Path, scales: list[str] | None = None, trials: int | 
     the what-if `scales` (SOURCE=FACTOR) parsed, every variant planned and sensitivity.json / .html
     written into `output` (default: beside the plan's folder). (result, folder); InputError
     before any long work."""
-    from margins.case.model import case_output, case_spec
+    from margins.case.model import beside_output, case_output, case_spec
     from margins.service import prepare
     path = Path(path)
-    base = case_output(path)
-    folder = Path(output) if output is not None else base.with_name(base.name + "-sensitivity")
+    folder = Path(output) if output is not None else beside_output(case_output(path), "sensitivity")
     previous = folder.is_dir() and all(p.name in RESULT_FILES for p in folder.iterdir())
     n_trials = trials if trials else min(case_spec(path).simulation.trials, DEFAULT_TRIALS)
     case = prepare(path, folder, {"seed": seed, "trials": n_trials}, force or previous)
