@@ -15,7 +15,7 @@ theme:
 
 hooks:
   - docs/hooks/cli_reference.py          # generates reference/cli.md from the Typer app
-  - docs/hooks/report_schema.py          # generates reference/report-schema.md from the report's models
+  - docs/hooks/report_schema.py          # generates reference/report-schema.md from the output files' models
   - docs/hooks/gfm_tables.py             # `\|` in a table's code, as GitHub wants it, shown as |
 
 markdown_extensions:
@@ -52,6 +52,6 @@ nav:
       - Method in brief: method-summary.md
       - The method in full: method.md
   - CLI reference: reference/cli.md
-  - Report schema: reference/report-schema.md
+  - Output schemas: reference/report-schema.md
   - Benchmarks: benchmarks.md
   - Development: development.md

@@ -88,18 +88,13 @@ def run_scaling(repeat: int, quick: bool) -> dict:
 
     from margins.case.model import load_case
     from margins.engine.plan import error_model
-    from margins.engine.region import make_crop
-    from margins.engine.trial import TrialModel
+    from margins.engine.region import case_structure_region
     warm_up()
     with tempfile.TemporaryDirectory(prefix="margin-bench-") as tmp:
         path, _ = build_case("sphere", Path(tmp))
         case = load_case(path)
     model = error_model(case)
-    mask = case.structures[0].mask
-    probe = case.grid.index_to_physical(np.argwhere(mask)[::50])
-    crop = make_crop(mask, case.grid, model.reach_mm(probe) + 2 * max(case.grid.spacing))
-    S = np.ascontiguousarray(mask[crop.slices])
-    tm = TrialModel(model, crop, S, case.grid)
+    tm = case_structure_region(case, case.structures[0], model).tm
     sdf = tm.sd
     band = np.argwhere((sdf > 0) & (sdf < 3.0))
     band = band[np.argsort(sdf[tuple(band.T)], kind="stable")]      # nearest the structure first

@@ -101,10 +101,10 @@ class Phases:
         self._undo.append((owner, attr, original))
 
     def install(self):
-        from margins.engine import cells, culling, errormodel, growth, montecarlo, plan, preservation, trial
-        self.patch(growth, "make_crop", "sdf")
+        from margins.engine import cells, culling, errormodel, growth, montecarlo, plan, preservation, region, trial
+        self.patch(region, "make_crop", "sdf")
         self.patch(cells, "signed_distance", "sdf")
-        self.patch(growth, "structure_reach", "sdf")
+        self.patch(region, "structure_reach", "sdf")
         self.patch(errormodel.ErrorModel, "reach_mm", "sdf")
         self.patch(errormodel.ErrorModel, "stream", "sampling")
         self.patch(errormodel.ErrorModel, "linear_form", "sampling")

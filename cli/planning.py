@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 from rich.markup import escape
@@ -12,6 +13,9 @@ from rich.markup import escape
 from . import views
 from .console import err, guarded, out
 from .options import AS_JSON, CASE, FORCE, SEED, TRIALS
+
+if TYPE_CHECKING:
+    from margins.outputs.schema import TrajectoryReport, VerifyReport
 
 
 def plan(case: Path = CASE,
@@ -43,11 +47,11 @@ def plan(case: Path = CASE,
         with views.progress(out, quiet, len(c.structures), jobs == 1 and not scheduler, jobs) as tick:
             report = plan_case(c, progress=tick, workers=jobs, scheduler=scheduler).report
         if not quiet:
-            for note in report["notes"]:            # what planning found (a structure at an image face)
+            for note in report.notes:               # what planning found (a structure at an image face)
                 if note not in printed:
                     err.print(f"note: {escape(note)}")
             views.summary(out, report, c.output)
-    raise typer.Exit(0 if report["all_reached"] else 3)
+    raise typer.Exit(0 if report.success else 3)
 
 
 def check(case: Path = CASE):
@@ -96,13 +100,14 @@ def verify(case: Path = CASE,
     finish(report, as_json, views.verify_table)
 
 
-def finish(report: dict, as_json: bool, show) -> None:
-    """Print a check's report (JSON, or its notes and `show(console, report)`) and exit 0 when every
-    structure passed, 3 otherwise."""
+def finish(report: VerifyReport | TrajectoryReport, as_json: bool, show) -> None:
+    """Print a check's report (its file's JSON, or its notes and `show(console, report)`) and exit 0
+    when every structure passed, 3 otherwise."""
     if as_json:
-        out.print_json(json.dumps(report))
+        from margins.outputs.schema import dumped
+        out.print_json(dumped(report))
     else:
-        for note in report["notes"]:
+        for note in report.notes:
             err.print(f"note: {escape(note)}")
         show(out, report)
-    raise typer.Exit(0 if report["all_passed"] else 3)
+    raise typer.Exit(0 if report.all_passed else 3)

@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
+
+if TYPE_CHECKING:
+    from margins.outputs.schema import PlanReport, TrajectoryReport, VerifyReport
 
 
 @contextmanager
@@ -64,9 +69,9 @@ def figure_table(console: Console, title: str, heads: list[str], rows: list[list
             console.print(f"  {escape(h)}: " + ("[bold red]NO[/]" if c == "NO" else escape(c)), soft_wrap=True)
 
 
-def summary(console: Console, report: dict, out: Path) -> None:
+def summary(console: Console, report: PlanReport, out: Path) -> None:
     from margins.outputs import tables
-    figure_table(console, f"margin plan: {escape(report['case'])}", tables.SUMMARY, tables.summary_rows(report))
+    figure_table(console, f"margin plan: {escape(report.case)}", tables.SUMMARY, tables.summary_rows(report))
     console.print(escape(tables.thickness_note(report)), soft_wrap=True)
     if tables.target_line(report):
         console.print(escape(tables.target_line(report)), soft_wrap=True)
@@ -74,21 +79,26 @@ def summary(console: Console, report: dict, out: Path) -> None:
         figure_table(console, "nested levels", tables.LEVELS, tables.level_rows(report))
         for line in tables.penalty_lines(report):
             console.print(escape(line), soft_wrap=True)
-    for s in report["structures"]:
-        u = s.get("uniform_margin")
-        if u and not u["same_preservation"]:
-            console.print(f"{escape(s['name'])}: no uniform margin within the error reach certifies {u['level']}")
-        if u and u["same_preservation"]:
-            same, eq = u["same_preservation"], u["equal_volume"]
-            console.print(f"{escape(s['name'])}: a uniform margin needs {same['thickness_mm']:.2f} mm "
-                          f"({same['volume_mm3']:.1f} mm³, {same['target_removed_beyond_ours_mm3']:.1f} mm³ more of the "
-                          f"target left undrilled); one of this margin's volume ({eq['thickness_mm']:.2f} mm) gives "
-                          f"{eq['estimate']:.5f}")
-    ok = report["all_reached"]
-    console.print("[green]every structure reached its preservation[/]" if ok else
-                   "[bold red]at least one structure did NOT reach its preservation (exit 3)[/]")
-    console.print(f"outputs: {escape(str(out))}  ({report['runtime_s']:.1f} s)", soft_wrap=True)
-    ct = report["inputs"].get("image", {}).get("path", "ct")
+    for s in report.structures:
+        u = s.uniform_margin
+        if u and not u.same_preservation:
+            console.print(f"{escape(s.name)}: no uniform margin within the error reach certifies {u.level}")
+        if u and u.same_preservation:
+            same, eq = u.same_preservation, u.equal_volume
+            console.print(f"{escape(s.name)}: a uniform margin needs {same.thickness_mm:.2f} mm "
+                          f"({same.volume_mm3:.1f} mm³, {same.target_removed_beyond_ours_mm3:.1f} mm³ more of the "
+                          f"target left undrilled); one of this margin's volume ({eq.thickness_mm:.2f} mm) gives "
+                          f"{eq.estimate:.5f}")
+    if not report.all_reached:
+        console.print("[bold red]at least one structure did NOT reach its preservation (exit 3)[/]")
+    elif report.nothing_to_drill:
+        console.print("[bold red]nothing is left to drill: the structures and margins cover the whole target "
+                      "(exit 3)[/]")
+    else:
+        console.print("[green]every structure reached its preservation[/]")
+    console.print(f"outputs: {escape(str(out))}  ({report.runtime_s:.1f} s)", soft_wrap=True)
+    image = report.inputs.get("image")
+    ct = image.path if image else "ct"
     console.print(escape(f"open: itksnap -g {ct} -s {out / 'margins.nii.gz'}"), soft_wrap=True)
     console.print(escape(f"  or: Slicer --python-code \"slicer.util.loadVolume(r'{ct}'); "
                          f"slicer.util.loadLabelVolume(r'{out / 'margins.nii.gz'}')\""), soft_wrap=True)
@@ -99,7 +109,7 @@ def check_summary(console: Console, case, work: dict, mem: dict, place: dict | N
     console.print(f"[bold]case[/] {case.name} ({case.path})")
     console.print(f"[bold]CT grid[/] {g.describe()}")
     for n in case.notes:
-        console.print(f"note: {n}")
+        console.print(f"note: {escape(n)}", soft_wrap=True)
     t = Table(title="structures")
     for col in ("structure", "label", "voxels", "mm³", "preservation", "first shell voxels",
                 "validation trials"):
@@ -142,10 +152,8 @@ def check_summary(console: Console, case, work: dict, mem: dict, place: dict | N
                       "-" if r["tre_rms_mm"] is None else f"{r['tre_rms_mm']:.3f}", "yes" if r["inside_hull"] else "no")
         console.print(p)
         for r in place["structures"]:
-            if not r["inside_hull"]:
-                console.print(f"[yellow]warning[/]: {r['structure']} lies outside the fiducials' convex hull"
-                              + ("" if place["hull"] else " (the fiducials enclose no volume)")
-                              + ": registration error grows with the distance from the fiducials")
+            if r["warning"]:
+                console.print(f"[yellow]warning[/]: {escape(r['warning'])}", soft_wrap=True)
     st = case.settings
     per_layer = sum(w["evaluations_per_layer"] for w in work.values())
     console.print(f"[bold]work[/] {st.trials} trials per stream, seed {st.seed}; about {per_layer:.3g} "
@@ -163,62 +171,66 @@ def check_summary(console: Console, case, work: dict, mem: dict, place: dict | N
                   "[yellow]case is valid but too large for this machine's memory[/]; nothing was simulated")
 
 
-def preservation_table(title: str, rows: list[dict], near: tuple[str, str], inside: tuple[str, str]) -> Table:
-    """Per structure: wanted, estimate, bound, pass, trials, a distance column and an inside count
-    (`near`, `inside`: (column heading, row key))."""
+def preservation_table(title: str, rows: list, near: tuple[str, str], inside: tuple[str, str | Callable]) -> Table:
+    """Per structure (a verify.json or trajectory.json row): wanted, estimate, bound, pass, trials, a
+    distance column and an inside count (`near`, `inside`: (column heading, field name or cell function))."""
     t = Table(title=title)
     t.add_column("structure", no_wrap=True)
     for col in ("wanted", "estimate", "lower bound", "pass", "trials", near[0], inside[0]):
         t.add_column(col, justify="right")
+    cell = inside[1] if callable(inside[1]) else (lambda r, f=inside[1]: f"{getattr(r, f)}")
     for s in rows:
-        t.add_row(escape(s["name"]), f"{s['preservation_target']}", f"{s['estimate']:.5f}",
-                  f"{s['lower_bound']:.5f}", "[green]yes[/]" if s["passed"] else "[bold red]NO[/]",
-                  f"{s['trials']}", f"{s[near[1]]:.2f}", f"{s[inside[1]]}")
+        t.add_row(escape(s.name), f"{s.preservation_target}", f"{s.estimate:.5f}",
+                  f"{s.lower_bound:.5f}", "[green]yes[/]" if s.passed else "[bold red]NO[/]",
+                  f"{s.trials}", f"{getattr(s, near[1]):.2f}", cell(s))
     return t
 
 
-def verify_table(console: Console, report: dict) -> None:
-    console.print(preservation_table(f"plan verified: {escape(report['case'])} ({report['plan_voxels']} voxels, "
-                                     f"{report['plan_volume_mm3']:.1f} mm³)", report["structures"],
+def verify_table(console: Console, report: VerifyReport) -> None:
+    console.print(preservation_table(f"plan verified: {escape(report.case)} ({report.plan_voxels} voxels, "
+                                     f"{report.plan_volume_mm3:.1f} mm³)", report.structures,
                                      ("closest mm", "closest_mm"), ("voxels inside", "plan_voxels_inside")))
-    console.print("[green]every structure is preserved as wanted[/]" if report["all_passed"] else
+    console.print("[green]every structure is preserved as wanted[/]" if report.all_passed else
                    "[bold red]at least one structure is NOT preserved as wanted (exit 3)[/]")
-    console.print(f"outputs: {escape(report['output'])} (verify.json, risk_<structure>.nii.gz)", soft_wrap=True)
+    console.print(f"outputs: {escape(report.output)} (verify.json, risk_<structure>.nii.gz)", soft_wrap=True)
 
 
 def _xyz(p) -> str:
     return ", ".join(f"{v:.2f}" for v in p)
 
 
-def trajectory_tables(console: Console, report: dict) -> None:
+def trajectory_tables(console: Console, report: TrajectoryReport) -> None:
     """The search's finalists (if any), then the trajectory's figures per structure."""
-    t0 = report["trajectory"]
-    sr = report.get("search")
+    t0 = report.trajectory
+    sr = report.search
     if sr:
-        t = Table(title=f"search: {sr['candidates']} entries within {sr['radius_mm']:g} mm "
-                        f"(step {sr['step_mm']:g} mm) ranked on {sr['rank_trials']} trials; the best compared "
+        t = Table(title=f"search: {sr.candidates} entries within {sr.radius_mm:g} mm "
+                        f"(step {sr.step_mm:g} mm) ranked on {sr.rank_trials} trials; the best compared "
                         "on fresh trials (below: the chosen one, certified on trials of its own)")
         for col in ("rank", "entry (mm, LPS)", "risk share", "pass", "worst structure", "lower bound",
                     "clearance mm"):
             t.add_column(col, justify="left" if col.startswith(("entry", "worst")) else "right", no_wrap=True)
-        for d in sr["finalists_ranked"]:
-            worst = next(r for r in d["structures"] if r["name"] == d["worst_structure"])
-            t.add_row(str(d["rank"]), _xyz(d["entry_mm"]) + (" (given)" if d["given_entry"] else ""),
-                      f"{d['risk_share']:.3f}", "[green]yes[/]" if d["all_passed"] else "[bold red]NO[/]",
-                      escape(worst["name"]), f"{worst['lower_bound']:.5f}", f"{d['min_clearance_mm']:.2f}")
+        for d in sr.finalists_ranked:
+            worst = next(r for r in d.structures if r.name == d.worst_structure)
+            t.add_row(str(d.rank), _xyz(d.entry_mm) + (" (given)" if d.given_entry else ""),
+                      f"{d.risk_share:.3f}", "[green]yes[/]" if d.all_passed else "[bold red]NO[/]",
+                      escape(worst.name), f"{worst.lower_bound:.5f}", f"{d.min_clearance_mm:.2f}")
         console.print(t)
     console.print(preservation_table(
-        f"trajectory: {escape(report['case'])}, {report['diameter_mm']:g} mm drill, {t0['length_mm']:.1f} mm from "
-        f"({_xyz(t0['entry_mm'])}) to ({_xyz(t0['target_mm'])})",
-        [{**r, "inside": f"{r['tunnel_voxels_inside']}" + (f" + {r['shaft_voxels_inside']} on the line outside"
-                                                           if r["shaft_voxels_inside"] else "")}
-         for r in t0["structures"]], ("clearance mm", "wall_clearance_mm"), ("voxels inside", "inside")))
-    console.print(f"risk share {t0['risk_share']:.3f} (worst structure's 1 - lower bound over its allowed risk; "
+        f"trajectory: {escape(report.case)}, {report.diameter_mm:g} mm drill, {t0.length_mm:.1f} mm from "
+        f"({_xyz(t0.entry_mm)}) to ({_xyz(t0.target_mm)})", t0.structures,
+        ("clearance mm", "wall_clearance_mm"), ("voxels inside", _tunnel_inside)))
+    console.print(f"risk share {t0.risk_share:.3f} (worst structure's 1 - lower bound over its allowed risk; "
                   "<= 1 passes)")
-    console.print("[green]the trajectory preserves every structure as wanted[/]" if report["all_passed"] else
+    console.print("[green]the trajectory preserves every structure as wanted[/]" if report.all_passed else
                    "[bold red]the trajectory does NOT preserve every structure as wanted (exit 3)[/]")
-    console.print(f"outputs: {escape(report['output'])} (trajectory.json, tunnel.nii.gz, trajectory.mrk.json, "
+    console.print(f"outputs: {escape(report.output)} (trajectory.json, tunnel.nii.gz, trajectory.mrk.json, "
                   "risk_<structure>.nii.gz)", soft_wrap=True)
+
+
+def _tunnel_inside(r) -> str:
+    return f"{r.tunnel_voxels_inside}" + (f" + {r.shaft_voxels_inside} on the line outside" if r.shaft_voxels_inside
+                                          else "")
 
 
 def error_table(console: Console, table: list[dict]) -> None:

@@ -21,8 +21,9 @@ calibration:                             # what the figures below reproduce (`ma
                                          # `margin errors` say where a case falls outside it)
   mean_error_mm: [0.30, 0.50]            # simulated mean free-space tip error at the structures
   reference: "Dillon et al., J Med Devices 2015: <= 0.50 mm free space, 0.38 mm at the cavity border"
-  geometry: "mastoid targets 55-90 mm below the robot base within its 60 mm stage travel, inside the
-    convex hull of four fiducial screws about 60 mm apart around the ear"
+  geometry: "mastoid targets 55-90 mm below the robot base within its 60 mm stage travel, 10-25 mm
+    deep below four fiducial screws about 60 mm apart around the ear, where the registration's
+    predicted TRE stays within 1.5x its minimum at the screws' centroid"
 sources:
   - type: registration
     name: registration

@@ -29,7 +29,7 @@ _API = {
     "run_plan": "margins.engine.plan", "PlanResult": "margins.engine.plan", "StructurePlan": "margins.engine.plan",
     "StructureResult": "margins.engine.growth", "LevelResult": "margins.engine.growth",
     "Certification": "margins.engine.montecarlo",
-    "write_outputs": "margins.outputs.write",
+    "write_outputs": "margins.outputs.write", "WrittenPlan": "margins.outputs.write",
     "Grid": "margins.core.geometry",
     "InputError": "margins.core.exceptions", "Interrupted": "margins.core.exceptions",
 }

@@ -18,9 +18,9 @@ from pathlib import Path
 from margins.case.model import Case, PreparedCase, load_case
 from margins.case.placement import placement_report
 from margins.engine import calibration, linearity, memory
-from margins.engine.plan import PlanResult, error_model, run_plan
+from margins.engine.plan import error_model, run_plan
 from margins.outputs.folder import check_output_folder
-from margins.outputs.write import write_outputs
+from margins.outputs.write import WrittenPlan, write_outputs
 
 
 def prepare(path: Path, output: Path | None = None, overrides: dict | None = None, force: bool = False,
@@ -85,7 +85,7 @@ def check_case(path: Path) -> tuple[Case, dict, dict, dict | None]:
 
 
 def plan_case(case: PreparedCase | Path | str, output: Path | None = None, overrides: dict | None = None,
-              force: bool = False, progress=None, workers: int = 1, scheduler: str | None = None) -> PlanResult:
+              force: bool = False, progress=None, workers: int = 1, scheduler: str | None = None) -> WrittenPlan:
     """Plan a case and write its outputs into its output folder.
 
     Parameters
@@ -104,8 +104,9 @@ def plan_case(case: PreparedCase | Path | str, output: Path | None = None, overr
 
     Returns
     -------
-    PlanResult
-        The plan; `result.report` is report.json's content.
+    WrittenPlan
+        The plan (a `PlanResult`) with its typed report (`result.report`: report.json's content)
+        and its output folder.
 
     Raises
     ------
@@ -118,6 +119,5 @@ def plan_case(case: PreparedCase | Path | str, output: Path | None = None, overr
     if not isinstance(case, PreparedCase):
         case = prepare(Path(case), output, overrides, force, workers)
     result = run_plan(case, progress=progress, workers=workers, scheduler=scheduler)
-    write_outputs(result, case.output)
-    return result
+    return write_outputs(result, case.output)
 

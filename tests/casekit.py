@@ -197,3 +197,27 @@ def stubborn_worker() -> None:
     send_tick("started")
     while True:
         _time.sleep(0.05)
+
+
+def valid_output(kind: str, path) -> dict:
+    """An output file (report.json, verify.json, trajectory.json) read back, once it validates
+    against the schema the package ships for it (jsonschema, independently of the models)."""
+    import json
+
+    import jsonschema
+
+    from margins.outputs.schema import SCHEMA_DIR, SCHEMA_VERSION
+    data = json.loads(Path(path).read_text())
+    jsonschema.validate(data, json.loads((SCHEMA_DIR / f"{kind}.schema.json").read_text()))
+    assert data["schema_version"] == SCHEMA_VERSION
+    return data
+
+
+def target_file_case(write_case, target: np.ndarray, sigma_mm: float, **simulation) -> Path:
+    """The default case (via the `write_case` fixture) with `target` (bool on the grid) as its
+    target file and one shared isotropic Gaussian of `sigma_mm`; `simulation` overrides."""
+    case = write_case(target={"file": "target.nii.gz"},
+                      budget={"sources": [{"type": "gaussian", "sigma_mm": sigma_mm, "coupling": "shared"}]},
+                      simulation={**DEFAULT_SIMULATION, **simulation})
+    write_image(case.parent / "target.nii.gz", target.astype(np.uint8))
+    return case

@@ -3,7 +3,8 @@
 Everything is validated before any work: keys and values (with the file and field path in every
 message), then the images and their geometry. Relative paths resolve against the case file's
 folder. The label map must lie on the CT's physical grid; the same grid stored with permuted or
-flipped axes is reordered exactly (no interpolation) and a note says so.
+flipped axes is reordered exactly (no interpolation) and a note says so. A target lying wholly
+inside the structures is refused, one overlapping them noted (margins.case.overlap).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from margins.core.geometry import Grid, reorient_to
 from margins.io.images import read_image
 
 from .budget import Budget, load_budget
+from .overlap import target_overlap
 from .placement import placement_fiducials, placement_gravity, placement_robot_base
 from .schema import load_yaml, validate
 from .settings import Settings
@@ -356,6 +358,8 @@ def load_case(path: Path, output: Path | None = None, overrides: dict | None = N
         structures.append(Structure(s.name, i, lab, levels, m, list(s.penalty_weights or [1.0] * len(levels))))
 
     target = sets.mask(spec.target, "target", "target") if spec.target is not None else None
+    if target is not None:
+        notes += target_overlap(target, structures, ct_grid, src)
 
     fiducials, fiducials_from = placement_fiducials(spec.placement, base, labels, ct_grid, src, inputs)
     robot_base, robot_base_from, robot_base_info = placement_robot_base(spec.placement, src, ct, ct_grid, target,

@@ -18,6 +18,36 @@ from margins.core.points import read_points
 
 from .spec import LabelFiducials, PlacementSpec
 
+TRE_GROWTH_WARN = 1.5   # `margin check` warns where the predicted TRE exceeds this times its minimum
+
+
+def tre_growth(fiducials, points) -> np.ndarray:
+    """Fitzpatrick's predicted RMS TRE at each point (M, 3) over its minimum, FLE / sqrt(N) at the
+    fiducials' centroid: sqrt(1 + 1/3 sum_k d_k^2 / f_k^2) (margins.core.pointreg.predict_tre_rms).
+    The fiducials' geometry alone sets it, whatever the FLE; inf where it is undefined (collinear
+    fiducials)."""
+    from margins.core.pointreg import predict_tre_rms
+    fid = np.asarray(fiducials, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        g = predict_tre_rms(fid, 1.0, points) * np.sqrt(len(fid))
+    return np.where(np.isfinite(g), g, np.inf)
+
+
+def tre_growth_warning(name: str, ratio: float, tre: float | None, fle: float | None, n: int) -> str | None:
+    """`margin check`'s warning for a structure whose predicted TRE is more than TRE_GROWTH_WARN
+    times its minimum (None within it). Without a registration source's FLE the ratio (geometry
+    alone) is still judged, and the message says so."""
+    if ratio <= TRE_GROWTH_WARN:
+        return None
+    if not np.isfinite(ratio):
+        return f"{name}: the fiducials are collinear: the registration error there is undefined"
+    at = (f"the predicted registration error there, {tre:.3f} mm RMS, is {ratio:.2f}x its minimum "
+          f"({fle / np.sqrt(n):.3f} mm at the fiducials' centroid)" if tre is not None and fle is not None else
+          f"the predicted registration error there is {ratio:.2f}x its minimum at the fiducials' centroid "
+          "(their geometry alone: no registration source gives an FLE)")
+    return (f"{name}: {at}, more than {TRE_GROWTH_WARN:g}x: it grows with the distance from the fiducials' "
+            "centroid relative to their spread; add a fiducial nearer the structure or spread them around it")
+
 
 def placement_robot_base(spec: PlacementSpec | None, source: str, ct=None, grid=None, target=None,
                          structures=()) -> tuple[tuple | None, str | None, dict | None]:
@@ -95,8 +125,12 @@ def placement_fiducials(spec: PlacementSpec | None, base: Path, labels: np.ndarr
 def placement_report(case) -> dict | None:
     """What `margin check` prints of the placement: the registration fiducials (the case's, or a
     source's own), their centroid, and per structure its centroid's distance from it, the RMS TRE
-    Fitzpatrick's formula predicts there (with the registration source's FLE) and whether it lies
-    inside the fiducials' convex hull (outside, TRE grows fast: a warning). None without fiducials."""
+    Fitzpatrick's formula predicts there (with the registration source's FLE), its ratio to the
+    minimum FLE / sqrt(N) at the centroid (`tre_ratio`, from the fiducials' geometry alone, so also
+    without an FLE), `warning` (a str beyond TRE_GROWTH_WARN, else None) and, as information,
+    whether it lies inside the fiducials' convex hull (bone screws on the skull's surface enclose
+    a shallow cap: deep structures lie outside it however well the screws are placed). None
+    without fiducials."""
     from scipy.spatial import Delaunay, QhullError
 
     from margins.core.pointreg import predict_tre_rms
@@ -114,9 +148,12 @@ def placement_report(case) -> dict | None:
     for s in case.structures:
         c = case.grid.index_to_physical(np.argwhere(s.mask).mean(axis=0, keepdims=True))
         tre = float(predict_tre_rms(fid, reg.fle_rms_mm, c)[0]) if reg is not None else None
+        ratio = float(tre_growth(fid, c)[0])
         rows.append({"structure": s.name, "centroid_mm": c[0].tolist(),
-                     "distance_mm": float(np.linalg.norm(c[0] - centre)), "tre_rms_mm": tre,
-                     "inside_hull": bool(hull is not None and hull.find_simplex(c)[0] >= 0)})
+                     "distance_mm": float(np.linalg.norm(c[0] - centre)), "tre_rms_mm": tre, "tre_ratio": ratio,
+                     "inside_hull": bool(hull is not None and hull.find_simplex(c)[0] >= 0),
+                     "warning": tre_growth_warning(s.name, ratio, tre, reg.fle_rms_mm if reg is not None else None,
+                                                   len(fid))})
     base = case.robot_base
     return {"fiducials": len(fid), "centroid_mm": centre.tolist(),
             "robot_base": None if base is None else {"origin_mm": base[1].tolist(), "axes": base[0].T.tolist(),

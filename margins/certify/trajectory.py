@@ -30,6 +30,7 @@ import numpy as np
 from margins.core.exceptions import InputError
 from margins.core.tunnel import check_inside, segment_distance, surface_entries, tunnel_mask
 from margins.engine.plan import error_model
+from margins.outputs.schema import SCHEMA_VERSION, TrajectoryReport
 
 from .verify import STREAM, StructureCheck
 
@@ -208,10 +209,10 @@ def read_named_points(points_file) -> dict | None:
 
 def run_trajectory(path, entry: str, target: str, diameter: float, points_file=None, search_mm: float | None = None,
                    step_mm: float | None = None, finalists: int | None = None, bone_hu: float | None = None,
-                   output=None, overrides: dict | None = None, force: bool = False, progress=None) -> dict:
+                   output=None, overrides: dict | None = None, force: bool = False, progress=None) -> TrajectoryReport:
     """`margin trajectory`: the case checked as for planning (output folder `output`, default
     `<case output>-trajectory`), the points and the drill checked, the tunnel (or the search's
-    choice) certified on `verify` and written; returns the report."""
+    choice) certified on `verify` and written; returns the report (typed: margins.outputs.schema)."""
     from pathlib import Path
 
     from margins.case.model import beside_output, case_output
@@ -246,7 +247,8 @@ def run_trajectory(path, entry: str, target: str, diameter: float, points_file=N
                      "tunnel's wall is coarse")
     model = error_model(case)
     checker = TunnelChecker(case, model, radius)
-    report = {"case": case.name, "diameter_mm": diameter, "seed": case.settings.seed, "stream": STREAM}
+    report = {"schema_version": SCHEMA_VERSION, "case": case.name, "diameter_mm": diameter, "seed": case.settings.seed,
+              "stream": STREAM}
     if search_mm is not None:
         step = step_mm if step_mm is not None else max(0.25, 2 * h)
         a, info = search(checker, case.image, a, b, search_mm, step, finalists or 5,
@@ -262,8 +264,9 @@ def run_trajectory(path, entry: str, target: str, diameter: float, points_file=N
     report.update(trajectory=best, tunnel_voxels=int(tunnel.sum()),
                   tunnel_volume_mm3=round(float(tunnel.sum() * case.grid.voxel_volume_mm3), 3),
                   all_passed=best["all_passed"], notes=notes, output=str(case.output))
-    write_trajectory(report, maps, tunnel, case.output, case.grid)
-    return report
+    typed = TrajectoryReport.model_validate(report)
+    write_trajectory(typed, maps, tunnel, case.output, case.grid)
+    return typed
 
 
 def _check_options(src: str, diameter, search_mm, step_mm, finalists, bone_hu) -> None:
@@ -281,7 +284,7 @@ def _check_options(src: str, diameter, search_mm, step_mm, finalists, bone_hu) -
                                  param=param)
 
 
-def write_trajectory(report: dict, maps: dict, tunnel: np.ndarray, out, grid) -> None:
+def write_trajectory(report: TrajectoryReport, maps: dict, tunnel: np.ndarray, out, grid) -> None:
     """trajectory.json, tunnel.nii.gz, trajectory.mrk.json (a 3D Slicer line) and the risk maps."""
     from margins.core.markups import write_mrk_json
     from margins.io.images import write_image
@@ -290,6 +293,6 @@ def write_trajectory(report: dict, maps: dict, tunnel: np.ndarray, out, grid) ->
 
     def extra(tmp):
         write_image(tmp / "tunnel.nii.gz", tunnel.astype(np.uint8), grid, "the drill's tunnel")
-        t = report["trajectory"]
-        write_mrk_json(tmp / "trajectory.mrk.json", [t["entry_mm"], t["target_mm"]], ["entry", "target"], kind="Line")
+        t = report.trajectory
+        write_mrk_json(tmp / "trajectory.mrk.json", [t.entry_mm, t.target_mm], ["entry", "target"], kind="Line")
     write_verification(report, maps, out, grid, "trajectory.json", extra)

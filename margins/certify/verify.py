@@ -24,13 +24,13 @@ physical space). For every structure, with the case's own budget and engine:
 from __future__ import annotations
 
 import numpy as np
+from pydantic import BaseModel
 from scipy import ndimage
 
 from margins.core.binomial import lower_bound
-from margins.engine.growth import case_structure_reach
 from margins.engine.plan import error_model
-from margins.engine.region import make_crop
-from margins.engine.trial import TrialModel
+from margins.engine.region import case_structure_region
+from margins.outputs.schema import SCHEMA_VERSION, VerifyReport
 
 STREAM = "verify"
 
@@ -58,11 +58,9 @@ class StructureCheck:
 
     def __init__(self, case, model, structure, drillable: np.ndarray | None = None):
         self.structure = structure
-        self.reach = case_structure_reach(case, structure, model, drillable)
-        self.crop = make_crop(structure.mask, case.grid, self.reach)
-        self.S = np.ascontiguousarray(structure.mask[self.crop.slices])
-        self.tm = TrialModel(model, self.crop, self.S, case.grid)
-        self.band = ~self.S & (self.tm.sd < self.reach)
+        region = case_structure_region(case, structure, model, drillable)
+        self.reach, self.crop, self.S, self.tm = region.reach, region.crop, region.S, region.tm
+        self.band = region.within_reach              # the plan decides what is drilled, not the region
 
     def figures(self, idx: np.ndarray, stream, conf: float, risk: bool = True) -> tuple[dict, np.ndarray | None]:
         """Preservation figures of drilling the crop voxels `idx` (all in the band) on `stream`, and
@@ -179,13 +177,12 @@ def read_plan(case, plan_file, plan_label, source: str, uniform_mm: float | None
     return plan, f"label {plan_label} of {labels}"
 
 
-def write_verification(report: dict, maps: dict, out, grid, report_name: str = "verify.json", extra=None) -> None:
+def write_verification(report: BaseModel, maps: dict, out, grid, report_name: str = "verify.json", extra=None) -> None:
     """The report (`report_name`) and one risk map per structure into `out` (atomically, as the plan's
     outputs); `extra(folder)` writes more files into the same folder first."""
-    import json
-
     from margins.io.images import write_image
     from margins.outputs.folder import atomic_folder
+    from margins.outputs.schema import dumped
     with atomic_folder(out) as tmp:
         for name, (box, sub) in maps.items():            # one whole-grid map at a time
             risk = np.zeros(grid.size, dtype=np.float32)
@@ -194,14 +191,14 @@ def write_verification(report: dict, maps: dict, out, grid, report_name: str = "
                         f"share of trials drilling the voxel alone damages {name}")
         if extra is not None:
             extra(tmp)
-        (tmp / report_name).write_text(json.dumps(report, indent=2))
+        (tmp / report_name).write_text(dumped(report))
 
 
 def verify_plan(path, plan_file=None, plan_label: int | None = None, output=None, overrides: dict | None = None,
-                force: bool = False, uniform_mm: float | None = None) -> dict:
+                force: bool = False, uniform_mm: float | None = None) -> VerifyReport:
     """`margin verify`: the case checked as for planning (its output folder: `output`, default
     `<case output>-verify`), the plan read and checked, every structure verified, verify.json and
-    the risk maps written; returns the report."""
+    the risk maps written; returns the report (typed: margins.outputs.schema)."""
     from pathlib import Path
 
     from margins.case.model import beside_output, case_output
@@ -215,7 +212,7 @@ def verify_plan(path, plan_file=None, plan_label: int | None = None, output=None
     case = prepare(path, Path(output), overrides, force)
     notes = list(case.notes)
     plan, plan_from = read_plan(case, plan_file, plan_label, str(path), uniform_mm, notes)
-    report, maps = verify_case(case, plan, plan_from, notes)
-    report["output"] = str(case.output)
+    content, maps = verify_case(case, plan, plan_from, notes)
+    report = VerifyReport.model_validate({"schema_version": SCHEMA_VERSION, **content, "output": str(case.output)})
     write_verification(report, maps, case.output, case.grid)
     return report

@@ -25,17 +25,14 @@ from typing import Any
 import numpy as np
 from scipy import ndimage
 
-from margins.case.model import Case, Structure
 from margins.case.settings import Settings
-from margins.core.exceptions import InputError
 from margins.core.geometry import Grid
 
 from . import shell as shell_mod
 from . import uniform
 from .errormodel import ErrorModel
-from .errorstats import structure_points
 from .montecarlo import Certification, MonteCarloScorer
-from .region import Crop, make_crop
+from .region import Crop, prepare_structure
 from .scorer import Scorer
 from .trial import TrialModel
 
@@ -169,49 +166,6 @@ class StructureResult:
         return sum(lv.certification_rounds for lv in self.level_results)
 
 
-def structure_reach(mask: np.ndarray, grid, model: ErrorModel, settings: Settings,
-                    drillable: np.ndarray | None = None) -> float:
-    """Largest plausible error reach (mm) around a structure: the pilot reach at its bounding-box
-    corners and centre (those the budget can evaluate - a robot's workspace - and the structure's
-    evaluable voxels nearest its centre where some cannot), plus the burr radius and two voxels.
-    Where none of the structure is (a robot that cannot reach it), the evaluable voxels of
-    `drillable` (the target, with `region: target`) nearest it stand in. It sizes the crop."""
-    idx = np.argwhere(mask)
-    lo, hi = idx.min(0), idx.max(0)
-    corners = np.array([[a, b, c] for a in (lo[0], hi[0]) for b in (lo[1], hi[1]) for c in (lo[2], hi[2])],
-                       dtype=float)
-    probe = grid.index_to_physical(np.vstack([corners, idx.mean(0, keepdims=True)]))
-    ok = model.evaluable(probe)
-    if not ok.all():
-        probe = np.vstack([probe[ok], structure_points(mask, grid, model=model)])
-        if not len(probe) and drillable is not None and drillable.any():
-            near = np.argwhere(drillable)
-            pts = grid.index_to_physical(near.astype(float))
-            pts = pts[model.evaluable(pts)]
-            centre = grid.index_to_physical(idx.mean(0, keepdims=True))[0]
-            probe = pts[np.argsort(np.linalg.norm(pts - centre, axis=1), kind="stable")[:16]]
-        if not len(probe):
-            raise OutOfReach("it lies wholly outside the workspace of the budget's robot, and so does every "
-                             "drillable voxel near it (use region: target with a reachable target)")
-    return model.reach_mm(probe) + settings.burr_radius_mm + 2 * max(grid.spacing)
-
-
-class OutOfReach(ValueError):
-    """No voxel of a structure, nor a drillable voxel near it, lies in the budget robot's workspace."""
-
-
-def case_structure_reach(case: Case, structure: Structure, model: ErrorModel,
-                         drillable: np.ndarray | None = None) -> float:
-    """`structure_reach` of a structure of a loaded case (`drillable` stands in with `region:
-    target`); out of reach is the InputError naming the case file and the structure."""
-    st = case.settings
-    try:
-        return structure_reach(structure.mask, case.grid, model, st, drillable if st.region == "target" else None)
-    except OutOfReach as exc:
-        i = next(i for i, s in enumerate(case.structures) if s.name == structure.name)
-        raise InputError(str(case.path), f"structure '{structure.name}': {exc}", f"structures[{i}]") from None
-
-
 def validation_band(scorer) -> int:
     """Voxels of the drillable band the certification evaluated."""
     return int(np.count_nonzero(scorer.band & ~scorer.occupied))
@@ -258,23 +212,17 @@ class Growth:
         self.settings, self.target, self.progress = settings, target, progress
         self.t0 = time.perf_counter()
         self.timings: dict[str, float] = {}
-        self.reach = structure_reach(mask, grid, model, settings, target if settings.region == "target" else None)
-        self.crop = crop = make_crop(mask, grid, self.reach)
-        self.S = S = np.ascontiguousarray(mask[crop.slices])
-        self.tm = tm = TrialModel(model, crop, S, grid)
+        region = prepare_structure(mask, grid, model, settings, target)
+        self.reach, self.crop, self.S = region.reach, region.crop, region.S
+        self.tm = tm = region.tm
+        S = self.S
         self.sdf = tm.sd
         self.timings["sdf_s"] = time.perf_counter() - self.t0
-        self.allowed = np.ones(S.shape, dtype=bool)
-        self.region_note = "structure"
-        if settings.region == "target" and target is not None:
-            tgt = target[crop.slices]
-            self.allowed = ndimage.distance_transform_edt(~tgt, sampling=grid.spacing) <= self.reach if tgt.any() \
-                else np.zeros_like(tgt)
-            self.region_note = "target"
+        self.allowed, self.region_note = region.allowed, region.region
 
         self.t1 = time.perf_counter()
         self.occupied = S.copy()
-        self.band = self.allowed & ~S & (self.sdf < self.reach)     # drillable voxels within the error reach
+        self.band = region.band.copy()                              # drillable voxels within the error reach
         self.in_shell = shell_mod.initial_shell(self.occupied, self.allowed, settings.connectivity)
         self.band |= self.in_shell
         self.scorer = _scorer(tm, settings, self.occupied, self.band)

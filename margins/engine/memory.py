@@ -21,9 +21,8 @@ from margins.core.binomial import trials_to_certify
 from margins.core.exceptions import InputError
 
 from . import bounds, cells
-from .growth import case_structure_reach
 from .montecarlo import MonteCarloScorer
-from .region import make_crop
+from .region import case_structure_region
 from .shell import structure_element
 from .trial import CHUNK_PAIRS, CHUNK_VOXELS, FORM_CACHE_BYTES
 
@@ -60,8 +59,8 @@ def estimate(case: Case, model, workers: int = 1) -> dict:
     m = model.shared_dim
     per_structure = {}
     for s in case.structures:
-        reach = case_structure_reach(case, s, model, case.target)
-        crop = make_crop(s.mask, case.grid, reach)
+        region = case_structure_region(case, s, model, case.target)     # reach and crop only: nothing built
+        reach, crop = region.reach, region.crop
         n_crop = int(np.prod(crop.shape))
         sub = s.mask[crop.slices]
         band = cells.box_distance(sub, crop.grid.spacing) < reach

@@ -135,15 +135,12 @@ class PlanResult:
         One per structure, in the case's order.
     runtime_s : float
         Seconds of planning.
-    report : dict or None
-        report.json's content, once `write_outputs` wrote the files.
     """
 
     case: Case
     settings: Settings
     structures: list[StructurePlan]
     runtime_s: float
-    report: dict | None = None       # set when the outputs are written (margins.outputs)
 
     @property
     def all_certified(self) -> bool:

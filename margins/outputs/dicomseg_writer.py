@@ -26,6 +26,7 @@ import numpy as np
 from margins import __version__
 from margins.io.dicomseg_reader import series_instances
 
+from .schema import PlanReport
 from .viewers import rgb255
 
 MARGIN_CODE = ("MARGIN", "99MARGIN", "Safety margin around a vital structure")
@@ -72,7 +73,7 @@ def seg_dataset(segs, grid, series_folder: Path, uid_seed: list[str]):
         content_creator_name="margin^")          # a person-name value: one component (the tool)
 
 
-def dicom_seg_bytes(plan, report: dict) -> bytes | None:
+def dicom_seg_bytes(plan, report: PlanReport) -> bytes | None:
     """margins.seg.dcm's bytes when the case's CT is a DICOM series the SEG can reference
     (`prepare` checked it: case.dicom_series), else None. UIDs from the inputs' digests and the
     settings: the same plan names the same series, a changed input a new one."""
@@ -82,8 +83,8 @@ def dicom_seg_bytes(plan, report: dict) -> bytes | None:
     from .viewers import segments
     if plan.case.dicom_series is None:
         return None
-    seed = [json.dumps(report["settings"], sort_keys=True), str(report["seed"]), report["case"]] + \
-        [f"{role}:{v['sha256']}" for role, v in sorted(report["inputs"].items())]
+    seed = [json.dumps(report.settings.model_dump(mode="json"), sort_keys=True), str(report.seed), report.case] + \
+        [f"{role}:{v.sha256}" for role, v in sorted(report.inputs.items())]
     buf = io.BytesIO()
     seg_dataset(segments(plan), plan.case.grid, plan.case.dicom_series, seed).save_as(buf)
     return buf.getvalue()

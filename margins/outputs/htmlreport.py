@@ -30,6 +30,7 @@ import numpy as np
 from . import tables, viewers
 from .figures import img_tag, new_figure, png_bytes
 from .paragraphs import structure_paragraphs
+from .schema import PlanReport
 
 VIEW_PAD_MM = 3.0
 
@@ -333,7 +334,7 @@ def _f(v, fmt="{:.5f}"):
     return "-" if v is None else fmt.format(v)
 
 
-def summary_table(report: dict, plan) -> str:
+def summary_table(report: PlanReport, plan) -> str:
     """The summary (and the nested levels, with their penalties) of margins.outputs.tables, each
     structure with its viewer colour."""
     e = html.escape
@@ -369,7 +370,7 @@ def error_axes_table(rows: list[dict]) -> str:
     return "\n".join(out)
 
 
-def render_html(plan, report: dict) -> str:
+def render_html(plan, report: PlanReport) -> str:
     """The whole page as one string."""
     e = html.escape
     case = plan.case
@@ -385,11 +386,11 @@ def render_html(plan, report: dict) -> str:
     for p in plan.structures[::-1]:
         masks_l.append((view(p.structure.mask), viewers.structure_colour(p.structure.index), 0.9,
                         p.structure.name))
-    ok = report["all_reached"]
+    ok = report.all_reached
     parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>Margin plan: {e(case.name)}</title>"
              f"<style>{CSS}</style></head><body>",
              f"<h1>Margin plan: {e(case.name)}</h1>",
-             f"<p>margin {e(str(report['version']))}, seed {report['seed']}, {report['trials']} trials per "
+             f"<p>margin {e(report.version)}, seed {report.seed}, {report.trials} trials per "
              f"decision stream. Every structure reached its preservation: "
              f"<b>{'yes' if ok else '<span class=no>NO</span>'}</b>.</p>",
              summary_table(report, plan),
@@ -400,21 +401,21 @@ def render_html(plan, report: dict) -> str:
              "margins.itksnap.txt, margins.ctbl and plan.seg.nrrd."
              + (" The CT is oblique: views follow the image axes nearest to L, P, S." if view.oblique else "")
              + "</p>"]
-    if report.get("notes"):
-        parts.append("<h2>Notes</h2><ul>" + "".join(f"<li>{e(n)}</li>" for n in report["notes"]) + "</ul>")
-    by_name = {s["name"]: s for s in report["structures"]}
+    if report.notes:
+        parts.append("<h2>Notes</h2><ul>" + "".join(f"<li>{e(n)}</li>" for n in report.notes) + "</ul>")
+    by_name = {s.name: s for s in report.structures}
     for p in plan.structures:
         s = p.structure
         rs = by_name[s.name]
-        v = rs["validation"] or {}
+        v = rs.validation
         parts.append(f"<section id='structure-{e(s.name)}'><h2>{_swatch(viewers.structure_colour(s.index))}"
                      f"{e(s.name)}</h2>")
-        parts.append(f"<p>wanted {s.strictest}; independent estimate {_f(v.get('estimate'))} "
-                     f"(lower bound {_f(v.get('lower_bound'))} at {_f(v.get('confidence'), '{:.4g}')}, "
-                     f"n = {v.get('trials', '-')}); "
-                     f"{'certified' if rs['certified'] else '<span class=no>not certified</span>'}; "
-                     f"stopped: {e(rs['stop_reason'])} after {rs['iterations']} iterations; margin "
-                     f"{rs['margin_voxels']} voxels ({rs['margin_volume_mm3']:.2f} mm³).</p>")
+        parts.append(f"<p>wanted {s.strictest}; independent estimate {_f(v and v.estimate)} "
+                     f"(lower bound {_f(v and v.lower_bound)} at {_f(v and v.confidence, '{:.4g}')}, "
+                     f"n = {v.trials if v else '-'}); "
+                     f"{'certified' if rs.certified else '<span class=no>not certified</span>'}; "
+                     f"stopped: {e(rs.stop_reason)} after {rs.iterations} iterations; margin "
+                     f"{rs.margin_voxels} voxels ({rs.margin_volume_mm3:.2f} mm³).</p>")
         parts.append(structure_paragraphs(rs))
         parts.append(_img(slices_figure(plan, p, view, ct_l, masks_l, window), s.name, "slices",
                           f"{s.name}: axial, coronal and sagittal slices"))
@@ -429,10 +430,10 @@ def render_html(plan, report: dict) -> str:
         parts.append("</section>")
     parts.append("<p class='note'>Independent estimates come from trials no decision has seen; a structure "
                  "is certified when the one-sided Clopper-Pearson lower bound (round r at 1 - alpha/2^r, so the "
-                 f"plan holds at {100 * report['settings']['confidence']:g} %) reaches the wanted "
+                 f"plan holds at {100 * report.settings.confidence:g} %) reaches the wanted "
                  "preservation.</p></body></html>")
     return "\n".join(parts) + "\n"
 
 
-def write_html_report(plan, report: dict, path: Path) -> None:
+def write_html_report(plan, report: PlanReport, path: Path) -> None:
     Path(path).write_text(render_html(plan, report), encoding="utf-8")

@@ -9,10 +9,11 @@ import numpy as np
 
 from margins import __version__
 from margins.engine.plan import PlanResult
+from margins.engine.targetnotes import target_notes
 from margins.io.digest import sha256_of
 
 from . import tables
-from .schema import SCHEMA_VERSION, validated
+from .schema import SCHEMA_VERSION, PlanReport, dumped
 
 LIBRARIES = ("numpy", "scipy", "SimpleITK", "nibabel", "numba", "pydantic", "typer", "PyYAML", "pydicom", "highdicom")
 
@@ -78,7 +79,7 @@ def structure_entry(plan, case, settings) -> dict:
     if len(s.levels) > 1:
         grown = len(r.level_results)
         entry["levels"] = [_level_entry(lv, plan, k, vv) for k, lv in enumerate(r.level_results)] + [
-            {"level": k + 1, "preservation_target": lvl, "grown": False, "certified": False}
+            {"level": k + 1, "grown": False, "preservation_target": lvl, "certified": False}
             for k, lvl in enumerate(s.levels) if k >= grown]
         entry["shown_level"] = r.last.level            # the level the structure's summary figures are of
         entry["penalty"] = {"weights": list(s.weights), "eta": _r(plan.penalty, 8),
@@ -136,7 +137,13 @@ def _level_entry(lv, plan, k: int, vv: float) -> dict:
             "iterations": lv.iterations, "converged": bool(lv.converged), "stop_reason": lv.stop_reason}
 
 
-def build_report(plan: PlanResult) -> dict:
+def build_report(plan: PlanResult) -> PlanReport:
+    """report.json's content as its typed model (validated: a field the models do not know fails here)."""
+    return PlanReport.model_validate(report_content(plan))
+
+
+def report_content(plan: PlanResult) -> dict:
+    """report.json's fields as built, in the order the file has them (`build_report` types them)."""
     case = plan.case
     vv = case.grid.voxel_volume_mm3
     st = plan.settings
@@ -152,19 +159,24 @@ def build_report(plan: PlanResult) -> dict:
         "libraries": library_versions(),
         "runtime_s": round(plan.runtime_s, 3),
     }
-    rep["notes"] += extrusion_notes(rep)
+    rep["notes"] += extrusion_notes(rep) + target_notes(plan)
     if plan.target_trimmed is not None:
         before = int(case.target.sum())
         after = int(plan.target_trimmed.sum())
         rep["target"] = {"voxels_before": before, "voxels_after": after, "removed_voxels": before - after,
                          "removed_mm3": _r((before - after) * vv, 3)}
-    return validated("report", rep)
+    return rep
 
 
-def markdown(rep: dict) -> str:
-    lines = [f"# Margin plan: {rep['case']}", "",
-             f"margin {rep['version']}, seed {rep['seed']}, {rep['trials']} trials per decision stream. "
-             f"Every structure reached its preservation: **{'yes' if rep['all_reached'] else 'NO'}**.", ""]
+def report_json(rep: PlanReport) -> str:
+    """report.json's text: the fields as built (a field left out stays out), in the models' order."""
+    return dumped(rep)
+
+
+def markdown(rep: PlanReport) -> str:
+    lines = [f"# Margin plan: {rep.case}", "",
+             f"margin {rep.version}, seed {rep.seed}, {rep.trials} trials per decision stream. "
+             f"Every structure reached its preservation: **{'yes' if rep.all_reached else 'NO'}**.", ""]
     lines += tables.markdown_table(tables.SUMMARY, tables.summary_rows(rep))
     lines += ["", tables.thickness_note(rep)]
     if tables.target_line(rep):
@@ -173,46 +185,46 @@ def markdown(rep: dict) -> str:
         lines += ["", "## Nested levels", ""] + tables.markdown_table(tables.LEVELS, tables.level_rows(rep))
         lines += [""] + [f"- {line}" for line in tables.penalty_lines(rep)]
     lines += ["", "## Error sources at each structure (RMS displacement, mm)", ""]
-    for s in rep["structures"]:
-        cells = ", ".join(f"{e['name']} {e['rms_mm']:.3f}" for e in s["error_sources"]) or \
+    for s in rep.structures:
+        cells = ", ".join(f"{e.name} {e.rms_mm:.3f}" for e in s.error_sources) or \
             "not evaluated: the structure lies outside the robot's workspace"
-        cal = s.get("calibration")
-        if cal is not None and cal["mean_error_mm"] is not None:
-            lo, hi = cal["range_mm"]
-            cells += (f"; mean tip error {cal['mean_error_mm']:.3f} mm, "
-                      + (f"within the budget's calibrated {lo:g}-{hi:g} mm" if cal["within"] else
+        cal = s.calibration
+        if cal is not None and cal.mean_error_mm is not None:
+            lo, hi = cal.range_mm
+            cells += (f"; mean tip error {cal.mean_error_mm:.3f} mm, "
+                      + (f"within the budget's calibrated {lo:g}-{hi:g} mm" if cal.within else
                          f"**outside the budget's calibrated {lo:g}-{hi:g} mm** (see the notes)"))
-        lines.append(f"- **{s['name']}**: {cells}")
-    if any(s.get("uniform_margin") for s in rep["structures"]):
+        lines.append(f"- **{s.name}**: {cells}")
+    if any(s.uniform_margin for s in rep.structures):
         lines += ["", "## Against a uniform margin", "",
                   "The same certification trials, a uniform margin (every drillable voxel within a Euclidean "
                   "distance of the structure kept):", "",
                   "| structure | this margin mm³ | uniform margin for the same certified preservation | "
                   "target it spares (leaves undrilled) beyond this margin mm³ | a uniform margin of this margin's volume |",
                   "|---|---|---|---|---|"]
-        for s in rep["structures"]:
-            u = s.get("uniform_margin")
+        for s in rep.structures:
+            u = s.uniform_margin
             if not u:
                 continue
-            same, eq = u["same_preservation"], u["equal_volume"]
-            same_txt = (f"{same['thickness_mm']:.2f} mm, {same['volume_mm3']:.1f} mm³ (lower bound "
-                        f"{same['lower_bound']:.5f})" if same else "none within the error reach")
-            beyond = f"{same['target_removed_beyond_ours_mm3']:.1f}" if same else "-"
-            lines.append(f"| {s['name']} | {s['margin_volume_mm3']:.1f} | {same_txt} | {beyond} | "
-                         f"{eq['thickness_mm']:.2f} mm: preservation {eq['estimate']:.5f} (lower bound "
-                         f"{eq['lower_bound']:.5f}, {'reaches' if eq['reaches'] else 'does NOT reach'} "
-                         f"{u['level']}) |")
+            same, eq = u.same_preservation, u.equal_volume
+            same_txt = (f"{same.thickness_mm:.2f} mm, {same.volume_mm3:.1f} mm³ (lower bound "
+                        f"{same.lower_bound:.5f})" if same else "none within the error reach")
+            beyond = f"{same.target_removed_beyond_ours_mm3:.1f}" if same else "-"
+            lines.append(f"| {s.name} | {s.margin_volume_mm3:.1f} | {same_txt} | {beyond} | "
+                         f"{eq.thickness_mm:.2f} mm: preservation {eq.estimate:.5f} (lower bound "
+                         f"{eq.lower_bound:.5f}, {'reaches' if eq.reaches else 'does NOT reach'} "
+                         f"{u.level}) |")
     lines += ["", "## Per structure", ""]
-    for s in rep["structures"]:
-        lines.append(f"- **{s['name']}**: stopped because `{s['stop_reason']}` after {s['iterations']} iterations, "
-                     f"{s['certification_rounds']} certification round(s); region {s['region']}, "
-                     f"error reach {s['reach_mm']:.2f} mm; structure {s['structure_voxels']} voxels "
-                     f"({s['structure_volume_mm3']:.2f} mm³), margin {s['margin_voxels']} voxels.")
-    if rep["notes"]:
-        lines += ["", "## Notes", ""] + [f"- {n}" for n in rep["notes"]]
-    lines += ["", "## Inputs", ""] + [f"- {k}: `{v['path']}` sha256 `{v['sha256'][:16]}…`"
-                                       for k, v in rep["inputs"].items()]
-    c = rep["settings"]["confidence"]
+    for s in rep.structures:
+        lines.append(f"- **{s.name}**: stopped because `{s.stop_reason}` after {s.iterations} iterations, "
+                     f"{s.certification_rounds} certification round(s); region {s.region}, "
+                     f"error reach {s.reach_mm:.2f} mm; structure {s.structure_voxels} voxels "
+                     f"({s.structure_volume_mm3:.2f} mm³), margin {s.margin_voxels} voxels.")
+    if rep.notes:
+        lines += ["", "## Notes", ""] + [f"- {n}" for n in rep.notes]
+    lines += ["", "## Inputs", ""] + [f"- {k}: `{v.path}` sha256 `{v.sha256[:16]}…`"
+                                       for k, v in rep.inputs.items()]
+    c = rep.settings.confidence
     lines += ["", "Independent estimates come from trials no decision has seen, over every drillable voxel "
                   "within the error reach; a structure is certified when the one-sided Clopper-Pearson lower "
                   f"bound reaches the wanted preservation. Round r is at confidence 1 - {1 - c:g}/2^r, so every "

@@ -1,6 +1,7 @@
-"""The contract of `report.json`: pydantic models of every field `margin plan` writes, the version
-scripts can rely on, and the JSON Schema generated from them (shipped beside this module as
-`schemas/report.schema.json`, and shown in the docs).
+"""The contract of `report.json` (and of `verify.json`, `trajectory.json`): pydantic models of every
+field `margin plan` (`verify`, `trajectory`) writes, the version scripts can rely on, and the JSON
+Schema generated from them (shipped beside this module as `schemas/<kind>.schema.json`, and shown
+in the docs).
 
 `build_report` validates every report against `PlanReport` before anything is written, so a field
 the code adds, drops or retypes without changing these models fails at once; a change of the
@@ -102,10 +103,10 @@ class UniformMargin(_Strict):
     confidence: float
     step_mm: float
     variable_margin_voxels: int
+    curve: list[tuple[float, int]] = Field(description="[uniform thickness mm, trials preserved], mm descending")
     equal_volume: UniformEqualVolume
     same_preservation: UniformSamePreservation | None = Field(
         description="the thinnest uniform margin that certifies the same level; None: none within the error reach")
-    curve: list[tuple[float, int]] = Field(description="[uniform thickness mm, trials preserved], mm descending")
 
 
 class Certification(_Strict):
@@ -132,9 +133,9 @@ class Level(_Strict):
     level: int
     grown: bool
     preservation_target: float
-    certified: bool
     preservation_estimate: float | None = None
     validation: Validation | None = None
+    certified: bool
     certification_rounds: int | None = None
     margin_voxels: int | None = None
     margin_volume_mm3: float | None = None
@@ -255,8 +256,132 @@ class PlanReport(_Strict):
     runtime_s: float = Field(description="seconds of planning (differs run to run)")
     target: TargetReport | None = Field(default=None, description="the target before and after the margins; absent without one")
 
+    @property
+    def nothing_to_drill(self) -> bool:
+        """The case has a target and the structures and margins cover all of it."""
+        return self.target is not None and self.target.voxels_after == 0
 
-MODELS: dict[str, type[BaseModel]] = {"report": PlanReport}
+    @property
+    def success(self) -> bool:
+        """What `margin plan` exits 0 for: every structure certified and something left to drill."""
+        return self.all_reached and not self.nothing_to_drill
+
+
+# -- verify.json and trajectory.json: the checks of a plan or a drill path made elsewhere ---------
+
+
+class _Preservation(_Strict):
+    """One structure's preservation figures on the `verify` stream (a structure the plan or the
+    tunnel enters: 0 preserved, not passed, no voxel evaluated)."""
+
+    name: str
+    preservation_target: float = Field(description="the strictest wanted preservation of the structure")
+    trials: int
+    preserved: int
+    estimate: float
+    lower_bound: float = Field(description="one-sided Clopper-Pearson lower bound at `confidence`")
+    passed: bool = Field(description="the lower bound reaches the wanted preservation")
+    evaluated_voxels: int = Field(description="plan voxels within the error reach of the structure (drilled in every trial)")
+
+
+class VerifiedStructure(_Preservation):
+    plan_voxels_inside: int = Field(description="plan voxels inside the structure (then nothing else is evaluated)")
+    closest_mm: float = Field(description="the plan's closest voxel centre to the structure's (0 when inside)")
+    confidence: float
+    max_voxel_risk: float = Field(description="the largest share of trials one plan voxel alone damages the structure in")
+
+
+class VerifyReport(_Strict):
+    """`verify.json`: a plan made elsewhere, checked against every structure of the case."""
+
+    schema_version: str = Field(description="MAJOR.MINOR of this schema (margins.outputs.schema)")
+    case: str
+    plan: str = Field(description="where the plan came from: a mask file, a label of the label map or a uniform margin")
+    plan_voxels: int
+    plan_volume_mm3: float
+    seed: int
+    stream: str = Field(description="the random stream the figures are drawn on")
+    structures: list[VerifiedStructure]
+    all_passed: bool = Field(description="every structure passed (exit 0, else 3)")
+    notes: list[str]
+    output: str = Field(description="the folder verify.json and the risk maps are in")
+
+
+class TunnelStructure(_Preservation):
+    confidence: float
+    tunnel_voxels_inside: int = Field(description="the structure's voxels within the drill's radius of the path")
+    shaft_voxels_inside: int = Field(description="the structure's voxels the drill's line meets beyond the entry")
+    wall_clearance_mm: float = Field(description="the tunnel wall's smallest distance to the structure's voxel centres")
+    max_voxel_risk: float | None = Field(default=None, description="the certified trajectory only: the largest "
+                                         "share of trials one tunnel voxel alone damages the structure in")
+
+
+class TunnelCheck(_Strict):
+    """One straight path entry -> target against every structure, on one stream."""
+
+    entry_mm: list[float] = Field(description="LPS mm")
+    target_mm: list[float] = Field(description="LPS mm")
+    length_mm: float
+    stream: str
+    risk_share: float = Field(description="the worst structure's (1 - lower bound) / (1 - wanted): <= 1 passes")
+    all_passed: bool
+    worst_structure: str | None
+    min_clearance_mm: float | None
+    structures: list[TunnelStructure]
+    candidate: int | None = Field(default=None, description="with --search: the entry's index (0: the given entry)")
+    given_entry: bool | None = Field(default=None, description="with --search: the entry given on the command line")
+    rank_estimate_share: float | None = Field(default=None, description="a finalist's risk share on the rank stream's estimates")
+    rank: int | None = Field(default=None, description="with --search: the place among the finalists (1: chosen)")
+
+
+class RankedEntry(_Strict):
+    candidate: int
+    entry_mm: list[float]
+    given_entry: bool
+    estimate_share: float
+    min_clearance_mm: float | None
+    estimates: dict[str, float] = Field(description="each structure's estimate on the rank stream")
+
+
+class TrajectorySearch(_Strict):
+    """How the entry was chosen (--search): every candidate ranked, the finalists compared."""
+
+    radius_mm: float
+    step_mm: float
+    bone_hu: float
+    candidates: int
+    surface_candidates: int
+    rank_stream: str
+    rank_trials: int
+    select_stream: str
+    finalists: int
+    finalists_ranked: list[TunnelCheck]
+    ranking: list[RankedEntry]
+
+
+class TrajectoryReport(_Strict):
+    """`trajectory.json`: a straight drill path (or the search's choice) certified."""
+
+    schema_version: str = Field(description="MAJOR.MINOR of this schema (margins.outputs.schema)")
+    case: str
+    diameter_mm: float
+    seed: int
+    stream: str = Field(description="the random stream of the certification")
+    search: TrajectorySearch | None = Field(default=None, description="absent without --search")
+    trajectory: TunnelCheck = Field(description="the certified path")
+    tunnel_voxels: int
+    tunnel_volume_mm3: float
+    all_passed: bool = Field(description="the path preserves every structure (exit 0, else 3)")
+    notes: list[str]
+    output: str
+
+
+MODELS: dict[str, type[BaseModel]] = {"report": PlanReport, "verify": VerifyReport, "trajectory": TrajectoryReport}
+
+
+def dumped(model: BaseModel) -> str:
+    """An output file's JSON text: the fields as built (a field left out stays out), in the models' order."""
+    return json.dumps(model.model_dump(mode="json", exclude_unset=True), indent=2) + "\n"
 
 
 def json_schema(kind: str = "report") -> dict[str, Any]:
@@ -267,15 +392,19 @@ def json_schema(kind: str = "report") -> dict[str, Any]:
     return schema
 
 
+def _canonical(node: Any) -> Any:
+    """The schema with every `required` list sorted: the contract, not the models' field order."""
+    if isinstance(node, dict):
+        return {k: sorted(v) if k == "required" and isinstance(v, list) else _canonical(v) for k, v in node.items()}
+    if isinstance(node, list):
+        return [_canonical(v) for v in node]
+    return node
+
+
 def schema_text(kind: str = "report") -> str:
-    """The schema as the committed file holds it (sorted keys, so a diff shows what changed)."""
-    return json.dumps(json_schema(kind), indent=2, sort_keys=True) + "\n"
-
-
-def validated(kind: str, data: dict[str, Any]) -> dict[str, Any]:
-    """`data` unchanged, once it fits its model (pydantic.ValidationError otherwise)."""
-    MODELS[kind].model_validate(data)
-    return data
+    """The schema as the committed file holds it (sorted keys and required lists, so a diff shows
+    what changed and the order the models list their fields in changes nothing)."""
+    return json.dumps(_canonical(json_schema(kind)), indent=2, sort_keys=True) + "\n"
 
 
 def schema_digest(kind: str = "report") -> str:

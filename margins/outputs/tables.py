@@ -15,72 +15,75 @@ the target).
 
 from __future__ import annotations
 
+from .schema import PlanReport, Thickness, Validation
+
 SUMMARY = ["structure", "wanted", "in-sample", "independent (lower bound, trials)", "certified", "margin mm³",
            "thickness min / median / max mm", "target spared mm³", "iterations"]
 LEVELS = ["structure", "level", "wanted", "in-sample", "independent (lower bound, trials)", "certified",
           "margin mm³", "thickness min / median / max mm", "iterations"]
 
 
-def _independent(v) -> str:
-    return f"{v['estimate']:.5f} ({v['lower_bound']:.5f}, {v['trials']})" if v else "-"
+def _independent(v: Validation | None) -> str:
+    return f"{v.estimate:.5f} ({v.lower_bound:.5f}, {v.trials})" if v else "-"
 
 
-def _thickness(t) -> str:
-    return f"{t['min']:.2f} / {t['median']:.2f} / {t['max']:.2f}"
+def _thickness(t: Thickness) -> str:
+    return f"{t.min:.2f} / {t.median:.2f} / {t.max:.2f}"
 
 
-def summary_rows(rep: dict) -> list[list[str]]:
+def summary_rows(rep: PlanReport) -> list[list[str]]:
     """One row per structure under SUMMARY (its strictest level)."""
-    has_target = "target" in rep
+    has_target = rep.target is not None
 
     def wanted(s):          # an inner level failed: the figures are of the last level grown
-        shown = s.get("shown_level")
-        return f"{s['preservation_target']}" + (f" (figures: {shown})" if shown not in (None, s["preservation_target"])
-                                                else "")
-    return [[s["name"], wanted(s), f"{s['preservation_estimate']:.5f}",
-             _independent(s["validation"]), "yes" if s["certified"] else "NO", f"{s['margin_volume_mm3']:.2f}",
-             _thickness(s["thickness_mm"]), f"{s['target_overlap_mm3']:.2f}" if has_target else "-",
-             f"{s['iterations']}"] for s in rep["structures"]]
+        shown = s.shown_level
+        return f"{s.preservation_target}" + (f" (figures: {shown})" if shown not in (None, s.preservation_target)
+                                             else "")
+    return [[s.name, wanted(s), f"{s.preservation_estimate:.5f}",
+             _independent(s.validation), "yes" if s.certified else "NO", f"{s.margin_volume_mm3:.2f}",
+             _thickness(s.thickness_mm), f"{s.target_overlap_mm3:.2f}" if has_target else "-",
+             f"{s.iterations}"] for s in rep.structures]
 
 
-def level_rows(rep: dict) -> list[list[str]]:
+def level_rows(rep: PlanReport) -> list[list[str]]:
     """One row per level of every structure with nested levels, under LEVELS; [] without."""
     rows = []
-    for s in rep["structures"]:
-        for lv in s.get("levels") or []:
-            if not lv.get("grown", True):
-                rows.append([s["name"], f"{lv['level']}", f"{lv['preservation_target']}", "-", "not grown (an inner "
+    for s in rep.structures:
+        for lv in s.levels or []:
+            if not lv.grown:
+                rows.append([s.name, f"{lv.level}", f"{lv.preservation_target}", "-", "not grown (an inner "
                              "level failed)", "NO", "-", "-", "-"])
                 continue
-            rows.append([s["name"], f"{lv['level']}", f"{lv['preservation_target']}", f"{lv['preservation_estimate']:.5f}",
-                         _independent(lv["validation"]), "yes" if lv["certified"] else "NO",
-                         f"{lv['margin_volume_mm3']:.2f}", _thickness(lv["thickness_mm"]), f"{lv['iterations']}"])
+            assert lv.thickness_mm is not None       # a grown level has every figure
+            rows.append([s.name, f"{lv.level}", f"{lv.preservation_target}", f"{lv.preservation_estimate:.5f}",
+                         _independent(lv.validation), "yes" if lv.certified else "NO",
+                         f"{lv.margin_volume_mm3:.2f}", _thickness(lv.thickness_mm), f"{lv.iterations}"])
     return rows
 
 
-def penalty_lines(rep: dict) -> list[str]:
+def penalty_lines(rep: PlanReport) -> list[str]:
     """Each nested structure's penalty eta, in words."""
     out = []
-    for s in rep["structures"]:
-        pen = s.get("penalty")
+    for s in rep.structures:
+        pen = s.penalty
         if not pen:
             continue
-        missing = pen.get("levels_not_grown") or []
-        out.append(f"{s['name']}: penalty eta = {pen['eta']:.4g}" + (" at least" if missing else "") +
+        missing = pen.levels_not_grown
+        out.append(f"{s.name}: penalty eta = {pen.eta:.4g}" + (" at least" if missing else "") +
                    f" (sum of weight x probability that a level is violated, weights "
-                   f"{', '.join(f'{w:g}' for w in pen['weights'])}; Haidegger 2019, eq. 25)" +
+                   f"{', '.join(f'{w:g}' for w in pen.weights)}; Haidegger 2019, eq. 25)" +
                    (f"; level {', '.join(map(str, missing))} not grown: counted at the last grown level's "
                     "estimate, which it is violated at least as often as" if missing else ""))
     return out
 
 
-def target_line(rep: dict) -> str | None:
+def target_line(rep: PlanReport) -> str | None:
     """The case's target before and after the margins, or None without a target."""
-    t = rep.get("target")
+    t = rep.target
     if t is None:
         return None
-    return (f"Target: {t['voxels_before']} voxels before the margins, {t['voxels_after']} after: "
-            f"{t['removed_mm3']:.2f} mm³ ({t['removed_voxels']} voxels) spared by the structures and margins.")
+    return (f"Target: {t.voxels_before} voxels before the margins, {t.voxels_after} after: "
+            f"{t.removed_mm3:.2f} mm³ ({t.removed_voxels} voxels) spared by the structures and margins.")
 
 
 THICKNESS_NOTE = ("Thickness: the distance to the structure of the drillable voxels that bound the margin. "
@@ -88,10 +91,9 @@ THICKNESS_NOTE = ("Thickness: the distance to the structure of the drillable vox
                   "range can be narrower: ")
 
 
-def thickness_note(rep: dict) -> str:
+def thickness_note(rep: PlanReport) -> str:
     """THICKNESS_NOTE with each structure's map range."""
-    return THICKNESS_NOTE + "; ".join(
-        f"{s['name']} {_thickness(s['thickness_map_mm'])} mm" for s in rep["structures"] if s.get("thickness_map_mm")) + "."
+    return THICKNESS_NOTE + "; ".join(f"{s.name} {_thickness(s.thickness_map_mm)} mm" for s in rep.structures) + "."
 
 
 def markdown_table(heads: list[str], rows: list[list[str]]) -> list[str]:

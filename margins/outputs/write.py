@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import json
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -13,11 +13,37 @@ from margins.io.images import write_image
 from .dicomseg_writer import dicom_seg_bytes
 from .folder import atomic_folder
 from .htmlreport import write_html_report
-from .report import build_report, markdown
+from .report import build_report, markdown, report_json
+from .schema import PlanReport
 from .viewers import write_viewer_files
 
 
-def write_outputs(plan: PlanResult, out: Path) -> dict:
+@dataclass(eq=False)
+class WrittenPlan(PlanResult):
+    """A plan whose outputs are written: the `PlanResult` itself (every field and property) with its
+    report and the folder that holds the files.
+
+    Parameters
+    ----------
+    case, settings, structures, runtime_s
+        As for `PlanResult`.
+    report : PlanReport
+        report.json's content, typed (margins.outputs.schema).
+    output : Path
+        The output folder.
+    """
+
+    report: PlanReport
+    output: Path
+
+    @classmethod
+    def of(cls, plan: PlanResult, report: PlanReport, output: Path) -> WrittenPlan:
+        written = cls(**{f.name: getattr(plan, f.name) for f in fields(plan)}, report=report, output=output)
+        written.__dict__.update({k: v for k, v in vars(plan).items() if k not in written.__dict__})  # computed maps
+        return written
+
+
+def write_outputs(plan: PlanResult, out: Path) -> WrittenPlan:
     """Write every output file of the plan into `out`, atomically (all or nothing).
 
     Parameters
@@ -29,8 +55,8 @@ def write_outputs(plan: PlanResult, out: Path) -> dict:
 
     Returns
     -------
-    dict
-        report.json's content (validated against its schema; also kept as `plan.report`).
+    WrittenPlan
+        The plan with its report (report.json's content, validated against its schema) and `out`.
     """
     case = plan.case
     grid = case.grid
@@ -39,7 +65,7 @@ def write_outputs(plan: PlanResult, out: Path) -> dict:
         seg = dicom_seg_bytes(plan, report)
     except Exception as exc:                      # highdicom's checks of a series prepare could not foresee
         seg = None
-        report["notes"].append(f"margins.seg.dcm is not written: {type(exc).__name__}: {str(exc)[:300]}")
+        report.notes.append(f"margins.seg.dcm is not written: {type(exc).__name__}: {str(exc)[:300]}")
     with atomic_folder(out) as tmp:
         for p in plan.structures:
             n = p.structure.name
@@ -55,11 +81,10 @@ def write_outputs(plan: PlanResult, out: Path) -> dict:
                         "target minus structures and margins")
             write_image(tmp / "removed_from_target.nii.gz", plan.removed.astype(np.uint8), grid,
                         "target voxels removed by the plan")
-        (tmp / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+        (tmp / "report.json").write_text(report_json(report))
         (tmp / "report.md").write_text(markdown(report))
         write_html_report(plan, report, tmp / "report.html")
         write_viewer_files(plan, tmp)
         if seg is not None:                             # the CT is a DICOM series
             (tmp / "margins.seg.dcm").write_bytes(seg)
-    plan.report = report
-    return report
+    return WrittenPlan.of(plan, report, Path(out))

@@ -14,9 +14,13 @@ import hashlib
 import json
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from margins import __version__
 from margins.io.digest import sha256_of
+
+if TYPE_CHECKING:
+    from margins.outputs.schema import PlanReport
 
 KEY_FILE = "batch_key.json"
 
@@ -79,16 +83,18 @@ def write_key(folder: Path, key: dict) -> None:
     os.replace(tmp, folder / KEY_FILE)
 
 
-def completed_report(folder: Path, key: str) -> dict | None:
-    """The report of a complete output folder whose key matches `key`, else None."""
+def completed_report(folder: Path, key: str) -> PlanReport | None:
+    """The report of a complete output folder whose key matches `key`, else None (also for a
+    report.json that is unreadable or not of the current schema: the case is planned again)."""
+    from margins.outputs.schema import PlanReport
     folder = Path(folder)
     if read_key(folder) != key:
         return None
     try:
-        rep = json.loads((folder / "report.json").read_text())
-    except (OSError, ValueError):
+        rep = PlanReport.model_validate_json((folder / "report.json").read_text())
+    except (OSError, ValueError):                 # pydantic's ValidationError is a ValueError
         return None
-    needed = ["margins.nii.gz"] + [f"margin_{s['name']}.nii.gz" for s in rep.get("structures", [])]
+    needed = ["margins.nii.gz"] + [f"margin_{s.name}.nii.gz" for s in rep.structures]
     if not all((folder / n).is_file() for n in needed):
         return None
     return rep

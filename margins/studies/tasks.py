@@ -17,8 +17,12 @@ import socket
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from margins.core.exceptions import InputError
+
+if TYPE_CHECKING:
+    from margins.outputs.schema import PlanReport
 
 DELAY_ENV = "MARGIN_BATCH_DELAY_S"      # testing aid: each task sleeps this long before it starts
 STATUSES = ("ok", "not_reached", "skipped", "error")
@@ -48,20 +52,20 @@ def one_line(text: str) -> str:
     return " ".join(str(text).split())
 
 
-def summarise(report: dict) -> dict:
+def summarise(report: PlanReport) -> dict:
     """The small per-case figures of a report (what a task sends back)."""
     structures = []
-    for s in report.get("structures", []):
-        v = s.get("validation") or {}
-        structures.append({"name": s["name"], "preservation_target": s["preservation_target"],
-                           "estimate": v.get("estimate"), "lower_bound": v.get("lower_bound"),
-                           "validation_trials": v.get("trials"), "certified": bool(s.get("certified")),
-                           "margin_voxels": s["margin_voxels"], "margin_volume_mm3": s["margin_volume_mm3"],
-                           "target_spared_mm3": s.get("target_overlap_mm3") if "target" in report else None})
-    target = report.get("target") or {}
-    return {"case": report.get("case"), "reached": bool(report.get("all_reached")),
-            "structures": structures, "target_removed_voxels": target.get("removed_voxels"),
-            "target_removed_mm3": target.get("removed_mm3"), "runtime_s": report.get("runtime_s")}
+    for s in report.structures:
+        v = s.validation
+        structures.append({"name": s.name, "preservation_target": s.preservation_target,
+                           "estimate": v and v.estimate, "lower_bound": v and v.lower_bound,
+                           "validation_trials": v and v.trials, "certified": s.certified,
+                           "margin_voxels": s.margin_voxels, "margin_volume_mm3": s.margin_volume_mm3,
+                           "target_spared_mm3": s.target_overlap_mm3 if report.target is not None else None})
+    target = report.target
+    return {"case": report.case, "reached": report.success,         # not_reached: what `plan` exits 3 for
+            "structures": structures, "target_removed_voxels": target and target.removed_voxels,
+            "target_removed_mm3": target and target.removed_mm3, "runtime_s": report.runtime_s}
 
 
 def run_task(case: str, output: str, trials: int | None = None, seed: int | None = None,

@@ -100,7 +100,7 @@ def test_the_vertebra_plans_with_the_mastoid_preset(prepared):
     margin is needed there at this resolution; the aorta's figures come from its voxels the robot
     reaches (its centre is beyond the stage travel), and its calibration is flagged."""
     result = plan_case(prepared["spine"])
-    rep = result.report
+    rep = result.report.model_dump(mode="json")
     by = {s["name"]: s for s in rep["structures"]}
     assert set(by) == {"spinal_cord", "aorta"}
     assert all(s["certified"] for s in by.values())

@@ -110,12 +110,65 @@ def test_check_reports_the_placement(tmp_path):
     at = next(i for i, line in enumerate(lines) if "structures against the fiducials" in line)
     row = next(line for line in lines[at:] if "nerve" in line)
     assert f"{np.linalg.norm(sphere - centre):.1f}" in row and f"{tre:.3f}" in row and "yes" in row
-    assert "warning: nerve lies outside" not in r.stdout
+    assert "warning" not in r.stdout
     # a structure beyond the fiducials is warned about
     far = FID + [0.0, 0.0, 30.0]
     case2 = ck.write_case(tmp_path / "far", budget=budget(), extra={"placement": {"fiducials": far.tolist()}})
     r2 = runner.invoke(app, ["check", str(case2)], env={"COLUMNS": "200"})
-    assert r2.exit_code == 0 and "warning: nerve lies outside the fiducials' convex hull" in r2.stdout, r2.stdout
+    ratio = predict_tre_rms(far, 0.3, sphere[None])[0] / (0.3 / 2)
+    assert r2.exit_code == 0 and f"warning: nerve: the predicted registration error there, " \
+        f"{ratio * 0.15:.3f} mm RMS, is {ratio:.2f}x its minimum (0.150 mm at the fiducials' centroid)" in r2.stdout, \
+        r2.stdout
+
+
+# --- the predicted TRE's growth away from the fiducials ---------------------------------------
+
+def test_the_sample_case_checks_without_a_warning():
+    """The flagship sample's screws lie on the skull's surface around the ear and its structures
+    10-25 mm deep: outside the screws' (shallow) convex hull, but within 1.5x the minimal TRE."""
+    r = runner.invoke(app, ["check", str(ck.ROOT / "sample_cases" / "temporal_bone" / "case.yaml")],
+                      env={"COLUMNS": "200"})
+    assert r.exit_code == 0 and "case is valid" in r.stdout, r.output
+    assert "warning" not in r.output.lower(), r.output
+
+
+def _tetrahedron(centre, a):
+    """A regular tetrahedron's vertices, circumradius `a`: isotropic, so the predicted TRE at a
+    distance D from its centroid is FLE/sqrt(4) sqrt(1 + D^2/a^2) in every direction."""
+    v = np.array([[1.0, 1.0, 1.0], [1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, 1.0]])
+    return np.asarray(centre) + v * a / np.sqrt(3.0)
+
+
+@pytest.mark.parametrize("with_fle", [True, False])
+def test_a_structure_far_from_clustered_fiducials_is_warned(tmp_path, with_fle):
+    from margins.case.model import load_case
+    from margins.case.placement import TRE_GROWTH_WARN, placement_report
+    sphere, a = physical(ck.CENTRE), 4.0
+    fid = _tetrahedron(sphere + [3.0 * a, 0.0, 0.0], a)           # clustered on one side, 3x their spread away
+    play = {"sources": [{"type": "gaussian", "name": "play", "sigma_mm": 0.05, "coupling": "per_point"}]}
+    case = ck.write_case(tmp_path, budget=budget() if with_fle else play,
+                         extra={"placement": {"fiducials": fid.tolist()}})
+    row = placement_report(load_case(case))["structures"][0]
+    D = row["distance_mm"]
+    assert abs(D - 3.0 * a) < 0.5 and row["tre_ratio"] == pytest.approx(np.sqrt(1.0 + D ** 2 / a ** 2), abs=1e-12)
+    assert row["tre_ratio"] > TRE_GROWTH_WARN and not row["inside_hull"]
+    tre = predict_tre_rms(fid, 0.3, np.array(row["centroid_mm"])[None])[0]
+    assert row["tre_ratio"] == pytest.approx(tre / (0.3 / np.sqrt(4)), abs=1e-12)
+    r = runner.invoke(app, ["check", str(case)], env={"COLUMNS": "200"})
+    assert r.exit_code == 0, r.output
+    warned = [line for line in r.stdout.splitlines() if line.startswith("warning:")]
+    assert len(warned) == 1 and f"is {row['tre_ratio']:.2f}x its minimum" in warned[0], r.stdout
+    assert ("3.16x" in warned[0]) and "relative to their spread" in warned[0]
+    if with_fle:
+        assert row["tre_rms_mm"] == pytest.approx(tre, abs=1e-12) and f"{tre:.3f} mm RMS" in warned[0]
+        assert "(0.150 mm at the fiducials' centroid)" in warned[0]
+    else:
+        assert row["tre_rms_mm"] is None and "no registration source gives an FLE" in warned[0]
+    # nearer than 1.5x (D < sqrt(1.25) a), no warning
+    near = ck.write_case(tmp_path / "near", budget=budget(), extra={"placement": {"fiducials": _tetrahedron(
+        sphere + [a, 0.0, 0.0], a).tolist()}})
+    r = runner.invoke(app, ["check", str(near)], env={"COLUMNS": "200"})
+    assert r.exit_code == 0 and "warning" not in r.stdout, r.stdout
 
 
 # --- the robot base pose ---------------------------------------------------------------------

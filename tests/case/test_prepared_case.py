@@ -47,7 +47,7 @@ def test_a_trajectory_prepares_its_case_with_the_burr_it_runs_with(tmp_path, mon
     hi = c.grid.index_to_physical([[20.0, 12.0, 2.0]])[0]
     report = run_trajectory(case_file, ",".join(map(str, lo)), ",".join(map(str, hi)), 1.0, output=tmp_path / "t")
     assert [s.burr_radius_mm for s in seen] == [0.0]
-    assert any("burr_radius_mm (0.4 mm) is not added" in n for n in report["notes"])
+    assert any("burr_radius_mm (0.4 mm) is not added" in n for n in report.notes)
 
 
 def test_sensitivity_prepares_its_case_with_the_trials_its_variants_run_with(tmp_path, monkeypatch):

@@ -165,7 +165,9 @@ def test_a_structure_on_the_drill_line_beyond_the_entry_is_not_preserved(tmp_pat
     r = run(case_file, "--entry", f"4,3,{SURF_K * HS}", "--target", "4,3,0.5", "--diameter", 0.6, "-o",
             tmp_path / "out", "--json")
     assert r.exit_code == 3, r.output
-    row = next(s for s in json.loads(r.stdout)["trajectory"]["structures"] if s["name"] == "vessel")
+    doc = casekit.valid_output("trajectory", tmp_path / "out" / "trajectory.json")    # a structure the line meets
+    assert json.loads(r.stdout) == doc
+    row = next(s for s in doc["trajectory"]["structures"] if s["name"] == "vessel")
     assert row["tunnel_voxels_inside"] == 0 and row["shaft_voxels_inside"] > 0 and row["passed"] is False
     case = load_case(case_file)
     blocked = case.structures[-1].mask
@@ -210,6 +212,7 @@ def test_the_search_finds_the_entry_above_the_target_and_certifies_it_on_fresh_t
             "--search", 0.6, "--step", 0.1, "--finalists", 4, "-o", tmp_path / "out", "--json")
     assert r.exit_code == 0, r.output
     rep = json.loads(r.stdout)
+    assert casekit.valid_output("trajectory", tmp_path / "out" / "trajectory.json") == rep    # with the search's parts
     sr, best = rep["search"], rep["trajectory"]
     assert sr["rank_stream"] == RANK_STREAM != rep["stream"] == STREAM and sr["rank_trials"] == 1500
     assert sr["candidates"] > 50 and len(sr["finalists_ranked"]) == 4

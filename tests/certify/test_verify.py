@@ -47,7 +47,9 @@ def test_uniform_margin_around_a_sphere_hits_the_chi_square_form_and_a_brute_for
     case_file, S, plan = sphere_case(tmp_path)
     r = run(case_file, "--plan", tmp_path / "plan.nii.gz", "-o", tmp_path / "out", "--json")
     assert r.exit_code == 0, r.output
-    row = json.loads(r.stdout)["structures"][0]
+    rep = casekit.valid_output("verify", tmp_path / "out" / "verify.json")
+    assert json.loads(r.stdout) == rep
+    row = rep["structures"][0]
     n = row["trials"]
     # independent: the same trials' shared shifts, every plan voxel displaced, nearest-cell test
     case = load_case(case_file)
@@ -77,7 +79,7 @@ def test_a_plan_through_the_structure_preserves_it_never_and_exits_3(tmp_path):
     case_file, S, plan = sphere_case(tmp_path, plan_margin_mm=-1.0, trials=600)   # everything, the ball too
     r = run(case_file, "--plan", tmp_path / "plan.nii.gz", "-o", tmp_path / "out")
     assert r.exit_code == 3, r.output
-    rep = json.loads((tmp_path / "out" / "verify.json").read_text())["structures"][0]
+    rep = casekit.valid_output("verify", tmp_path / "out" / "verify.json")["structures"][0]    # the inside variant
     assert rep["estimate"] == 0.0 and rep["lower_bound"] == 0.0 and rep["passed"] is False
     assert rep["plan_voxels_inside"] == int(S.sum()) and rep["closest_mm"] == 0.0
     assert "NOT preserved" in r.stdout

@@ -520,8 +520,9 @@ def test_report_hashes_a_separate_budget_and_mask_files(tmp_path):
 
 
 def build_report_of(case: Path) -> dict:
-    from margins.outputs.report import build_report
-    return build_report(run_plan(load_case(case)))
+    """report.json's content as a script reads it."""
+    from margins.outputs.report import build_report, report_json
+    return json.loads(report_json(build_report(run_plan(load_case(case)))))
 
 
 FIDUCIALS_CSV = "x,y,z,name\n0,0,0,a\n30,0,0,b\n0,30,0,c\n0,0,30,d\n"

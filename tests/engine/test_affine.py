@@ -8,9 +8,8 @@ import pytest
 
 from margins.case.model import load_case
 from margins.engine.affine import TOL, AffineShared
-from margins.engine.growth import structure_reach
 from margins.engine.plan import error_model
-from margins.engine.region import make_crop
+from margins.engine.region import make_crop, structure_reach
 from margins.engine.trial import TrialModel
 from tests import casekit
 

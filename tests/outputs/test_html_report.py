@@ -34,7 +34,7 @@ def rendered(tmp_path_factory):
                           {"type": "uniform", "name": "jitter", "half_width_mm": 0.05, "coupling": "per_point"}]}
     plan = run_plan(load_case(ck.write_case(folder, structures=structures, budget=budget, target=False)))
     out = folder / "out"
-    report = write_outputs(plan, out)
+    report = write_outputs(plan, out).report.model_dump(mode="json")      # as a script reads report.json
     return plan, report, (out / "report.html").read_text(encoding="utf-8")
 
 

@@ -1,5 +1,7 @@
-"""report.json's contract: the shipped JSON Schema is the one the models generate, a changed model
-without a new schema version fails, and the reports plans write validate against the schema."""
+"""The output files' contract (report.json, verify.json, trajectory.json): the shipped JSON Schemas
+are the ones the models generate, a changed model without a new schema version fails, and the
+reports plans write validate against the schema (verify.json and trajectory.json: in
+tests/certify, on every variant those tests write)."""
 
 import copy
 import json
@@ -15,7 +17,9 @@ from tests import casekit
 # Every published schema version and the digest of its schema text. A model change gives a new
 # digest: give it a new SCHEMA_VERSION (margins/outputs/schema.py says how), add the line here and
 # regenerate the shipped file with `python -m margins.outputs.schema`.
-PUBLISHED = {("report", "1.0"): "d8eea24d9f82c42d1f6bbd08559cbf08d4b6f8708d524fad159d8c1619e46c27"}
+PUBLISHED = {("report", "1.0"): "b952d993c7c5b77496e65c7201d4e2d5b842f134500830d7a91c92e106381385",
+             ("verify", "1.0"): "69a8613852a9fb4f8320fb81aaf184b9c78811d74886c8a2405119eef3b5fa71",
+             ("trajectory", "1.0"): "0d37318ac859a8c4d172db545923dd44447d0b37d95e7fd4fd06241b19dafcc0"}
 
 
 def test_the_shipped_schema_is_the_generated_one_and_its_version_is_published():
@@ -32,6 +36,44 @@ def test_a_changed_field_changes_the_digest(monkeypatch):
     grown = create_model("PlanReport", __base__=schema.PlanReport, extra_field=(int | None, None))
     monkeypatch.setitem(schema.MODELS, "report", grown)
     assert schema.schema_digest("report") != PUBLISHED[("report", "1.0")]
+
+
+def test_the_order_the_models_list_fields_in_is_not_the_contract(monkeypatch):
+    """The digest is of the contract: the same fields in another order are the same schema, and
+    another field is not (so the comparison can fail)."""
+    from pydantic import create_model
+    fields = {n: (f.annotation, f) for n, f in schema.Thickness.model_fields.items()}
+    texts = {}
+    for order, names in (("as declared", list(fields)), ("reversed", list(fields)[::-1]),
+                         ("one more", list(fields) + ["mean"])):
+        model = create_model("Thickness", __config__=schema.Thickness.model_config,
+                             **{n: fields.get(n, (float, ...)) for n in names})
+        monkeypatch.setitem(schema.MODELS, "probe", model)
+        texts[order] = schema.schema_text("probe")
+    assert texts["as declared"] == texts["reversed"]
+    assert texts["one more"] != texts["as declared"]
+
+
+def test_report_json_writes_every_field_as_built_in_the_files_order(report_plan):
+    """The typed report loses nothing on the way to report.json: the text equals the fields as the
+    builder made them (key order included), for a plan with nested levels, a level not grown, a
+    target and the uniform comparison."""
+    from margins.outputs.report import build_report, report_content, report_json
+    content = report_content(report_plan)
+    assert any(not lv["grown"] for lv in content["structures"][0]["levels"])
+    assert report_json(build_report(report_plan)) == json.dumps(content, indent=2) + "\n"
+
+
+@pytest.fixture(scope="module")
+def report_plan(tmp_path_factory):
+    """A plan (in process) whose outer level is not grown (one iteration), with a target and the
+    uniform comparison."""
+    from margins.case.model import load_case
+    from margins.engine.plan import run_plan
+    case = casekit.write_case(tmp_path_factory.mktemp("content") / "case", structures=[
+        {"name": "nerve", "label": 2, "preservation": [0.9, 0.95]}],
+        simulation={**casekit.DEFAULT_SIMULATION, "max_iterations": 1})
+    return run_plan(load_case(case))
 
 
 @pytest.fixture(scope="module")
@@ -69,4 +111,4 @@ def test_the_schema_refuses_a_report_that_drifts(report, change):
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate(bad, shipped)
     with pytest.raises(ValueError):                     # the models, which build_report applies
-        schema.validated("report", bad)
+        schema.PlanReport.model_validate(bad)

@@ -237,7 +237,7 @@ def test_resume_skips_complete_and_replans_partial(tmp_path):
     (root / "c2" / "margins.nii.gz").rename(root / "c2" / "kept.nii.gz")   # incomplete under a good key
     assert resume.completed_report(root / "c2", key) is None
     (root / "c2" / "kept.nii.gz").rename(root / "c2" / "margins.nii.gz")
-    assert resume.completed_report(root / "c2", key)["case"] == "c2"
+    assert resume.completed_report(root / "c2", key).case == "c2"
     assert resume.completed_report(root / "c2", "0" * 64) is None
 
     # --redo forces; changed settings or inputs are replanned, the rest skipped
