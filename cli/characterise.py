@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import typer
 from rich.markup import escape
-from rich.table import Table
 
 from margins.core.exceptions import InputError
 
+from . import tables
 from .console import err, guarded, out
 
 
@@ -34,10 +34,12 @@ def tre(
     map_output: Path = typer.Option(Path("tre_map.nii.gz"), "--map-output", help="File of --map."),
 ):
     """Predicted RMS target registration error (Fitzpatrick, West and Maurer 1998) at target points."""
-    from margins.characterise.tre import tre_report, write_tre_map
+    from margins.characterise.tre import check_map_output, tre_report, write_tre_map
     if not np.isfinite(fle_rms):
         raise typer.BadParameter("must be a finite number of mm", param_hint="--fle-rms")
     with guarded():
+        if map_case is not None:
+            check_map_output(map_output)          # before any work
         rep = tre_report(fiducials, fle_rms, targets, simulate, seed)
         if map_case is not None:
             write_tre_map(map_case, fiducials, fle_rms, map_output)
@@ -46,18 +48,15 @@ def tre(
     if as_json:
         typer.echo(json.dumps(rep, indent=2))
         return
-    table = Table(title=f"RMS TRE: {rep['fiducials']} fiducials, FLE {_num(fle_rms)} mm, "
-                        f"expected FRE {_num(rep['fre_rms_expected_mm'])} mm")
-    for col in ("target", "x mm", "y mm", "z mm", "TRE rms mm"):
-        table.add_column(col, justify="left" if col == "target" else "right")
-    if simulate:
-        table.add_column(f"simulated ({simulate})", justify="right")
+    rows = []
     for t in rep["targets"]:
-        row = [t["name"], *(f"{v:.2f}" for v in t["point_mm"]), _num(t["tre_rms_mm"])]
+        rows.append([t["name"], *(f"{v:.2f}" for v in t["point_mm"]), _num(t["tre_rms_mm"])])
         if simulate:
-            row.append(_num(t["tre_rms_simulated_mm"]))
-        table.add_row(*row)
-    out.print(table)
+            rows[-1].append(_num(t["tre_rms_simulated_mm"]))
+    tables.show(out, f"RMS TRE: {rep['fiducials']} fiducials, FLE {_num(fle_rms)} mm, "
+                     f"expected FRE {_num(rep['fre_rms_expected_mm'])} mm",
+                [tables.name("target"), "x mm", "y mm", "z mm", "TRE rms mm",
+                 *([f"simulated ({simulate})"] if simulate else [])], rows)
 
 
 def scanner(
@@ -78,20 +77,14 @@ def scanner(
     if as_json:
         typer.echo(json.dumps(rep, indent=2))
         return
-    t = Table(title=f"Scanner fidelity: {len(scans)} scan(s), {len(x)} spheres")
-    for col in ("scan", "p_d %", "FRE rms mm (rectified)"):
-        t.add_column(col, justify="left" if col == "scan" else "right")
-    for p, s in zip(scans, rep["scans"], strict=True):
-        t.add_row(str(p), f"{100 * s['p_d']:.4f}", _num(s["fre_rms_mm"]))
-    out.print(t)
+    tables.show(out, f"Scanner fidelity: {len(scans)} scan(s), {len(x)} spheres",
+                [tables.name("scan"), "p_d %", "FRE rms mm (rectified)"],
+                [[str(p), f"{100 * s['p_d']:.4f}", _num(s["fre_rms_mm"])] for p, s in zip(scans, rep["scans"], strict=True)])
     spread = rep["A_std"] is not None
-    m = Table(title="characteristic A_c (mean) +- entrywise std" if spread else
-              "characteristic A_c (one scan: no spread)")
-    for j in range(3):
-        m.add_column(f"col {j + 1}", justify="right")
-    for i, a_row in enumerate(rep["characteristic_A"]):
-        m.add_row(*(f"{a:.6f}" + (f" +- {rep['A_std'][i][j]:.6f}" if spread else "") for j, a in enumerate(a_row)))
-    out.print(m)
+    tables.show(out, "characteristic A_c (mean) +- entrywise std" if spread else
+                "characteristic A_c (one scan: no spread)", ["row", *(f"col {j + 1}" for j in range(3))],
+                [[str(i + 1), *(f"{a:.6f}" + (f" +- {rep['A_std'][i][j]:.6f}" if spread else "") for j, a in enumerate(a_row))]
+                 for i, a_row in enumerate(rep["characteristic_A"])])
     std = "-" if rep["p_d_std"] is None else f"{100 * rep['p_d_std']:.4f} %"
     out.print(f"p_d mean {100 * rep['p_d_mean']:.4f} %, std {std}; FLE {rep['fle_rms_mm']:.4f} mm RMS")
     if budget_out is not None:
@@ -141,11 +134,8 @@ def fiducials(
     if as_json:
         typer.echo(json.dumps(doc, indent=2))
         return
-    t = Table(title=f"{len(names)} fiducial(s), label {label} of {labels}")
-    for col in ("name", "x mm", "y mm", "z mm", "voxels"):
-        t.add_column(col, justify="left" if col == "name" else "right")
-    for n, p, s in zip(names, pts, sizes, strict=True):
-        t.add_row(n, *(f"{v:.3f}" for v in p), str(s))
-    out.print(t)
+    tables.show(out, f"{len(names)} fiducial(s), label {label} of {labels}",
+                [tables.name("name"), "x mm", "y mm", "z mm", "voxels"],
+                [[n, *(f"{v:.3f}" for v in p), str(s)] for n, p, s in zip(names, pts, sizes, strict=True)])
     if output is not None:
         out.print(f"written: {output}")

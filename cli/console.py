@@ -7,6 +7,7 @@ SIGINT into 130 and SIGTERM into 143 (nothing partial is left: outputs are writt
 from __future__ import annotations
 
 import importlib
+import os
 import signal
 import sys
 from contextlib import contextmanager
@@ -17,8 +18,9 @@ from rich.markup import escape
 
 from margins.core.exceptions import InputError, Interrupted
 
-# Piped output (logs, batch scripts) gets a fixed readable width instead of rich's 80 columns.
-out = Console(highlight=False, width=None if sys.stdout.isatty() else 140)
+# Piped output (logs, batch scripts) gets a fixed readable width instead of rich's 80 columns,
+# unless COLUMNS gives one (as a terminal's width does; the tables fit either: cli.tables).
+out = Console(highlight=False, width=None if sys.stdout.isatty() or os.environ.get("COLUMNS", "").isdigit() else 140)
 err = Console(stderr=True, highlight=False, soft_wrap=True)
 
 

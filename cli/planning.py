@@ -35,6 +35,7 @@ def plan(case: Path = CASE,
     Structures grow independently: --jobs or --scheduler spread them over processes or a Dask
     cluster with the very same result."""
     from margins.engine.distribute import parse_scheduler
+    from margins.engine.memory import kernels_compiled
     from margins.service import plan_case, prepare
     with guarded():
         parse_scheduler(scheduler)                      # a bad local:N is refused before any work
@@ -44,7 +45,8 @@ def plan(case: Path = CASE,
         for note in printed:
             if not quiet:
                 err.print(f"note: {escape(note)}")
-        with views.progress(out, quiet, len(c.structures), jobs == 1 and not scheduler, jobs) as tick:
+        with views.progress(out, quiet, len(c.structures), jobs == 1 and not scheduler, jobs,
+                            c.settings.compare_uniform, not kernels_compiled(c.settings.method)) as tick:
             report = plan_case(c, progress=tick, workers=jobs, scheduler=scheduler).report
         if not quiet:
             for note in report.notes:               # what planning found (a structure at an image face)
@@ -84,8 +86,9 @@ def verify(case: Path = CASE,
            plan_label: int | None = typer.Option(None, "--plan-label", min=1,
                                                     help="The plan as a label of the case's label map."),
            uniform_mm: float | None = typer.Option(None, "--uniform-margin", metavar="MM",
-                                                         help="The plan: the case's target trimmed by a uniform "
-                                                              "margin of MM mm around every structure."),
+                                                         help="The plan: the case's target (without one: every "
+                                                              "voxel within the structures' error reach) trimmed by "
+                                                              "a uniform margin of MM mm around every structure."),
            output: Path | None = typer.Option(None, "--output", "-o",
                                                  help="Output folder (default: <case output>-verify)."),
            seed: int | None = SEED,
@@ -96,7 +99,8 @@ def verify(case: Path = CASE,
     and a risk map per structure. Exit 0 when every structure passes, 3 when one does not."""
     from margins.certify.verify import verify_plan
     with guarded():
-        report = verify_plan(case, plan_file, plan_label, output, {"seed": seed}, force, uniform_mm)
+        report = verify_plan(case, plan_file, plan_label, output, {"seed": seed}, force, uniform_mm,
+                             None if as_json else lambda name, i, n: err.print(f"verifying {name} ({i}/{n})"))
     finish(report, as_json, views.verify_table)
 
 

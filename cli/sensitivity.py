@@ -8,8 +8,8 @@ from pathlib import Path
 
 import typer
 from rich.markup import escape
-from rich.table import Table
 
+from . import tables
 from .console import err, guarded, out
 from .options import CASE, FORCE, SEED
 
@@ -18,27 +18,20 @@ def _tables(result: dict) -> None:
     from margins.studies.sensitivity import ranked_rows
     structures = [r["structure"] for r in result["variants"][0]["structures"]]
     for s in structures:
-        t = Table(title=f"{escape(s)}: margin per error budget (dominant here: "
-                        f"{escape(result['dominant_per_structure'][s])})",
-                  caption="max thick: largest margin thickness, mm; LB: certification lower bound")
-        t.add_column("budget", no_wrap=True)
-        for col in ("margin mm³", "Δ mm³", "max thick", "ok", "LB"):
-            t.add_column(col, justify="right", no_wrap=True)
-        for r in ranked_rows(result, s):
-            t.add_row(escape(r["variant"]), f"{r['margin_volume_mm3']:.2f}", f"{r['change_mm3']:+.2f}",
-                      f"{r['thickness_max_mm']:.2f}",
-                      "yes" if r["certified"] else "[bold red]NO[/]",
-                      "-" if r["lower_bound"] is None else f"{r['lower_bound']:.4f}")
-        out.print(t)
-    t = Table(title="error sources ranked by effect (total over structures)")
-    for col in ("#", "source", "type", "scale", "drop if removed mm³", "share", "alone mm³"):
-        t.add_column(col, justify="left" if col in ("source", "type") else "right",
-                     no_wrap=col not in ("drop if removed mm³", "alone mm³"))
+        tables.show(out, f"{s}: margin per error budget (dominant here: {result['dominant_per_structure'][s]})",
+                    [tables.name("budget"), "margin mm³", "Δ mm³", "max thick", "ok", "LB"],
+                    [[r["variant"], f"{r['margin_volume_mm3']:.2f}", f"{r['change_mm3']:+.2f}",
+                      f"{r['thickness_max_mm']:.2f}", tables.verdict(r["certified"]),
+                      "-" if r["lower_bound"] is None else f"{r['lower_bound']:.4f}"] for r in ranked_rows(result, s)],
+                    caption="max thick: largest margin thickness, mm; LB: certification lower bound")
+    rows = []
     for r in result["effects"]:
         share = "-" if r["drop_when_removed_share"] is None else f"{100 * r['drop_when_removed_share']:.0f} %"
-        t.add_row(str(r["rank"]), escape(r["source"]), escape(r["type"]), f"{r['scale']:g}",
-                  f"{r['drop_when_removed_mm3']:.2f}", share, f"{r['alone_margin_mm3']:.2f}")
-    out.print(t)
+        rows.append([str(r["rank"]), r["source"], r["type"], f"{r['scale']:g}", f"{r['drop_when_removed_mm3']:.2f}",
+                     share, f"{r['alone_margin_mm3']:.2f}"])
+    tables.show(out, "error sources ranked by effect (total over structures)",
+                ["#", tables.name("source"), tables.name("type"), "scale", "drop if removed mm³", "share",
+                 "alone mm³"], rows)
 
 
 def sensitivity(case: Path = CASE,

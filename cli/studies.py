@@ -10,51 +10,46 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-from rich import box
 from rich.markup import escape
-from rich.table import Table
+from rich.text import Text
 
+from . import tables
 from .console import err, guarded, out
 from .options import SCHEDULER, SEED, TRIALS
 
 RESUME = "finished cases keep their complete outputs; run the same command to resume"
 
-STATUS_STYLE = {"ok": "[green]ok[/]", "skipped": "[cyan]skipped[/]", "not_reached": "[bold red]not_reached[/]",
-                "error": "[bold red]error[/]"}
+STATUS_STYLE = {"ok": Text("ok", style="green"), "skipped": Text("skipped", style="cyan"),
+                "not_reached": Text("not_reached", style="bold red"), "error": Text("error", style="bold red")}
 
 
 def _f(v, fmt: str) -> str:
     return "-" if v is None else format(v, fmt)
 
 
-def results_table(title: str, rows: list[dict], params: list[str] | None = None) -> Table:
-    t = Table(title=title, box=box.SIMPLE_HEAD, pad_edge=False, collapse_padding=True)
-    first = [str(r["index"] if params is not None else r["case"]) for r in rows]
-    t.add_column("#" if params is not None else "case", no_wrap=True,
-                 min_width=min(24, max([len(x) for x in first] + [2])))
+def results_table(title: str, rows: list[dict], params: list[str] | None = None) -> None:
+    """The cases' (or the variants', numbered, with their parameters') rows, compact (cli.tables)."""
     short = [p.rsplit(".", 1)[-1] for p in params or []]
-    for p, h in zip(params or [], short, strict=True):
-        t.add_column(escape(h if short.count(h) == 1 else p), justify="right", overflow="fold",
-                     min_width=min(12, max([len(str(r.get(p, ""))) for r in rows] + [3])))
-    t.add_column("status", no_wrap=True, min_width=max(len(r["status"]) for r in rows) if rows else 6)
-    t.add_column("structure", no_wrap=True, min_width=min(16, max([len(r.get("structure") or "-") for r in rows] + [5])))
-    for col in ("estimate", "lower\nbound", "ok", "margin\nmm³", "target\nspared mm³", "run\ns"):
-        t.add_column(col, justify="right", no_wrap=True)
+    cols: list[tables.Col | str] = [
+        tables.figure("#") if params is not None else tables.name("case"),
+        *[tables.figure(h if short.count(h) == 1 else p, p) for p, h in zip(params or [], short, strict=True)],
+        tables.name("status"), tables.name("structure"), "estimate", "lower bound", "ok", "margin mm³",
+        "target spared mm³", "run s"]
+    cells: list[list[tables.Cell]] = []
     for r in rows:
         cert = r.get("certified")
-        cells = [escape(str(r["index"] if params is not None else r["case"])), *[escape(str(r.get(p, ""))) for p in params or []],
-                 STATUS_STYLE.get(r["status"], r["status"]), escape(r.get("structure") or "-"),
-                 _f(r.get("validation_estimate"), ".5f"), _f(r.get("lower_bound"), ".5f"),
-                 "-" if cert is None else ("[green]yes[/]" if cert else "[bold red]NO[/]"),
-                 _f(r.get("margin_volume_mm3"), ".2f"), _f(r.get("target_spared_mm3"), ".2f"),
-                 _f(r.get("runtime_s"), ".1f")]
-        t.add_row(*cells)
-    return t
+        cells.append([str(r["index"] if params is not None else r["case"]), *[str(r.get(p, "")) for p in params or []],
+                      STATUS_STYLE.get(r["status"], r["status"]), r.get("structure") or "-",
+                      _f(r.get("validation_estimate"), ".5f"), _f(r.get("lower_bound"), ".5f"),
+                      "-" if cert is None else tables.verdict(cert),
+                      _f(r.get("margin_volume_mm3"), ".2f"), _f(r.get("target_spared_mm3"), ".2f"),
+                      _f(r.get("runtime_s"), ".1f")])
+    tables.show(out, title, cols, cells, compact=True)
 
 
 def print_results(title: str, rows: list[dict], params: list[str] | None = None) -> None:
     """The table, then each failed case's one-line message (the table's `message` column in CSV)."""
-    out.print(results_table(title, rows, params))
+    results_table(title, rows, params)
     seen = set()
     for r in rows:
         name = str(r["index"] if params is not None else r["case"])

@@ -45,9 +45,15 @@ def trajectory(case: Path = CASE,
     maps. Exit 0 when the (chosen) trajectory preserves every structure as wanted, 3 when it does not."""
     from margins.certify.trajectory import run_trajectory
 
-    def progress(i, n):
-        if not as_json and (i == n or i % 25 == 0):
+    def progress(stage, i, n):
+        if as_json:
+            return
+        if stage == "ranked" and (i == n or i % 25 == 0):
             err.print(f"ranked {i}/{n} entries")
+        elif stage == "comparing":
+            err.print(f"comparing finalist {i}/{n} on fresh trials")
+        elif stage == "certifying":
+            err.print("certifying the trajectory on trials of its own")
     with guarded():
         report = run_trajectory(case, entry, target, diameter, points_file, search_mm, step_mm, finalists, bone_hu,
                                 output, {"trials": trials, "seed": seed}, force, progress)

@@ -10,75 +10,112 @@ from typing import TYPE_CHECKING
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-from rich.table import Table
+
+from . import tables
 
 if TYPE_CHECKING:
     from margins.outputs.schema import PlanReport, TrajectoryReport, VerifyReport
 
 
+class _Ticks:
+    """What `progress` yields: called every iteration, `stage(...)` at every stage (the engine's
+    Growth.stage; name None: the case is writing its outputs)."""
+
+    def __init__(self, prog, eta, n_structures: int, compiling: bool):
+        from .eta import say
+        self.prog, self.eta, self.n, self.say = prog, eta, n_structures, say
+        self.tasks: dict[str, object] = {}
+        waiting = ("compiling the engine's kernels (numba, first run only: minutes)" if compiling else
+                   "preparing the first structure")
+        self.case = prog.add_task("case", total=n_structures, status=waiting, left="")
+
+    def _task(self, name: str):
+        if name not in self.tasks:
+            self.tasks[name] = self.prog.add_task(name, total=1.0, status="", left="")
+        return self.tasks[name]
+
+    def _show_case(self, case_left, status: str | None = None) -> None:
+        for other, t in self.tasks.items():
+            if other in self.eta.finished:
+                self.prog.update(t, completed=1.0, left="done", status="done")
+        done = len(self.eta.finished)
+        self.prog.update(self.case, completed=done, left=self.say(case_left),
+                         status=status or f"{done} of {self.n} structures done")
+
+    def __call__(self, name, iteration, preservation, level):
+        task = self._task(name)
+        left, case_left = self.eta.update(name, preservation, level)
+        self.prog.update(task, completed=min(1.0, max(0.0, preservation / level)), left=self.say(left),
+                         status=f"iteration {iteration}: {preservation:.5f} of {level}")
+        self._show_case(case_left)
+
+    def stage(self, name, what, work=0.0):
+        left, case_left = self.eta.staged(name, what, work)
+        if name is None:                                    # the case: its outputs
+            self._show_case(case_left, "writing the outputs")
+            return
+        task = self._task(name)
+        if what == "certifying":
+            self.prog.update(task, left=self.say(left), status="certifying on fresh trials")
+        elif what == "comparing":
+            self.prog.update(task, left=self.say(left), status="comparing with uniform margins")
+        elif what == "done":
+            self.prog.update(task, completed=1.0, left="done", status="done")
+        self._show_case(case_left)
+
+
 @contextmanager
-def progress(console: Console, quiet: bool, n_structures: int = 1, sequential: bool = True, workers: int = 1):
-    """Yield tick(name, iteration, preservation, level); shows one line per structure with the time
-    it has taken and about how long it has left, and a line for the whole case
-    (cli.eta)."""
+def progress(console: Console, quiet: bool, n_structures: int = 1, sequential: bool = True, workers: int = 1,
+             compare: bool = True, compiling: bool = False):
+    """Yield the ticks (`_Ticks`): one line per structure with its stage, the time it has taken
+    and about how long it has left (every stage counted: cli.eta), and a line for the whole case;
+    `compiling`: say that the first run compiles the kernels until the first tick. Figures are
+    never cut: the status column wraps."""
     if quiet:
         yield None
         return
-    from .eta import CaseEta, say
-    eta = CaseEta(n_structures, sequential, workers=workers)
-    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[status]}"),
-                  TimeElapsedColumn(), TextColumn("{task.fields[left]}"), console=console, transient=False) as prog:
-        case = prog.add_task("case", total=n_structures, status=f"0 of {n_structures} structures done", left="")
-        tasks = {}
+    from rich.table import Column
 
-        def tick(name, iteration, preservation, level):
-            if name not in tasks:
-                tasks[name] = prog.add_task(name, total=1.0, status="", left="")
-            left, case_left = eta.update(name, preservation, level)
-            for other, t in tasks.items():
-                if other in eta.finished:
-                    prog.update(t, completed=1.0, left="done")
-            prog.update(tasks[name], completed=min(1.0, max(0.0, preservation / level)), left=say(left),
-                        status=f"iteration {iteration}: preservation {preservation:.5f} / {level}")
-            prog.update(case, completed=len(eta.finished), left=say(case_left),
-                        status=f"{len(eta.finished)} of {n_structures} structures done")
-        yield tick
-        for name in tasks:
+    from .eta import CaseEta
+    eta = CaseEta(n_structures, sequential, workers=workers, compare=compare)
+    with Progress(TextColumn("{task.description}", table_column=Column(no_wrap=True)), BarColumn(bar_width=12),
+                  TimeElapsedColumn(table_column=Column(no_wrap=True)),
+                  TextColumn("{task.fields[left]}", table_column=Column(no_wrap=True)),
+                  TextColumn("{task.fields[status]}", table_column=Column(overflow="fold")),
+                  console=console, transient=False) as prog:
+        ticks = _Ticks(prog, eta, n_structures, compiling)
+        yield ticks
+        for name, task in ticks.tasks.items():
             eta.done(name)
-            prog.update(tasks[name], completed=1.0, left="done")
-        prog.update(case, completed=n_structures, left="done", status=f"{n_structures} of {n_structures} "
+            prog.update(task, completed=1.0, left="done", status="done")
+        prog.update(ticks.case, completed=n_structures, left="done", status=f"{n_structures} of {n_structures} "
                     "structures done")
 
 
+# The plan summary's headings in the terminal, shorter than report.md's and report.html's
+# (margins.outputs.tables) so that a real case's summary fits 120 columns; the stacked layout,
+# a line per figure, keeps theirs.
+TERMINAL_HEADS = {"in-sample": "in sample", "certified": "ok", "iterations": "iter."}
+
+
 def figure_table(console: Console, title: str, heads: list[str], rows: list[list[str]]) -> None:
-    """A table whose figures are never cut: side by side when it fits the console, else one
-    stacked block per row (heading: value)."""
-    widths = [max([len(w) for w in heads[i].split()] + [len(r[i]) for r in rows]) for i in range(len(heads))]
-    if sum(w + 3 for w in widths) + 1 <= console.width:
-        t = Table(title=title)
-        for i, (h, w) in enumerate(zip(heads, widths, strict=True)):
-            t.add_column(h, justify="left" if i == 0 else "right", overflow="fold", width=w)
-        for r in rows:
-            t.add_row(*[escape(c) if c != "NO" else "[bold red]NO[/]" for c in r])
-        console.print(t)
-        return
-    console.print(f"[bold]{title}[/]")
-    for r in rows:
-        console.print(f"[bold]{escape(r[0])}[/]")
-        for h, c in zip(heads[1:], r[1:], strict=True):
-            console.print(f"  {escape(h)}: " + ("[bold red]NO[/]" if c == "NO" else escape(c)), soft_wrap=True)
+    """A table of margins.outputs.tables (its first column the structure's name, the rest figures)
+    in the terminal's shorter headings; its `NO` in bold red."""
+    cols = [tables.name(heads[0])] + [tables.figure(TERMINAL_HEADS.get(h, h), h) for h in heads[1:]]
+    tables.show(console, title, cols, [[tables.marked(c) for c in r] for r in rows])
 
 
 def summary(console: Console, report: PlanReport, out: Path) -> None:
-    from margins.outputs import tables
-    figure_table(console, f"margin plan: {escape(report.case)}", tables.SUMMARY, tables.summary_rows(report))
-    console.print(escape(tables.thickness_note(report)), soft_wrap=True)
-    if tables.target_line(report):
-        console.print(escape(tables.target_line(report)), soft_wrap=True)
-    if tables.level_rows(report):
-        figure_table(console, "nested levels", tables.LEVELS, tables.level_rows(report))
-        for line in tables.penalty_lines(report):
-            console.print(escape(line), soft_wrap=True)
+    from margins.outputs import tables as lib
+    figure_table(console, f"margin plan: {report.case}", lib.SUMMARY, lib.summary_rows(report))
+    console.print(escape(lib.thickness_note(report)))
+    target = lib.target_line(report)
+    if target:
+        console.print(escape(target))
+    if lib.level_rows(report):
+        figure_table(console, "nested levels", lib.LEVELS, lib.level_rows(report))
+        for line in lib.penalty_lines(report):
+            console.print(escape(line))
     for s in report.structures:
         u = s.uniform_margin
         if u and not u.same_preservation:
@@ -99,9 +136,18 @@ def summary(console: Console, report: PlanReport, out: Path) -> None:
     console.print(f"outputs: {escape(str(out))}  ({report.runtime_s:.1f} s)", soft_wrap=True)
     image = report.inputs.get("image")
     ct = image.path if image else "ct"
-    console.print(escape(f"open: itksnap -g {ct} -s {out / 'margins.nii.gz'}"), soft_wrap=True)
+    series = Path(ct).is_dir()           # a DICOM series: the viewers take one of its files
+    if series:
+        import SimpleITK as sitk
+        ct = next(iter(sitk.ImageSeriesReader.GetGDCMSeriesFileNames(ct)), ct)
+    console.print(escape(f"open: itksnap -g {ct} -s {out / 'margins.nii.gz'} -l {out / 'margins.itksnap.txt'}"),
+                  soft_wrap=True)
     console.print(escape(f"  or: Slicer --python-code \"slicer.util.loadVolume(r'{ct}'); "
-                         f"slicer.util.loadLabelVolume(r'{out / 'margins.nii.gz'}')\""), soft_wrap=True)
+                         f"slicer.util.loadSegmentation(r'{out / 'plan.seg.nrrd'}')\""), soft_wrap=True)
+    if series:
+        seg = f" and {out / 'margins.seg.dcm'}" if (out / "margins.seg.dcm").exists() else ""
+        console.print(escape(f"  or: 3D Slicer reads a DICOM series best through its DICOM module: import "
+                             f"{image.path if image else ct}{seg} there"), soft_wrap=True)
 
 
 def check_summary(console: Console, case, work: dict, mem: dict, place: dict | None) -> None:
@@ -110,24 +156,17 @@ def check_summary(console: Console, case, work: dict, mem: dict, place: dict | N
     console.print(f"[bold]CT grid[/] {g.describe()}")
     for n in case.notes:
         console.print(f"note: {escape(n)}", soft_wrap=True)
-    t = Table(title="structures")
-    for col in ("structure", "label", "voxels", "mm³", "preservation", "first shell voxels",
-                "validation trials"):
-        t.add_column(col)
-    for s in case.structures:
-        w = work[s.name]
-        t.add_row(s.name, str(s.label), str(s.voxels), f"{s.voxels * g.voxel_volume_mm3:.2f}",
-                  str(s.strictest), str(w["first_shell_voxels"]), str(w["validation_trials"]))
-    console.print(t)
+    tables.show(console, "structures", [tables.name("structure"), "label", "voxels", "mm³", "preservation",
+                                        "first shell voxels", "validation trials"],
+                [[s.name, str(s.label), str(s.voxels), f"{s.voxels * g.voxel_volume_mm3:.2f}", str(s.strictest),
+                  str(work[s.name]["first_shell_voxels"]), str(work[s.name]["validation_trials"])]
+                 for s in case.structures])
     if case.target is not None:
         console.print(f"[bold]target[/] {int(case.target.sum())} voxels "
                       f"({case.target.sum() * g.voxel_volume_mm3:.2f} mm³)")
-    b = Table(title=f"error budget ({case.budget.source_file})")
-    for col in ("source", "type", "coupling", "detail"):
-        b.add_column(col)
-    for row in case.budget.describe():
-        b.add_row(row["name"], row["type"], row["coupling"], row["detail"])
-    console.print(b)
+    tables.show(console, f"error budget ({case.budget.source_file})",
+                [tables.name("source"), tables.name("type"), tables.name("coupling"), tables.prose("detail")],
+                [[row["name"], row["type"], row["coupling"], row["detail"]] for row in case.budget.describe()])
     if place is not None:
         c = ", ".join(f"{v:.2f}" for v in place["centroid_mm"])
         console.print(f"[bold]placement[/] {place['fiducials']} fiducials ({place['source']}), centroid {c} mm"
@@ -144,13 +183,10 @@ def check_summary(console: Console, case, work: dict, mem: dict, place: dict | N
                               f"surface flatness {an['flatness_mm']:.2f} mm RMS over {an['surface_voxels']} voxels")
         if place.get("gravity") is not None:
             console.print(f"[bold]gravity[/] [{', '.join(f'{v:+.3f}' for v in place['gravity'])}] (image space)")
-        p = Table(title="structures against the fiducials")
-        for col in ("structure", "distance from centroid mm", "predicted TRE rms mm", "inside hull"):
-            p.add_column(col, justify="left" if col == "structure" else "right")
-        for r in place["structures"]:
-            p.add_row(r["structure"], f"{r['distance_mm']:.1f}",
-                      "-" if r["tre_rms_mm"] is None else f"{r['tre_rms_mm']:.3f}", "yes" if r["inside_hull"] else "no")
-        console.print(p)
+        tables.show(console, "structures against the fiducials",
+                    [tables.name("structure"), "distance from centroid mm", "predicted TRE rms mm", "inside hull"],
+                    [[r["structure"], f"{r['distance_mm']:.1f}", "-" if r["tre_rms_mm"] is None else
+                      f"{r['tre_rms_mm']:.3f}", "yes" if r["inside_hull"] else "no"] for r in place["structures"]])
         for r in place["structures"]:
             if r["warning"]:
                 console.print(f"[yellow]warning[/]: {escape(r['warning'])}", soft_wrap=True)
@@ -159,7 +195,9 @@ def check_summary(console: Console, case, work: dict, mem: dict, place: dict | N
     console.print(f"[bold]work[/] {st.trials} trials per stream, seed {st.seed}; about {per_layer:.3g} "
                   "voxel-trial evaluations per margin layer of all structures (plus certification)")
     console.print(f"[bold]memory[/] about {mem['bytes'] / 2**30:.2f} GB at peak "
-                  f"({mem['available'] / 2**30:.1f} GB available)")
+                  + (f"({mem['compile'] / 2**30:.2f} GB of it numba compiling its kernels: a first run) "
+                     if mem.get("compile") else "")
+                  + f"({mem['available'] / 2**30:.1f} GB available)")
     if mem.get("refusal"):
         console.print(f"[bold red]margin plan would refuse this case[/] (exit 1): {escape(mem['refusal'])}")
     for s in case.structures:
@@ -171,25 +209,21 @@ def check_summary(console: Console, case, work: dict, mem: dict, place: dict | N
                   "[yellow]case is valid but too large for this machine's memory[/]; nothing was simulated")
 
 
-def preservation_table(title: str, rows: list, near: tuple[str, str], inside: tuple[str, str | Callable]) -> Table:
+def preservation_table(console: Console, title: str, rows: list, near: tuple[str, str],
+                       inside: tuple[str, str | Callable]) -> None:
     """Per structure (a verify.json or trajectory.json row): wanted, estimate, bound, pass, trials, a
     distance column and an inside count (`near`, `inside`: (column heading, field name or cell function))."""
-    t = Table(title=title)
-    t.add_column("structure", no_wrap=True)
-    for col in ("wanted", "estimate", "lower bound", "pass", "trials", near[0], inside[0]):
-        t.add_column(col, justify="right")
     cell = inside[1] if callable(inside[1]) else (lambda r, f=inside[1]: f"{getattr(r, f)}")
-    for s in rows:
-        t.add_row(escape(s.name), f"{s.preservation_target}", f"{s.estimate:.5f}",
-                  f"{s.lower_bound:.5f}", "[green]yes[/]" if s.passed else "[bold red]NO[/]",
-                  f"{s.trials}", f"{getattr(s, near[1]):.2f}", cell(s))
-    return t
+    tables.show(console, title, [tables.name("structure"), "wanted", "estimate", "lower bound", "pass", "trials",
+                                 near[0], inside[0]],
+                [[s.name, f"{s.preservation_target}", f"{s.estimate:.5f}", f"{s.lower_bound:.5f}",
+                  tables.verdict(s.passed), f"{s.trials}", f"{getattr(s, near[1]):.2f}", cell(s)] for s in rows])
 
 
 def verify_table(console: Console, report: VerifyReport) -> None:
-    console.print(preservation_table(f"plan verified: {escape(report.case)} ({report.plan_voxels} voxels, "
-                                     f"{report.plan_volume_mm3:.1f} mm³)", report.structures,
-                                     ("closest mm", "closest_mm"), ("voxels inside", "plan_voxels_inside")))
+    preservation_table(console, f"plan verified: {report.case} ({report.plan_voxels} voxels, "
+                       f"{report.plan_volume_mm3:.1f} mm³)", report.structures,
+                       ("closest mm", "closest_mm"), ("voxels inside", "plan_voxels_inside"))
     console.print("[green]every structure is preserved as wanted[/]" if report.all_passed else
                    "[bold red]at least one structure is NOT preserved as wanted (exit 3)[/]")
     console.print(f"outputs: {escape(report.output)} (verify.json, risk_<structure>.nii.gz)", soft_wrap=True)
@@ -204,22 +238,21 @@ def trajectory_tables(console: Console, report: TrajectoryReport) -> None:
     t0 = report.trajectory
     sr = report.search
     if sr:
-        t = Table(title=f"search: {sr.candidates} entries within {sr.radius_mm:g} mm "
-                        f"(step {sr.step_mm:g} mm) ranked on {sr.rank_trials} trials; the best compared "
-                        "on fresh trials (below: the chosen one, certified on trials of its own)")
-        for col in ("rank", "entry (mm, LPS)", "risk share", "pass", "worst structure", "lower bound",
-                    "clearance mm"):
-            t.add_column(col, justify="left" if col.startswith(("entry", "worst")) else "right", no_wrap=True)
+        rows: list[list[tables.Cell]] = []
         for d in sr.finalists_ranked:
             worst = next(r for r in d.structures if r.name == d.worst_structure)
-            t.add_row(str(d.rank), _xyz(d.entry_mm) + (" (given)" if d.given_entry else ""),
-                      f"{d.risk_share:.3f}", "[green]yes[/]" if d.all_passed else "[bold red]NO[/]",
-                      escape(worst.name), f"{worst.lower_bound:.5f}", f"{d.min_clearance_mm:.2f}")
-        console.print(t)
-    console.print(preservation_table(
-        f"trajectory: {escape(report.case)}, {report.diameter_mm:g} mm drill, {t0.length_mm:.1f} mm from "
+            rows.append([str(d.rank), _xyz(d.entry_mm) + (" (given)" if d.given_entry else ""),
+                         f"{d.risk_share:.3f}", tables.verdict(d.all_passed), worst.name,
+                         f"{worst.lower_bound:.5f}", f"{d.min_clearance_mm:.2f}"])
+        tables.show(console, f"search: {sr.candidates} entries within {sr.radius_mm:g} mm (step {sr.step_mm:g} mm) "
+                             f"ranked on {sr.rank_trials} trials; the best compared on fresh trials (below: the "
+                             "chosen one, certified on trials of its own)",
+                    ["rank", tables.name("entry (mm, LPS)"), "risk share", "pass", tables.name("worst structure"),
+                     "lower bound", "clearance mm"], rows)
+    preservation_table(
+        console, f"trajectory: {report.case}, {report.diameter_mm:g} mm drill, {t0.length_mm:.1f} mm from "
         f"({_xyz(t0.entry_mm)}) to ({_xyz(t0.target_mm)})", t0.structures,
-        ("clearance mm", "wall_clearance_mm"), ("voxels inside", _tunnel_inside)))
+        ("clearance mm", "wall_clearance_mm"), ("voxels inside", _tunnel_inside))
     console.print(f"risk share {t0.risk_share:.3f} (worst structure's 1 - lower bound over its allowed risk; "
                   "<= 1 passes)")
     console.print("[green]the trajectory preserves every structure as wanted[/]" if report.all_passed else
@@ -235,18 +268,13 @@ def _tunnel_inside(r) -> str:
 
 def error_table(console: Console, table: list[dict]) -> None:
     for entry in table:
-        t = Table(title=f"error at {entry['structure']} (pilot trials, mm)")
-        t.add_column("source", no_wrap=True)
-        t.add_column("coupling")
-        for col in ("RMS", "mean |e|", "share", "principal std", "max/min", "first two"):
-            t.add_column(col, justify="right", no_wrap=col == "principal std")
-        for r in entry["sources"]:
-            name = ("  " if r["type"] == "component" else "") + escape(r["name"])
-            t.add_row(name, r["coupling"], f"{r['rms_mm']:.3f}", f"{r['mean_mm']:.3f}",
-                      f"{100 * r['share']:.0f} %",
+        tables.show(console, f"error at {entry['structure']} (pilot trials, mm)",
+                    [tables.name("source"), tables.name("coupling"), "RMS", "mean |e|", "share", "principal std",
+                     "max/min", "first two"],
+                    [[("  " if r["type"] == "component" else "") + r["name"], r["coupling"], f"{r['rms_mm']:.3f}",
+                      f"{r['mean_mm']:.3f}", f"{100 * r['share']:.0f} %",
                       "/".join(f"{v:.3f}" for v in r["principal_std_mm"]), f"{r['anisotropy']:.2f}",
-                      f"{100 * r['share_first_two']:.0f} %")
-        console.print(t)
+                      f"{100 * r['share_first_two']:.0f} %"] for r in entry["sources"]])
         console.print("share: the row's mean squared error over the total's (correlated parts need not add "
                       "up to 100 %)")
         cal = entry.get("calibration")

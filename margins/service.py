@@ -96,7 +96,9 @@ def plan_case(case: PreparedCase | Path | str, output: Path | None = None, overr
     output, overrides, force
         As for `prepare`.
     progress : callable, optional
-        ``progress(name, iteration, preservation, level)``, called every growth iteration.
+        ``progress(name, iteration, preservation, level)``, called every growth iteration; if it
+        has a ``stage(name, what, work)`` method, that is called at each structure's stages
+        (`Growth.stage`) and with name None, 'writing' before the outputs are written.
     workers : int
         > 1: structures grow side by side in worker processes.
     scheduler : str, optional
@@ -119,5 +121,8 @@ def plan_case(case: PreparedCase | Path | str, output: Path | None = None, overr
     if not isinstance(case, PreparedCase):
         case = prepare(Path(case), output, overrides, force, workers)
     result = run_plan(case, progress=progress, workers=workers, scheduler=scheduler)
+    stage = getattr(progress, "stage", None)
+    if stage is not None:                               # a display that shows stages (cli.views)
+        stage(None, "writing", 0.0)
     return write_outputs(result, case.output)
 

@@ -221,3 +221,11 @@ def target_file_case(write_case, target: np.ndarray, sigma_mm: float, **simulati
                       simulation={**DEFAULT_SIMULATION, **simulation})
     write_image(case.parent / "target.nii.gz", target.astype(np.uint8))
     return case
+
+
+RUNTIME_FIELDS = ("runtime_s", "created_utc")     # report.json's fields that differ run to run
+
+
+def without_runtime(report: dict) -> dict:
+    """report.json's content without the fields that differ run to run (two runs compare equal)."""
+    return {k: v for k, v in report.items() if k not in RUNTIME_FIELDS}

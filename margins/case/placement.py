@@ -116,6 +116,8 @@ def placement_fiducials(spec: PlacementSpec | None, base: Path, labels: np.ndarr
     if isinstance(value, str):
         path = Path(value).expanduser()
         path = path if path.is_absolute() else base / path
+        if not path.is_file():
+            raise InputError(source, f"point file {'is a folder' if path.is_dir() else 'not found'}: {path}", field)
         pts = read_points(path)[1]
         inputs[field] = path
         return pts, str(path)

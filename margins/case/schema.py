@@ -118,8 +118,22 @@ def _friendly(err: dict, model: type[BaseModel]) -> str:
     msg = msg.replace("Value error, ", "")
     if isinstance(got, dict):  # a check of the whole mapping: the value itself says nothing
         return msg
-    shown = repr(got) if not isinstance(got, list) else f"a list of {len(got)}"
-    return f"{msg} (got {shown})"
+    return f"{msg} (got {shown(got)})"
+
+
+def shown(got, limit: int = 80) -> str:
+    """`got` as the message shows it: its repr; a list longer than `limit` characters by its first
+    values and its length (`[0.9, 0.8, ...] (40 values)`)."""
+    text = repr(got)
+    if not isinstance(got, list) or len(text) <= limit:
+        return text
+    head = ""
+    for item in got:
+        more = f"{head}, {item!r}" if head else repr(item)
+        if len(more) > limit:
+            break
+        head = more
+    return f"[{head + ', ' if head else ''}...] ({len(got)} values)"
 
 
 def validate(model: type[BaseModel], data, source: str, prefix: str = ""):

@@ -148,10 +148,12 @@ def search(checker: TunnelChecker, ct: np.ndarray, entry, target, radius_mm: flo
         doc.update(candidate=i, given_entry=i == 0)
         ranked.append(doc)
         if progress:
-            progress(i + 1, len(pts))
+            progress("ranked", i + 1, len(pts))
     ranked.sort(key=lambda d: _rank_key(d, "estimate"))
     final = []
-    for d in ranked[:finalists]:
+    for k, d in enumerate(ranked[:finalists]):
+        if progress:
+            progress("comparing", k + 1, min(finalists, len(ranked)))
         doc = checker.check(pts[d["candidate"]], target, SELECT_STREAM, st.validation_count)
         doc.update(candidate=d["candidate"], given_entry=d["given_entry"],
                    rank_estimate_share=round(_rank_key(d, "estimate")[0], 6))
@@ -181,6 +183,11 @@ def parse_point(text: str, names: dict | None, source: str, param: str) -> np.nd
             if not np.all(np.isfinite(v)):
                 raise InputError(source, f"{text!r} is not three finite numbers", param=param)
             return v
+    if "," in str(text) and str(text) not in (names or {}):        # meant as coordinates, not a name
+        given = (f"(the points are: {', '.join(sorted(names))})" if names is not None
+                 else "(give the points with {param:points_file})")
+        raise InputError(source, f"{text!r} needs X,Y,Z (three numbers, mm, LPS) or the name of a point {given}",
+                         param=param)
     if names is None:
         raise InputError(source, f"{text!r} is neither X,Y,Z (mm) nor a name (give the points with "
                                  "{param:points_file})", param=param)
@@ -212,7 +219,9 @@ def run_trajectory(path, entry: str, target: str, diameter: float, points_file=N
                    output=None, overrides: dict | None = None, force: bool = False, progress=None) -> TrajectoryReport:
     """`margin trajectory`: the case checked as for planning (output folder `output`, default
     `<case output>-trajectory`), the points and the drill checked, the tunnel (or the search's
-    choice) certified on `verify` and written; returns the report (typed: margins.outputs.schema)."""
+    choice) certified on `verify` and written; returns the report (typed: margins.outputs.schema).
+    `progress(stage, i, n)`: 'ranked' each searched entry, 'comparing' each finalist,
+    'certifying' once before the certification."""
     from pathlib import Path
 
     from margins.case.model import beside_output, case_output
@@ -257,6 +266,8 @@ def run_trajectory(path, entry: str, target: str, diameter: float, points_file=N
             notes.append(f"the search found no bone surface (HU >= {info['bone_hu']:g}, clear outward) within "
                          f"{search_mm:g} mm of the entry: only the given entry was checked")
         report["search"] = info
+    if progress:
+        progress("certifying", 1, 1)
     best, maps = checker.check(a, b, STREAM, case.settings.validation_count, risk=True)
     if search_mm is not None:
         best.update({k: info["finalists_ranked"][0][k] for k in ("candidate", "given_entry", "rank")})

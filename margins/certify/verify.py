@@ -3,7 +3,9 @@
 A plan is a 0/1 mask on the CT's grid of the voxels that will be drilled (a surgeon's segmented
 cavity, another planner's output), a label of the case's label map, or the case's target trimmed
 by a uniform margin of MM mm (`uniform_plan`: the structures dilated by a Euclidean distance in
-physical space). For every structure, with the case's own budget and engine:
+physical space; without a target, every voxel within the structures' error reach beyond that
+margin, as `margin plan` drills around a structure). For every structure, with the case's own
+budget and engine:
 
 * drilling every plan voxel preserves it in a trial when no plan voxel's displaced tip lands in it
   (the planner's hit test, docs/method.md section 3); over the fresh `verify` stream of as many
@@ -106,13 +108,16 @@ def verify_structure(case, model, structure, plan: np.ndarray, n_trials: int) ->
     return row, (check.crop.slices, sub)
 
 
-def verify_case(case, plan: np.ndarray, plan_from: str, notes: list[str] | None = None
+def verify_case(case, plan: np.ndarray, plan_from: str, notes: list[str] | None = None, progress=None
                 ) -> tuple[dict, dict[str, np.ndarray]]:
     """(report, risk maps by structure name: (slices, crop array)) of the plan against every
-    structure; `notes`: the case's and what reading the plan found (default: the case's)."""
+    structure; `notes`: the case's and what reading the plan found (default: the case's);
+    `progress(name, i, n)` before each structure."""
     model = error_model(case)
     rows, maps = [], {}
-    for s in case.structures:
+    for i, s in enumerate(case.structures):
+        if progress:
+            progress(s.name, i + 1, len(case.structures))
         row, risk = verify_structure(case, model, s, plan, case.settings.validation_count(s.strictest))
         rows.append(row)
         maps[s.name] = risk
@@ -125,9 +130,21 @@ def verify_case(case, plan: np.ndarray, plan_from: str, notes: list[str] | None 
 
 
 def uniform_plan(case, mm: float) -> np.ndarray:
-    """The plan a uniform margin of `mm` gives: the case's target without every voxel whose centre
-    lies within `mm` (Euclidean, physical) of a structure's voxel centres."""
-    keep = case.target.copy()
+    """The plan a uniform margin of `mm` gives: what may be drilled without every voxel whose centre
+    lies within `mm` (Euclidean, physical) of a structure's voxel centres (the structures' own
+    voxels among them). What may be drilled is the case's target; without one, as `margin plan`
+    drills around a structure then (`region: structure`), every voxel within some structure's
+    error reach: the union over the structures of their drillable band (`within_reach` of
+    margins.engine.region: the crop voxels outside the structure whose signed distance to it is
+    below its reach, the band `verify_structure` evaluates; beyond it a voxel counts as safe)."""
+    if case.target is not None:
+        keep = case.target.copy()
+    else:
+        model = error_model(case)
+        keep = np.zeros(case.grid.size, dtype=bool)
+        for s in case.structures:
+            region = case_structure_region(case, s, model)
+            keep[region.crop.slices] |= region.within_reach
     pad = np.ceil(mm / np.asarray(case.grid.spacing)).astype(int) + 1
     for s in case.structures:                       # each on its box grown by mm (no whole-grid transform)
         idx = np.argwhere(s.mask)
@@ -140,7 +157,8 @@ def uniform_plan(case, mm: float) -> np.ndarray:
 def read_plan(case, plan_file, plan_label, source: str, uniform_mm: float | None = None,
               notes: list[str] | None = None) -> tuple[np.ndarray, str]:
     """The plan mask on the CT's grid and where it came from: a 0/1 mask file, a label of the
-    case's label map, or the target trimmed by a uniform margin. InputError (file, field, what)
+    case's label map, or the target (without one: the structures' error reach) trimmed by a
+    uniform margin (`uniform_plan`). InputError (file, field, what)
     before any work; what reading a mask file notes joins `notes`."""
     from pathlib import Path
 
@@ -153,12 +171,13 @@ def read_plan(case, plan_file, plan_label, source: str, uniform_mm: float | None
     if uniform_mm is not None:
         if not (np.isfinite(uniform_mm) and uniform_mm >= 0):
             raise InputError(source, f"must be a distance >= 0 mm, not {uniform_mm}", param="uniform_mm")
-        if case.target is None:
-            raise InputError(source, "{param:uniform_mm} trims the case's target: the case has none", "target")
         plan = uniform_plan(case, uniform_mm)
+        what = "of the target" if case.target is not None else "to drill within the structures' error reach"
         if not plan.any():
-            raise InputError(source, f"a uniform margin of {uniform_mm:g} mm leaves nothing of the target",
+            raise InputError(source, f"a uniform margin of {uniform_mm:g} mm leaves nothing {what}",
                              param="uniform_mm")
+        if case.target is None:
+            return plan, f"every voxel within the structures' error reach beyond a uniform margin of {uniform_mm:g} mm"
         return plan, f"the target trimmed by a uniform margin of {uniform_mm:g} mm"
     if plan_file is not None:
         path = Path(plan_file)
@@ -195,10 +214,11 @@ def write_verification(report: BaseModel, maps: dict, out, grid, report_name: st
 
 
 def verify_plan(path, plan_file=None, plan_label: int | None = None, output=None, overrides: dict | None = None,
-                force: bool = False, uniform_mm: float | None = None) -> VerifyReport:
+                force: bool = False, uniform_mm: float | None = None, progress=None) -> VerifyReport:
     """`margin verify`: the case checked as for planning (its output folder: `output`, default
     `<case output>-verify`), the plan read and checked, every structure verified, verify.json and
-    the risk maps written; returns the report (typed: margins.outputs.schema)."""
+    the risk maps written; returns the report (typed: margins.outputs.schema). `progress(name,
+    i, n)` before each structure is verified."""
     from pathlib import Path
 
     from margins.case.model import beside_output, case_output
@@ -212,7 +232,7 @@ def verify_plan(path, plan_file=None, plan_label: int | None = None, output=None
     case = prepare(path, Path(output), overrides, force)
     notes = list(case.notes)
     plan, plan_from = read_plan(case, plan_file, plan_label, str(path), uniform_mm, notes)
-    content, maps = verify_case(case, plan, plan_from, notes)
+    content, maps = verify_case(case, plan, plan_from, notes, progress)
     report = VerifyReport.model_validate({"schema_version": SCHEMA_VERSION, **content, "output": str(case.output)})
     write_verification(report, maps, case.output, case.grid)
     return report

@@ -45,8 +45,34 @@ def tre_field(grid, fiducials: np.ndarray, fle_rms: float, chunk: int = 1 << 20)
     return out.reshape(grid.size)
 
 
+def check_map_output(output: Path) -> None:
+    """Refuse, before any work, a map file that cannot be written: a folder, a folder that is not
+    there or is a file, or one a probe file cannot be made in (permissions, a read-only file
+    system). InputError naming the file and `map_output`."""
+    import tempfile
+    output = Path(output)
+    folder = anc = Path(os.path.abspath(output)).parent
+    while not anc.exists() and anc != anc.parent:
+        anc = anc.parent
+    what = ("it is a folder: give the map's file (.nii.gz)" if output.is_dir() else
+            f"{anc} is a file, not a folder" if not anc.is_dir() else
+            f"the folder {folder} does not exist" if anc != folder else None)
+    if what is None:
+        try:
+            fd, probe = tempfile.mkstemp(prefix=".margin-probe-", dir=folder)
+        except OSError as exc:
+            what = f"{folder} is not writable ({exc.strerror or exc})"
+        else:
+            os.close(fd)
+            os.unlink(probe)
+    if what is not None:
+        raise InputError(str(output), f"cannot write the map: {what}", param="map_output")
+
+
 def write_tre_map(case_path: Path, fiducials_path: Path, fle_rms: float, output: Path) -> Path:
-    """Write the map on the CT grid of `case_path` (only its `image` is read), atomically."""
+    """Write the map on the CT grid of `case_path` (only its `image` is read), atomically; the
+    output is probed first (`check_map_output`)."""
+    check_map_output(output)
     case_path = Path(case_path)
     data = load_yaml(case_path, "case file")
     if not isinstance(data, dict) or "image" not in data:

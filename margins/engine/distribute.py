@@ -72,8 +72,8 @@ def dask_client(kind: str, arg):
 
 def _grow_in_worker(index: int, args: GrowJob):
     from .growth import grow
-    from .pool import send_tick
-    return index, grow(*args, progress=send_tick)
+    from .pool import WorkerProgress
+    return index, grow(*args, progress=WorkerProgress())
 
 
 def grow_all(jobs: list[GrowJob], workers: int = 1, scheduler: str | None = None,
@@ -137,5 +137,8 @@ def _dask(jobs, order, kind, arg, progress) -> list:
         if progress and res.history:
             h = res.history[-1]
             progress(res.name, h["iteration"], h["preservation_stop"], res.levels[-1])
+            stage = getattr(progress, "stage", None)
+            if stage is not None:
+                stage(res.name, "done", 0.0)
     dask_run(kind, arg, [(f"margin-grow-{jobs[i][0]}", grow, jobs[i]) for i in order], done)
     return results

@@ -196,6 +196,7 @@ def grow(name: str, mask: np.ndarray, grid: Grid, model: ErrorModel, levels: lis
     g.timings["growth_s"] = time.perf_counter() - g.t1 - g.timings.get("certification_s", 0.0)
     uniform_cmp = g.uniform_comparison()
     g.timings["total_s"] = time.perf_counter() - g.t0
+    g.stage("done")
     return StructureResult(name=name, levels=g.levels, crop=g.crop, structure=g.S, sdf=g.sdf,
                            level_results=g.results, iterations=g.iteration, history=g.history, reach_mm=g.reach,
                            region=g.region_note, method=g.scorer.method, timings=g.timings,
@@ -250,7 +251,19 @@ class Growth:
         self.scorer.enter(new, np.ravel_multi_index(new.T, self.S.shape) if len(new) else np.zeros(0, int))
         return new
 
+    def stage(self, what: str, work: float = 0.0) -> None:
+        """Tell a progress display that has a `stage(name, what, work)` method what the structure
+        does now ('growing' after each iteration, 'certifying', 'comparing', 'done') and how many
+        voxel-trial evaluations that takes (`work`: the shell's after an iteration, the band's
+        before a certification round); cli.eta turns them into time. Displays without the method
+        get the iteration ticks only."""
+        stage = getattr(self.progress, "stage", None)
+        if stage is not None:
+            stage(self.name, what, float(work))
+
     def certify_band(self, round_: int, level: float) -> Certification:
+        if getattr(self.progress, "stage", None) is not None:
+            self.stage("certifying", validation_band(self.scorer) * self.settings.validation_count(level))
         tc = time.perf_counter()
         cert = self.scorer.certify(self.settings.validation_count(level), level, len(self.results) * 1000 + round_)
         self.timings["certification_s"] = self.timings.get("certification_s", 0.0) + time.perf_counter() - tc
@@ -276,6 +289,7 @@ class Growth:
             hist["preservation_stop"], hist["stop_trials"] = scorer.stop_estimate
             if self.progress:
                 self.progress(self.name, self.iteration, hist["preservation_stop"], level)
+                self.stage("growing", hist["shell_voxels"] * settings.trials)
             if len(self.shell_idx) == 0:
                 stop_reason = "region_exhausted"
                 break
@@ -348,6 +362,7 @@ class Growth:
         if self.scorer.values is None or last is None or len(self.results) < len(self.levels) \
                 or last.validation is None:
             return None
+        self.stage("comparing", int(np.count_nonzero(last.margin)) * last.validation.trials)
         tu = time.perf_counter()
         stream = self.model.stream("certify", last.validation.trials,
                                    (len(self.results) - 1) * 1000 + last.certification_rounds)

@@ -42,6 +42,23 @@ def send_tick(*args) -> None:
         _conn.send(("tick", None, args))
 
 
+def send_stage(*args) -> None:
+    """In a worker: one stage of a structure to the driver (`on_tick.stage(*args)` there, when the
+    driver's display has that method); nothing elsewhere."""
+    if _conn is not None:
+        _conn.send(("tick", "stage", args))
+
+
+class WorkerProgress:
+    """The progress a worker gives `grow`: its ticks and stages go to the driver through the pipe."""
+
+    def __call__(self, *args) -> None:
+        send_tick(*args)
+
+    def stage(self, *args) -> None:
+        send_stage(*args)
+
+
 def _on_term(signum, frame):
     global _stop
     _stop = True
@@ -177,8 +194,9 @@ def run_calls(calls: list[tuple[Callable, tuple]], workers: int, threads: int | 
                     except (EOFError, OSError):          # the worker is gone
                         break
                     if kind == "tick":
-                        if on_tick is not None:
-                            on_tick(*value)
+                        call = on_tick if index is None else getattr(on_tick, "stage", None)
+                        if call is not None:
+                            call(*value)
                         continue
                     w.call = None
                     left -= 1

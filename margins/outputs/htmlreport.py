@@ -370,6 +370,21 @@ def error_axes_table(rows: list[dict]) -> str:
     return "\n".join(out)
 
 
+def provenance(report: PlanReport) -> str:
+    """Where the plan comes from: when, how long, which version and libraries, every input with its
+    full path and content hash, the error budget's sources."""
+    e = html.escape
+    rows = "".join(f"<tr><td>{e(role)}</td><td><code>{e(str(Path(v.path).resolve()))}</code></td>"
+                   f"<td><code>{e(v.sha256)}</code></td></tr>" for role, v in report.inputs.items())
+    sources = "".join(f"<li>{e(src.name)} ({e(src.type)}, {e(src.coupling)}): {e(src.detail)}</li>"
+                      for src in report.error_budget.sources)
+    libs = ", ".join(f"{e(k)} {e(v or '-')}" for k, v in report.libraries.items())
+    return (f"<h2>Provenance</h2><p>Written {e(report.created_utc)} after {report.runtime_s:.1f} s of planning "
+            f"by margin {e(report.version)} (report.json schema {e(report.schema_version)}); seed {report.seed}. "
+            f"Libraries: {libs}.</p><table><tr><th>input</th><th>file</th><th>sha256</th></tr>{rows}</table>"
+            f"<p>Error budget <code>{e(report.error_budget.file)}</code>:</p><ul>{sources}</ul>")
+
+
 def render_html(plan, report: PlanReport) -> str:
     """The whole page as one string."""
     e = html.escape
@@ -428,6 +443,7 @@ def render_html(plan, report: PlanReport) -> str:
             parts.append(_img(error_figure(p), s.name, "error", f"{s.name}: principal axes of the error"))
             parts.append(error_axes_table(p.error_sources))
         parts.append("</section>")
+    parts.append(provenance(report))
     parts.append("<p class='note'>Independent estimates come from trials no decision has seen; a structure "
                  "is certified when the one-sided Clopper-Pearson lower bound (round r at 1 - alpha/2^r, so the "
                  f"plan holds at {100 * report.settings.confidence:g} %) reaches the wanted "

@@ -14,7 +14,7 @@ def structure_paragraphs(rs: StructureReport) -> str:
         same, eq = u.same_preservation, u.equal_volume
         first = (f"the thinnest uniform margin certifying {u.level} on the same {u.trials} trials is "
                  f"{same.thickness_mm:.2f} mm ({same.volume_mm3:.1f} mm³ against this margin's "
-                 f"{rs.margin_volume_mm3:.1f} mm³; {same.target_removed_beyond_ours_mm3:.1f} mm³ more of the "
+                 f"{u.variable_margin_mm3(rs):.1f} mm³; {same.target_removed_beyond_ours_mm3:.1f} mm³ more of the "
                  "target left undrilled)" if same else f"no uniform margin within the error reach certifies {u.level}")
         verdict = "reaches" if eq.reaches else "<span class=no>does not reach</span>"
         out.append(f"<p><b>Against a uniform margin</b>: {first}; a uniform margin of this margin's volume "

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import platform
+from datetime import datetime, timezone
 from importlib import metadata
+from pathlib import Path
 
 import numpy as np
 
@@ -129,7 +131,7 @@ def _thickness(t) -> dict:
 
 
 def _level_entry(lv, plan, k: int, vv: float) -> dict:
-    n = int(lv.margin.sum())
+    n = plan.level_margin_voxels(k)
     return {"level": k + 1, "grown": True, "preservation_target": lv.level, "preservation_estimate": _r(lv.in_sample_stop),
             "validation": _validation(lv.validation), "certified": lv.certified,
             "certification_rounds": lv.certification_rounds, "margin_voxels": n,
@@ -158,6 +160,7 @@ def report_content(plan: PlanResult) -> dict:
         "inputs": {role: {"path": str(p), "sha256": sha256_of(p)} for role, p in case.inputs.items()},
         "libraries": library_versions(),
         "runtime_s": round(plan.runtime_s, 3),
+        "created_utc": datetime.now(timezone.utc).replace(microsecond=0).isoformat().replace("+00:00", "Z"),
     }
     rep["notes"] += extrusion_notes(rep) + target_notes(plan)
     if plan.target_trimmed is not None:
@@ -175,7 +178,8 @@ def report_json(rep: PlanReport) -> str:
 
 def markdown(rep: PlanReport) -> str:
     lines = [f"# Margin plan: {rep.case}", "",
-             f"margin {rep.version}, seed {rep.seed}, {rep.trials} trials per decision stream. "
+             f"margin {rep.version}, seed {rep.seed}, {rep.trials} trials per decision stream; written "
+             f"{rep.created_utc} after {rep.runtime_s:.1f} s of planning. "
              f"Every structure reached its preservation: **{'yes' if rep.all_reached else 'NO'}**.", ""]
     lines += tables.markdown_table(tables.SUMMARY, tables.summary_rows(rep))
     lines += ["", tables.thickness_note(rep)]
@@ -198,7 +202,8 @@ def markdown(rep: PlanReport) -> str:
     if any(s.uniform_margin for s in rep.structures):
         lines += ["", "## Against a uniform margin", "",
                   "The same certification trials, a uniform margin (every drillable voxel within a Euclidean "
-                  "distance of the structure kept):", "",
+                  "distance of the structure kept); both margins counted as grown, with the voxels of other "
+                  "structures they reach (the margin maps and margin volumes above leave those out):", "",
                   "| structure | this margin mm³ | uniform margin for the same certified preservation | "
                   "target it spares (leaves undrilled) beyond this margin mm³ | a uniform margin of this margin's volume |",
                   "|---|---|---|---|---|"]
@@ -210,7 +215,7 @@ def markdown(rep: PlanReport) -> str:
             same_txt = (f"{same.thickness_mm:.2f} mm, {same.volume_mm3:.1f} mm³ (lower bound "
                         f"{same.lower_bound:.5f})" if same else "none within the error reach")
             beyond = f"{same.target_removed_beyond_ours_mm3:.1f}" if same else "-"
-            lines.append(f"| {s.name} | {s.margin_volume_mm3:.1f} | {same_txt} | {beyond} | "
+            lines.append(f"| {s.name} | {u.variable_margin_mm3(s):.1f} | {same_txt} | {beyond} | "
                          f"{eq.thickness_mm:.2f} mm: preservation {eq.estimate:.5f} (lower bound "
                          f"{eq.lower_bound:.5f}, {'reaches' if eq.reaches else 'does NOT reach'} "
                          f"{u.level}) |")
@@ -222,7 +227,7 @@ def markdown(rep: PlanReport) -> str:
                      f"({s.structure_volume_mm3:.2f} mm³), margin {s.margin_voxels} voxels.")
     if rep.notes:
         lines += ["", "## Notes", ""] + [f"- {n}" for n in rep.notes]
-    lines += ["", "## Inputs", ""] + [f"- {k}: `{v.path}` sha256 `{v.sha256[:16]}…`"
+    lines += ["", "## Inputs", ""] + [f"- {k}: `{Path(v.path).resolve()}` sha256 `{v.sha256[:16]}…`"
                                        for k, v in rep.inputs.items()]
     c = rep.settings.confidence
     lines += ["", "Independent estimates come from trials no decision has seen, over every drillable voxel "

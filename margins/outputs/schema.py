@@ -8,8 +8,10 @@ the code adds, drops or retypes without changing these models fails at once; a c
 models without a new `SCHEMA_VERSION` fails a test (the committed schema would differ). Unknown
 keys are refused (`extra="forbid"`) so the schema says everything a report can hold.
 
-Versioning: the minor number grows when fields are added (old readers keep working), the major
-number when a field is removed, renamed or changes its meaning or type.
+Versioning: the minor number grows when fields are added (scripts that read fields keep working;
+a validator of the older schema refuses the new field, so validate a file against the schema of
+its own `schema_version`), the major number when a field is removed, renamed or changes its
+meaning or type. History: 1.1 added `created_utc` to report.json.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-SCHEMA_VERSION = "1.0"
+SCHEMA_VERSION = "1.1"
 SCHEMA_DIR = Path(__file__).resolve().parent / "schemas"
 
 
@@ -97,6 +99,12 @@ class UniformSamePreservation(_Strict):
 
 class UniformMargin(_Strict):
     """The variable margin against uniform ones, on the trials of its last certification round."""
+
+    def variable_margin_mm3(self, structure: StructureReport) -> float:
+        """The variable margin's volume as the comparison counts it: as grown, with the voxels of
+        other structures it reaches, as the uniform margins it is compared with count theirs
+        (margin_<name>.nii.gz and `margin_volume_mm3` leave those out)."""
+        return self.variable_margin_voxels * structure.structure_volume_mm3 / structure.structure_voxels
 
     level: float
     trials: int
@@ -254,6 +262,7 @@ class PlanReport(_Strict):
     inputs: dict[str, InputFile] = Field(description="every file the plan read, by role, with its content hash")
     libraries: dict[str, str | None] = Field(description="python and the libraries' versions (None: not installed)")
     runtime_s: float = Field(description="seconds of planning (differs run to run)")
+    created_utc: str = Field(description="when the plan was written, ISO 8601 UTC (differs run to run; since 1.1)")
     target: TargetReport | None = Field(default=None, description="the target before and after the margins; absent without one")
 
     @property

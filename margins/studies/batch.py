@@ -134,7 +134,27 @@ def check_root(output_root: Path) -> Path:
     root = Path(output_root).expanduser().resolve()
     if root.exists() and not root.is_dir():
         raise InputError("", f"{root} exists and is not a folder", param="output_root")
+    check_writable_root(root)
     return root                  # created by the first output written into it
+
+
+def check_writable_root(root: Path) -> None:
+    """Refuse, before any case, an output root that cannot be written: its nearest existing
+    folder (the root itself, once made) is a file, or a probe folder cannot be made in it
+    (permissions, a read-only file system), as `plan` refuses its output folder."""
+    import tempfile
+    anc = root
+    while not anc.exists() and anc != anc.parent:
+        anc = anc.parent
+    if not anc.is_dir():
+        raise InputError(str(root), f"cannot write the outputs there: {anc} is a file, not a folder",
+                         param="output_root")
+    try:
+        probe = Path(tempfile.mkdtemp(prefix=".margin-probe-", dir=anc))
+    except OSError as exc:
+        raise InputError(str(root), f"cannot write the outputs there: {anc} is not writable ({exc.strerror or exc})",
+                         param="output_root") from None
+    probe.rmdir()
 
 
 def run_batch(cases: list[Path], output_root: Path, jobs: int = 2, scheduler: str | None = None,

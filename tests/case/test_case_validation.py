@@ -111,6 +111,19 @@ def test_trials_not_a_number(tmp_path):
     plan_fails(case, "simulation.trials", "valid integer", "'many'")
 
 
+def test_a_bad_list_is_shown_by_its_values_shortened_when_long(tmp_path):
+    case = ck.write_case(tmp_path / "a", structures=nerve(preservation=[0.9, 0.99, 0.5]))
+    msg = plan_fails(case, "structures[0].preservation", "strictly increasing", "(got [0.9, 0.99, 0.5])")
+    assert "a list of" not in msg
+    many = [[float(i), 0.0, 0.0] for i in range(2)]
+    case = ck.write_case(tmp_path / "b", extra={"placement": {"fiducials": many}})
+    plan_fails(case, "placement.fiducials", "at least 3 fiducials", "(got [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])")
+    levels = [round(0.9 - 0.001 * i, 3) for i in range(40)]          # long: its first values and its length
+    case = ck.write_case(tmp_path / "c", structures=nerve(preservation=levels))
+    msg = plan_fails(case, "structures[0].preservation", "(got [0.9, 0.899, 0.898, ", ", ...] (40 values))")
+    assert len(msg.split("(got ")[-1]) < 110 and "0.861" not in msg
+
+
 def test_structures_not_a_list(tmp_path):
     case = ck.write_case(tmp_path, structures=5)
     plan_fails(case, "structures", "valid list", "(got 5)")

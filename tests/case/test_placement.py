@@ -76,9 +76,10 @@ def test_the_same_plan_from_the_budget_or_the_case(tmp_path):
     (None, {"placement": {"fiducials": {"label": 7}}}, "placement.fiducials: label 7: label 7 does not occur"),
     (None, {"placement": {"fiducials": {"label": 9, "count": 5}}},
      "label 9: 4 connected component(s), 5 fiducials expected"),
-    (None, {"placement": {"fiducials": "missing.mrk.json"}}, "missing.mrk.json: file not found"),
+    (None, {"placement": {"fiducials": "missing.mrk.json"}},
+     "case.yaml: placement.fiducials: point file not found: "),
     (None, {"placement": {"fiducials": FID[:2].tolist()}},
-     "placement.fiducials: at least 3 fiducials are needed for a registration (got a list of 2)"),
+     "placement.fiducials: at least 3 fiducials are needed for a registration (got [["),
     (None, {"placement": {"fiducials": [[0.0, 0.0, float("nan")]] * 3}}, "placement.fiducials"),
     ({"centre": True}, {"placement": {"fiducials": FID.tolist()}},
      "centre_mm and the case's placement.fiducials"),
@@ -90,6 +91,14 @@ def test_placement_refusals_name_the_field(tmp_path, budget_fid, extra, words):
     r = runner.invoke(app, ["plan", str(case)])
     assert r.exit_code == 1 and words in r.stderr, r.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_a_missing_fiducials_file_is_named_with_the_case_file_and_field(tmp_path):
+    case = ck.write_case(tmp_path, budget=budget(), extra={"placement": {"fiducials": "pts/missing.mrk.json"}})
+    r = runner.invoke(app, ["check", str(case)])
+    assert r.exit_code == 1, r.output
+    assert ck.flat(r.stderr) == f"error: {case}: placement.fiducials: point file not found: " \
+                                f"{tmp_path / 'pts' / 'missing.mrk.json'}"
 
 
 def test_check_reports_the_placement(tmp_path):

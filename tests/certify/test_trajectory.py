@@ -105,7 +105,10 @@ def test_a_tunnel_through_the_nerve_preserves_it_never_and_exits_3(tmp_path):
 
 
 @pytest.mark.parametrize("args,field,what", [
-    (["--entry", "1,2", "--target", "2,2,0.5", "--diameter", "0.8"], "--entry", "neither X,Y,Z (mm) nor a name"),
+    (["--entry", "1,2", "--target", "2,2,0.5", "--diameter", "0.8"], "--entry",
+     "'1,2' needs X,Y,Z (three numbers, mm, LPS) or the name of a point (give the points with --points)"),
+    (["--entry", "3,2,0.2", "--target", "2,2,x", "--diameter", "0.8"], "--target",
+     "'2,2,x' needs X,Y,Z (three numbers, mm, LPS) or the name of a point"),
     (["--entry", "9,2,0.2", "--target", "2,2,0.5", "--diameter", "0.8"], "--entry", "lies outside the CT"),
     (["--entry", "3,2,0.2", "--target", "tip", "--diameter", "0.8"], "--target", "neither X,Y,Z"),
     (["--entry", "3,2,0.2", "--target", "2,2,0.5", "--diameter", "0"], "--diameter", "must be > 0 mm"),
@@ -137,6 +140,10 @@ def test_points_by_name_from_a_markups_file(tmp_path):
     r = run(case_file, "--entry", "X", "--target", "T", "--points", tmp_path / "pts.mrk.json", "--diameter", 0.8,
             "-o", tmp_path / "b")
     assert r.exit_code == 1 and "no point named 'X' (the points are: E, T)" in casekit.flat(r.output)
+    r = run(case_file, "--entry", "1,2", "--target", "T", "--points", tmp_path / "pts.mrk.json", "--diameter", 0.8,
+            "-o", tmp_path / "b")
+    assert r.exit_code == 1 and ("--entry: '1,2' needs X,Y,Z (three numbers, mm, LPS) or the name of a point "
+                                 "(the points are: E, T)") in casekit.flat(r.output), r.output
     write_mrk_json(tmp_path / "twice.mrk.json", [[ax + 1.3, ax, 0.2], [ax, ax, 0.2]], ["E", "E"])
     r = run(case_file, "--entry", "E", "--target", "T", "--points", tmp_path / "twice.mrk.json", "--diameter", 0.8,
             "-o", tmp_path / "c")
@@ -227,6 +234,11 @@ def test_the_search_finds_the_entry_above_the_target_and_certifies_it_on_fresh_t
     assert best["stream"] == STREAM and best["candidate"] == sr["finalists_ranked"][0]["candidate"]
     r2 = run(case_file, "--entry", ",".join(map(repr, best["entry_mm"])), "--target", "4,3,0.5", "--diameter", 0.7,
              "-o", tmp_path / "alone", "--json")
+    shown = run(case_file, "--entry", ",".join(map(str, given)), "--target", "4,3,0.5", "--diameter", 0.7,
+                "--search", 0.3, "--step", 0.15, "--finalists", 2, "-o", tmp_path / "shown")
+    assert shown.exit_code == 0 and "ranked" in shown.stderr             # every stage shows its progress
+    assert "comparing finalist 1/2 on fresh trials" in shown.stderr and "comparing finalist 2/2" in shown.stderr
+    assert "certifying the trajectory on trials of its own" in shown.stderr
     assert r2.exit_code == 0, r2.output
     alone = json.loads(r2.stdout)["trajectory"]["structures"]
     keys = ("preserved", "estimate", "lower_bound", "trials", "evaluated_voxels", "wall_clearance_mm")

@@ -79,6 +79,7 @@ def test_a_plan_through_the_structure_preserves_it_never_and_exits_3(tmp_path):
     case_file, S, plan = sphere_case(tmp_path, plan_margin_mm=-1.0, trials=600)   # everything, the ball too
     r = run(case_file, "--plan", tmp_path / "plan.nii.gz", "-o", tmp_path / "out")
     assert r.exit_code == 3, r.output
+    assert "verifying ball (1/1)" in r.stderr                    # verify showed no progress
     rep = casekit.valid_output("verify", tmp_path / "out" / "verify.json")["structures"][0]    # the inside variant
     assert rep["estimate"] == 0.0 and rep["lower_bound"] == 0.0 and rep["passed"] is False
     assert rep["plan_voxels_inside"] == int(S.sum()) and rep["closest_mm"] == 0.0
@@ -203,6 +204,68 @@ def test_uniform_margin_plan_is_the_target_trimmed_by_the_dilated_structures(tmp
     assert ra["structures"] == rb["structures"]
     r = run(case_file, "--uniform-margin", -1, "-o", tmp_path / "c")
     assert r.exit_code == 1 and "--uniform-margin" in r.output and not (tmp_path / "c").exists()
+
+
+def band_beyond(case, mm) -> np.ndarray:
+    """Every voxel within some structure's error reach (the planner's band, `within_reach`) whose
+    centre lies farther than `mm` from every structure's voxel centres."""
+    from margins.engine.region import case_structure_region
+    model = error_model(case)
+    band = np.zeros(case.grid.size, bool)
+    far = np.ones(case.grid.size, bool)
+    for s in case.structures:
+        region = case_structure_region(case, s, model)
+        band[region.crop.slices] |= region.within_reach
+        far &= ndimage.distance_transform_edt(~s.mask, sampling=case.grid.spacing) > mm
+    return band & far
+
+
+@pytest.mark.slow
+def test_uniform_margin_without_a_target_around_a_sphere_is_the_band_beyond_it_and_the_chi_square_form(tmp_path):
+    """A case without a target: --uniform-margin m verifies every voxel within the structures'
+    error reach farther than m from them (as `plan` drills around a structure, `region:
+    structure`); for the sphere under a shared isotropic Gaussian that preserves it iff |t| <= m,
+    up to the voxels: P = F_chi2,3((m / sigma)^2), within the binomial spread of the trials; and
+    the figures are exactly those of the plan file that drills everything beyond m."""
+    from margins.certify.verify import read_plan
+    n = 1200
+    case_file, S, _ = sphere_case(tmp_path, trials=n)
+    case = load_case(case_file)
+    assert case.target is None
+    plan, plan_from = read_plan(case, None, None, str(case_file), M)
+    want = band_beyond(case, M)
+    assert np.array_equal(plan, want) and plan_from.startswith("every voxel within the structures' error reach")
+    dist = ndimage.distance_transform_edt(~S, sampling=SPACING)
+    assert dist[plan].min() > M and dist[plan].max() > M + 4 * SIGMA     # a ring from m out to the reach
+    r = run(case_file, "--uniform-margin", M, "-o", tmp_path / "out", "--json")
+    assert r.exit_code == 0, r.output
+    rep = json.loads(r.stdout)
+    assert rep["plan_voxels"] == int(want.sum()) and rep["plan"] == plan_from
+    row = rep["structures"][0]
+    assert row["trials"] == n and row["closest_mm"] >= M and row["passed"]
+    h = np.sqrt(3) * SPACING[0] / 2
+    lo, hi = (stats.chi2.cdf(((M + d) / SIGMA) ** 2, 3) for d in (-h, h))
+    spread = 4 * np.sqrt(0.25 / n)                          # 4 binomial standard deviations at most
+    assert lo - spread <= row["estimate"] <= hi + spread, (lo, row["estimate"], hi)
+    # beyond the reach a voxel counts as safe: drilling everything beyond m (the plan file) is the same plan
+    r = run(case_file, "--plan", tmp_path / "plan.nii.gz", "-o", tmp_path / "file", "--json")
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["structures"] == rep["structures"]
+
+
+def test_uniform_margin_without_a_target_is_the_union_of_the_bands_beyond_every_structure(tmp_path):
+    """Two structures, no target: the plan is every voxel within either's error reach, without
+    the voxels within MM of either (the other structure's voxels are never drilled)."""
+    from margins.certify.verify import read_plan
+    from margins.core.exceptions import InputError
+    block = {"name": "block", "label": casekit.TARGET_LABEL, "preservation": 0.9}
+    case = load_case(casekit.write_case(tmp_path, target=False, structures=casekit.DEFAULT_STRUCTURES + [block]))
+    for mm in (0.0, 0.6):
+        plan, _ = read_plan(case, None, None, "case.yaml", mm)
+        assert np.array_equal(plan, band_beyond(case, mm)), mm
+        assert not (plan & (case.structures[0].mask | case.structures[1].mask)).any()
+    with pytest.raises(InputError, match="leaves nothing to drill within the structures' error reach"):
+        read_plan(case, None, None, "case.yaml", 50.0)
 
 
 def test_force_never_replaces_the_folder_holding_the_plan(tmp_path, case_file):

@@ -130,6 +130,73 @@ def test_plan_outputs_agree_with_report_and_ct_grid(planned):
     assert t["removed_mm3"] == pytest.approx(removed.sum() * VOXEL_MM3)
 
 
+def write_dicom_series(folder: Path, slices: int = 4) -> list[Path]:
+    """A tiny CT series (one .dcm per slice, named against their order); its files in the
+    order GDCM sorts them. GDCM's writer leaves the process in the C locale: restored after it."""
+    import locale
+
+    import SimpleITK as sitk
+    saved = locale.setlocale(locale.LC_ALL)
+    try:
+        return _write_series(folder, slices, sitk)
+    finally:
+        locale.setlocale(locale.LC_ALL, saved)
+
+
+def _write_series(folder: Path, slices: int, sitk) -> list[Path]:
+    folder.mkdir(parents=True)
+    img = sitk.GetImageFromArray(np.zeros((slices, 5, 6), np.int16))
+    writer = sitk.ImageFileWriter()
+    writer.KeepOriginalImageUIDOn()
+    uid = "1.2.826.0.1.3680043.2.1125.27"
+    files = []
+    for z in range(slices):
+        s = img[:, :, z]
+        for tag, value in (("0020|000d", uid + ".1"), ("0020|000e", uid + ".2"), ("0008|0060", "CT"),
+                           ("0020|0013", str(z + 1)), ("0020|0037", "1\\0\\0\\0\\1\\0"),
+                           ("0020|0032", f"0\\0\\{float(z)}")):
+            s.SetMetaData(tag, value)
+        files.append(folder / f"slice{slices - z:03d}.dcm")
+        writer.SetFileName(str(files[-1]))
+        writer.Execute(s)
+    return files
+
+
+def test_plan_says_how_to_open_the_outputs_with_their_labels_and_segmentation(planned, tmp_path):
+    """The "open:" hints: ITK-SNAP gets the CT, margins.nii.gz and its label file; 3D Slicer the
+    CT and plan.seg.nrrd. A DICOM CT: one file of the series for both (`-g` takes an image file),
+    and a word on Slicer's DICOM module, with margins.seg.dcm when it was written."""
+    import io
+
+    from rich.console import Console
+
+    from cli import views
+    from margins.outputs.schema import PlanReport
+    case, r, out = planned
+    ct = case.parent / "ct.nii.gz"
+    said = ck.flat(r.stdout)
+    assert f"open: itksnap -g {ct} -s {out / 'margins.nii.gz'} -l {out / 'margins.itksnap.txt'}" in said
+    assert (f"or: Slicer --python-code \"slicer.util.loadVolume(r'{ct}'); "
+            f"slicer.util.loadSegmentation(r'{out / 'plan.seg.nrrd'}')\"") in said
+    assert "DICOM" not in said
+    rep = PlanReport.model_validate(report(out))
+    files = write_dicom_series(tmp_path / "series")
+    rep.inputs["image"].path = str(tmp_path / "series")
+    seg_out = tmp_path / "out"
+    seg_out.mkdir()
+    for seg in (False, True):
+        if seg:
+            (seg_out / "margins.seg.dcm").write_bytes(b"")
+        console = Console(file=io.StringIO(), width=400)
+        views.summary(console, rep, seg_out)
+        said = ck.flat(console.file.getvalue())
+        first = files[0]                       # the series' first slice (by position), not the folder's first file
+        assert f"open: itksnap -g {first} -s {seg_out / 'margins.nii.gz'} -l " in said
+        assert f"slicer.util.loadVolume(r'{first}'); slicer.util.loadSegmentation(" in said
+        assert f"DICOM module: import {tmp_path / 'series'}" in said
+        assert (f"and {seg_out / 'margins.seg.dcm'}" in said) is seg
+
+
 @pytest.mark.slow
 def test_plan_subprocess_exit0_default_output(tmp_path):
     case = ck.write_case(tmp_path, simulation={"trials": 300, "validation_trials": 600, "add_fraction": 0.2})
@@ -349,8 +416,6 @@ def test_same_seed_gives_identical_plans(tmp_path):
     for f in ("margin_nerve.nii.gz", "margins.nii.gz", "thickness_nerve.nii.gz", "target_trimmed.nii.gz",
               "removed_from_target.nii.gz"):
         assert np.array_equal(ck.read_array(a / f), ck.read_array(b / f)), f
-    ra, rb = report(a), report(b)
-    ra.pop("runtime_s")
-    rb.pop("runtime_s")
+    ra, rb = ck.without_runtime(report(a)), ck.without_runtime(report(b))
     assert ra == rb
     assert ra["seed"] == 3

@@ -445,9 +445,7 @@ def repro_runs(tmp_path_factory):
 
 
 def comparable(rep: dict) -> dict:
-    rep = json.loads(json.dumps(rep))
-    rep.pop("runtime_s")
-    return rep
+    return ck.without_runtime(json.loads(json.dumps(rep)))
 
 
 @pytest.mark.slow

@@ -39,8 +39,7 @@ def _plan(case_file, out, *extra):
 
 def _comparable(folder):
     files = ck.tree(folder)
-    report = json.loads(files.pop("report.json"))
-    report.pop("runtime_s")
+    report = ck.without_runtime(json.loads(files.pop("report.json")))
     files = {k: v for k, v in files.items() if k not in ("report.md", "report.html")}
     return files, report
 
@@ -62,14 +61,36 @@ def test_jobs_and_dask_give_the_single_process_outputs(case_file, tmp_path):
         assert report == one_report
 
 
+class Recorder:
+    """A progress display with stages: every tick and stage, in order."""
+
+    def __init__(self):
+        self.events = []
+
+    def __call__(self, *args):
+        self.events.append(("tick", *args))
+
+    def stage(self, *args):
+        self.events.append(("stage", *args))
+
+
 @pytest.mark.slow
-def test_pool_progress_ticks_equal_in_process_ticks(case_file):
+def test_pool_progress_ticks_and_stages_equal_in_process_ones(case_file):
+    """Worker processes send the same ticks and stages (certifying, comparing, done, with the
+    same evaluation counts) as one process; the stages change no figure."""
     case = load_case(case_file)
-    ticks = {1: [], 2: []}
-    results = {w: run_plan(case, progress=lambda *a, w=w: ticks[w].append(a), workers=w) for w in (1, 2)}
+    seen = {1: Recorder(), 2: Recorder()}
+    results = {w: run_plan(case, progress=seen[w], workers=w) for w in (1, 2)}
     for name in ("nerve", "block"):
-        assert [t for t in ticks[2] if t[0] == name] == [t for t in ticks[1] if t[0] == name]
-    assert len(ticks[1]) > 4
+        one = [e for e in seen[1].events if e[1] == name]
+        assert [e for e in seen[2].events if e[1] == name] == one
+        stages = [e[2] for e in one if e[0] == "stage" and e[2] != "growing"]
+        assert stages[0] == "certifying" and stages[-2:] == ["comparing", "done"], stages
+        assert all(e[3] > 0 for e in one if e[0] == "stage" and e[2] in ("certifying", "comparing"))
+    assert len(seen[1].events) > 8
+    plain = run_plan(case, progress=lambda *a: None)            # a display without stages
+    for a, b in zip(plain.structures, results[1].structures, strict=True):
+        assert a.result.history == b.result.history and np.array_equal(a.margin, b.margin)
     for a, b in zip(results[1].structures, results[2].structures, strict=True):
         assert np.array_equal(a.margin, b.margin)
         assert a.result.history == b.result.history

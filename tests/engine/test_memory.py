@@ -1,18 +1,103 @@
 """The memory guard: estimates grow with the work and refuse what the machine cannot hold."""
 
+import os
 import subprocess
 import sys
+import tempfile
 
+import numpy as np
 import pytest
+import yaml
 from typer.testing import CliRunner
 
 from cli.app import app
 from margins.case.model import load_case
-from margins.engine import memory
+from margins.engine import kernel, memory
 from margins.engine.plan import error_model
+from margins.engine.trial import FormCache
 from tests import casekit as ck
+from tests import synth
 
 runner = CliRunner()
+# `margin plan`, its memory guard's estimate told on stderr
+PLAN_TELLING_ESTIMATE = """
+import sys
+from margins.engine import memory
+real = memory.estimate
+def estimate(*args, **kwargs):
+    est = real(*args, **kwargs)
+    print("estimate", est["bytes"], est["compile"], file=sys.stderr)
+    return est
+memory.estimate = estimate
+from cli.app import main
+main()
+"""
+SAMPLE = ck.ROOT / "sample_cases" / "temporal_bone"
+
+
+def plan_peak(case, out, *args) -> tuple[int, int, int]:
+    """`margin plan` in a fresh process: its peak resident memory (bytes; the child's ru_maxrss,
+    the interpreter, its libraries and kernels and the report's rendering included) and its memory
+    guard's estimate (bytes, of which the compilation's)."""
+    with tempfile.TemporaryFile() as err:
+        p = subprocess.Popen([sys.executable, "-c", PLAN_TELLING_ESTIMATE, "plan", str(case), "-o", str(out), "-q",
+                              *args], stdout=subprocess.DEVNULL, stderr=err, cwd=ck.ROOT)
+        _, status, usage = os.wait4(p.pid, 0)
+        err.seek(0)
+        text = err.read().decode()
+    assert os.waitstatus_to_exitcode(status) in (0, 3), text
+    told = next(line.split() for line in text.splitlines() if line.startswith("estimate "))
+    return usage.ru_maxrss * (1 if sys.platform == "darwin" else 1024), int(told[1]), int(told[2])
+
+
+def sample_structure_case(folder, structure: str, trials: int):
+    """The sample case with one of its structures, its files named absolutely (same CT, budget,
+    placement), in `folder`."""
+    data = yaml.safe_load((SAMPLE / "case.yaml").read_text())
+    data.update(image=str(SAMPLE / data["image"]), labels=str(SAMPLE / data["labels"]),
+                errors=str((SAMPLE / data["errors"]).resolve()),
+                structures=[s for s in data["structures"] if s["name"] == structure])
+    data["placement"]["fiducials"] = str(SAMPLE / data["placement"]["fiducials"])
+    data["simulation"]["trials"] = trials
+    folder.mkdir(parents=True, exist_ok=True)
+    return ck.write_yaml(folder / "case.yaml", data)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not hasattr(os, "wait4") or sys.platform == "win32", reason="ru_maxrss of one child")
+@pytest.mark.parametrize("which, method", [("tiny", "monte_carlo"), ("sample chorda_tympani", "analytic")])
+def test_estimate_covers_the_measured_peak_of_a_plan(tmp_path, which, method):
+    """The whole process, as `margin check` estimates it: the tiny case (24^3, 400 trials) and the
+    sample's chorda tympani alone (its 160 x 168 x 152 CT and robot budget, 2000 trials, the
+    analytic preview); their figures are in margins/engine/memory.py's docstring."""
+    case = ck.write_case(tmp_path / "case") if which == "tiny" else \
+        sample_structure_case(tmp_path / "case", "chorda_tympani", 2000)
+    peak, est, compiling = plan_peak(case, tmp_path / "out", "--method", method)
+    assert peak <= est, (peak / 2 ** 20, est / 2 ** 20)
+    if not compiling:                    # not grossly fat either (a cold cache's surcharge is a bound)
+        assert est < 1.5 * peak, (peak / 2 ** 20, est / 2 ** 20)
+
+
+def test_form_cache_peak_follows_the_cache_growing(tmp_path):
+    """form_cache_peak is the most the cache's arrays hold, the old beside the new while it grows,
+    for forms stored a chunk at a time."""
+    class Costly:
+        shared_dim, fam, costly_form = 2, np.zeros(1, np.int64), True
+
+        def linear_form(self, pts):
+            return np.zeros((len(pts), 3, 2)), np.zeros((len(pts), 3, 1))
+    grid = synth.cube_grid(40, 0.5)
+    cache = FormCache(Costly(), grid, grid.size)
+    per_voxel = 24 * 3 + 4
+    flat = np.arange(50_000)
+    rows = np.stack(np.unravel_index(flat, grid.size), axis=1)
+    peak = 0
+    for a in range(0, len(flat), 2048):
+        before = len(cache.G)
+        cache(rows[a:a + 2048], flat[a:a + 2048])
+        if len(cache.G) != before:
+            peak = max(peak, before + len(cache.G))
+    assert memory.form_cache_peak(len(flat), per_voxel, 2048) == peak * per_voxel
 
 
 @pytest.mark.slow
@@ -45,7 +130,8 @@ print(status('VmHWM:') - before)
     assert int(r.stdout.strip().splitlines()[-1]) < a["bytes"]
 
 
-def test_structures_growing_at_once_add_their_shares(tmp_path):
+def test_structures_growing_at_once_add_their_shares(tmp_path, monkeypatch):
+    monkeypatch.setattr(memory, "kernels_compiled", lambda method="monte_carlo": True)
     case = load_case(ck.write_case(tmp_path, structures=[
         {"name": "nerve", "label": ck.SPHERE_LABEL, "preservation": 0.9},
         {"name": "block", "label": ck.TARGET_LABEL, "preservation": 0.9}], target=False))
@@ -53,6 +139,25 @@ def test_structures_growing_at_once_add_their_shares(tmp_path):
     shares = sorted(one["per_structure"].values())
     assert two["bytes"] - one["bytes"] == shares[0] + memory.WORKER_BYTES + 2 * 2 * case.grid.n_voxels
     assert memory.estimate(case, error_model(case), workers=8)["bytes"] == two["bytes"]   # two structures
+
+
+@pytest.mark.slow
+def test_a_cold_numba_cache_adds_the_compilation(tmp_path, monkeypatch):
+    """Compiling runs beside the first structure's growth and leaves memory behind for the rest:
+    the estimate counts the larger; a cache in a fresh folder holds no kernels."""
+    case = load_case(ck.write_case(tmp_path))
+    monkeypatch.setattr(memory, "kernels_compiled", lambda method="monte_carlo": True)
+    warm = memory.estimate(case, error_model(case))
+    monkeypatch.setattr(memory, "kernels_compiled", lambda method="monte_carlo": False)
+    cold = memory.estimate(case, error_model(case))
+    assert warm["compile"] == 0 and cold["bytes"] - warm["bytes"] == cold["compile"]
+    assert cold["compile"] >= memory.COMPILED_BYTES
+    assert cold["bytes"] >= memory.BASELINE_BYTES + memory.COMPILE_BYTES + max(warm["per_structure"].values())
+    code = "from margins.engine import memory; print(memory.kernels_compiled())"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ck.ROOT,
+                       env={**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")})
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == str(not hasattr(kernel, "_damage_numba"))     # without numba nothing compiles
 
 def test_plan_refuses_when_memory_is_short(tmp_path, monkeypatch):
     case = ck.write_case(tmp_path)

@@ -106,3 +106,23 @@ def test_page_shows_the_uniform_margin_comparison_of_each_structure(rendered):
         assert f"({eq['thickness_mm']:.2f} mm) preserves {eq['estimate']:.5f}" in text
         if u["same_preservation"]:
             assert f"is {u['same_preservation']['thickness_mm']:.2f} mm" in text
+
+
+@pytest.mark.slow
+def test_page_and_markdown_say_where_the_plan_comes_from(rendered):
+    """report.html had no provenance, report.json no date, report.md mixed relative and absolute
+    paths: the page lists every input with its full path and hash, the budget, the date, the
+    runtime and the versions; report.md's inputs are absolute paths."""
+    import datetime
+    from pathlib import Path
+    plan, report, text = rendered
+    stamp = datetime.datetime.fromisoformat(report["created_utc"].replace("Z", "+00:00"))
+    assert stamp.tzinfo is not None and abs((datetime.datetime.now(datetime.timezone.utc) - stamp).days) < 1
+    assert "<h2>Provenance</h2>" in text and report["created_utc"] in text and report["version"] in text
+    for v in report["inputs"].values():
+        assert v["sha256"] in text and str(Path(v["path"]).resolve()) in text
+    assert all(src["detail"] in text for src in report["error_budget"]["sources"])
+    md = (Path(plan.case.path).parent / "out" / "report.md").read_text()
+    listed = re.findall(r"^- \w[\w.\[\]]*: `([^`]+)` sha256", md, flags=re.M)
+    assert len(listed) == len(report["inputs"]) and all(Path(p).is_absolute() for p in listed), listed
+    assert report["created_utc"] in md

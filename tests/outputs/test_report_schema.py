@@ -19,7 +19,10 @@ from tests import casekit
 # regenerate the shipped file with `python -m margins.outputs.schema`.
 PUBLISHED = {("report", "1.0"): "b952d993c7c5b77496e65c7201d4e2d5b842f134500830d7a91c92e106381385",
              ("verify", "1.0"): "69a8613852a9fb4f8320fb81aaf184b9c78811d74886c8a2405119eef3b5fa71",
-             ("trajectory", "1.0"): "0d37318ac859a8c4d172db545923dd44447d0b37d95e7fd4fd06241b19dafcc0"}
+             ("trajectory", "1.0"): "0d37318ac859a8c4d172db545923dd44447d0b37d95e7fd4fd06241b19dafcc0",
+             ("report", "1.1"): "e325c9f979ec56b5ab7ed874fc13417bc8eddbaff8c4d12ffb1c82ab3bdb4f44",   # created_utc
+             ("verify", "1.1"): "45ca3f4741226e08165dbb73d339ab74d765ad05028b4ebac2552c129b380706",
+             ("trajectory", "1.1"): "cbb7dc296a9bc376d811fa84b4544ce806c290ea73f14fa3d53732a2338361ce"}
 
 
 def test_the_shipped_schema_is_the_generated_one_and_its_version_is_published():
@@ -35,7 +38,7 @@ def test_a_changed_field_changes_the_digest(monkeypatch):
     from pydantic import create_model
     grown = create_model("PlanReport", __base__=schema.PlanReport, extra_field=(int | None, None))
     monkeypatch.setitem(schema.MODELS, "report", grown)
-    assert schema.schema_digest("report") != PUBLISHED[("report", "1.0")]
+    assert schema.schema_digest("report") != PUBLISHED[("report", schema.SCHEMA_VERSION)]
 
 
 def test_the_order_the_models_list_fields_in_is_not_the_contract(monkeypatch):

@@ -144,8 +144,8 @@ def test_seg_nrrd_single_layer(one):
 @pytest.mark.slow
 def test_seg_nrrd_overlapping_segments_go_to_separate_layers(two):
     case, plan, out = two
-    nerve, block = plan.structures
-    assert (nerve.margin & block.structure.mask).any()        # the case really overlaps
+    segs = viewers.segments(plan)
+    assert any((a.mask & b.mask).any() for i, a in enumerate(segs) for b in segs[i + 1:])   # the case overlaps
     check_seg(case, plan, out / "plan.seg.nrrd", 2)
 
 

@@ -1,7 +1,9 @@
 """What a new user tripped over, each reproduced and fixed; each test is named by the
 behaviour it checks, and its docstring, where it has one, says what the user met before."""
 
+import os
 import re
+from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
@@ -87,6 +89,59 @@ def test_an_unwritable_output_is_refused_before_any_work(tmp_path, case_file):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file", "case"]
 
 
+def unwritable_places(tmp_path) -> list[tuple[Path, str]]:
+    """(a place no output can be written to, what the refusal says): a read-only folder (not for
+    root, whom chmod does not stop), a path under a regular file, and /proc (for root too)."""
+    (tmp_path / "a_file").write_text("x")
+    places = [(tmp_path / "a_file" / "sub", "is a file, not a folder"), (Path("/proc"), "/proc is not writable")]
+    if os.geteuid() != 0:
+        (tmp_path / "read_only").mkdir()
+        os.chmod(tmp_path / "read_only", 0o500)
+        places.append((tmp_path / "read_only", "is not writable (Permission denied)"))
+    return places
+
+
+def test_batch_refuses_an_unwritable_output_root_before_any_case(tmp_path, case_file):
+    """`margin batch --output-root <read-only>` planned every case and then failed with a raw
+    `[Errno 30]`; now `error: <root>: --output-root: ...` before any case, exit 1."""
+    for root, what in unwritable_places(tmp_path):
+        before = casekit.listing(tmp_path)
+        r = CliRunner().invoke(app, ["batch", str(case_file), "--output-root", str(root), "-j", "1"],
+                               env={"COLUMNS": "300"})
+        assert r.exit_code == 1, r.output
+        text = casekit.flat(r.output)
+        assert text.startswith(f"error: {root}: --output-root: cannot write the outputs there: ") and what in text, text
+        assert "Errno" not in text and "[1/1]" not in text and "Traceback" not in r.output
+        assert casekit.listing(tmp_path) == before
+
+
+def test_tre_refuses_an_unwritable_map_output_before_any_work(tmp_path, case_file, monkeypatch):
+    """`margin tre --map-output <unwritable>` computed the map, then printed the C library's line
+    and its temporary file's name; now `error: <file>: --map-output: ...` first, exit 1."""
+    from margins.characterise import tre
+
+    def never(*a, **k):
+        raise AssertionError("work done before the output was probed")
+    monkeypatch.setattr(tre, "tre_report", never)
+    monkeypatch.setattr(tre, "tre_field", never)
+    fid = tmp_path / "fid.csv"
+    fid.write_text("x,y,z\n30,0,0\n-20,25,5\n-15,-30,10\n5,5,-40\n")
+    for folder, what in unwritable_places(tmp_path):
+        out = folder / "tre_map.nii.gz"
+        r = CliRunner().invoke(app, ["tre", str(fid), "--fle-rms", "0.3", "--targets", str(fid), "--map",
+                                     str(case_file), "--map-output", str(out)], env={"COLUMNS": "300"})
+        assert r.exit_code == 1, r.output
+        text = casekit.flat(r.output)
+        assert text.startswith(f"error: {out}: --map-output: cannot write the map: ") and what in text, text
+        assert ".tmp-" not in text and "Traceback" not in r.output
+    for out, what in ((tmp_path, "it is a folder"), (tmp_path / "nowhere" / "m.nii.gz", "does not exist")):
+        r = CliRunner().invoke(app, ["tre", str(fid), "--fle-rms", "0.3", "--targets", str(fid), "--map",
+                                     str(case_file), "--map-output", str(out)], env={"COLUMNS": "300"})
+        text = casekit.flat(r.output)
+        assert r.exit_code == 1 and text.startswith(f"error: {out}: --map-output: ") and what in text, r.output
+    assert not list(tmp_path.rglob(".tre_map*")) and not list(tmp_path.rglob(".margin-probe*"))
+
+
 COMMANDS = ("plan", "check", "errors", "verify", "trajectory", "tre", "scanner", "phantom", "fiducials",
             "sensitivity", "batch", "sweep")
 
@@ -147,9 +202,10 @@ def test_the_summary_never_cuts_a_figure_at_80_columns(tmp_path, case_file):
 
     from cli import views
     from margins.outputs import tables
+    from margins.outputs.schema import PlanReport
     case = case_file
     _plan(case, tmp_path / "out", "-q")
-    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    rep = PlanReport.model_validate(json.loads((tmp_path / "out" / "report.json").read_text()))
     for width in (80, 200):
         con = Console(width=width, record=True, highlight=False)
         views.summary(con, rep, tmp_path / "out")
@@ -310,45 +366,83 @@ def test_figures_are_rendered_at_twice_their_shown_size(tmp_path, case_file):
         assert png_size(base64.b64decode(b64)) == (2 * int(w), 2 * int(h))
 
 
-@pytest.mark.slow
-def test_the_progress_says_how_long_each_structure_and_the_case_have_left(tmp_path, case_file):
-    """The progress display had no time estimate."""
-    from cli.eta import CaseEta, StructureEta, say
+def test_the_time_left_counts_growth_certification_and_comparison():
+    """The estimate said "about 1-15 s left" at a structure's end, then certification and the
+    uniform comparison took minutes: every stage is counted, first at its prior, then at the rate
+    the plan measured (cli.eta)."""
+    from cli import eta as E
     now = {"t": 0.0}
     clock = lambda: now["t"]      # noqa: E731
-    s = StructureEta(clock)
+    s = E.StructureEta(clock, {}, compare=True)
     assert s.update(0.9, 0.99) is None                      # one iteration: no trend yet
+    s.staged("growing", 1000.0)
     now["t"] = 2.0
-    assert s.update(0.95, 0.99) == (3 + 1) * 2.0            # failure 0.1 -> 0.05: halves each 2 s; 0.05 -> 0.01
-    now["t"] = 4.0                                          # needs ceil(log(0.2)/log(0.5)) = 3 more, + certification
-    assert s.update(0.975, 0.99) == (2 + 1) * 2.0
+    per_cert = E.STAGE_ITERATIONS["certifying"] * 2.0       # stages not begun, in iterations of 2 s
+    per_cmp = E.STAGE_ITERATIONS["comparing"] * 2.0
+    # failure 0.1 -> 0.05 in a 2 s step: 0.05 -> 0.01 needs ceil(log 0.2 / log 0.5) = 3 more
+    assert s.update(0.95, 0.99) == pytest.approx(3 * 2.0 + per_cert + per_cmp)
+    s.staged("growing", 1000.0)
+    now["t"] = 4.0
+    # 0.1 -> 0.05 -> 0.025: halves every 2 s step; 0.025 -> 0.01 needs ceil(log 0.4 / log 0.5) = 2
+    assert s.update(0.975, 0.99) == pytest.approx(2 * 2.0 + per_cert + per_cmp)
+    s.staged("growing", 1000.0)
     now["t"] = 6.0
-    assert s.update(0.995, 0.99) == 2.0                     # reached: one certification left
-    case = CaseEta(3, sequential=True, clock=clock)
-    now["t"] = 0.0
+    assert s.update(0.995, 0.99) == pytest.approx(per_cert + per_cmp)    # reached: the stages are left
+    # the certification's evaluations at the prior rate (growth: 2 s per 1000 evaluations)
+    assert s.staged("certifying", 50_000.0) == pytest.approx(50_000 * 0.002 * E.CERTIFY_PRIOR + per_cmp)
+    now["t"] = 16.0                                         # it took 10 s: the case's measured rate
+    assert s.staged("comparing", 20_000.0) == pytest.approx(20_000 * 0.002 * E.COMPARE_PRIOR)
+    assert s.rates["certifying"] == pytest.approx(10.0 / 50_000) and s.rates["certifying_iterations"] == 5.0
+    now["t"] = 18.0
+    assert s.staged("done", 0.0) == 0.0 and s.rates["comparing"] == pytest.approx(2.0 / 20_000)
+    # a second structure of the case starts from what the first measured
+    t = E.StructureEta(clock, s.rates, compare=True)
+    t.update(0.9, 0.99)
+    t.staged("growing", 500.0)
+    now["t"] = 19.0
+    t.update(0.999, 0.99)
+    assert t.left() == pytest.approx(5.0 * 1.0 + (2.0 / 2.0) * 1.0)   # 5 steps certifying, 1 comparing
+    assert t.staged("certifying", 100_000.0) == pytest.approx(100_000 * 10.0 / 50_000 + 1.0)
+    assert E.StructureEta(clock).update(0.9, 0.99) is None
+
+
+def test_the_case_counts_its_structures_workers_and_the_writing():
+    from cli import eta as E
+    now = {"t": 0.0}
+    clock = lambda: now["t"]      # noqa: E731
+    case = E.CaseEta(3, sequential=True, clock=clock, compare=False)
     case.update("a", 0.9, 0.99)
+    case.staged("a", "growing", 100.0)
     now["t"] = 10.0
-    left, case_left = case.update("a", 0.95, 0.99)
-    assert left == 40.0 and case_left == 40.0 + 2 * (10.0 + 40.0)     # two more like it
+    left, case_left = case.update("a", 0.95, 0.99)           # 0.1 -> 0.05: ceil(log 0.2 / log 0.5) = 3 more
+    cert = E.STAGE_ITERATIONS["certifying"] * 10.0
+    write = 3 * E.WRITE_S_PER_STRUCTURE
+    assert left == pytest.approx(30.0 + cert) and case_left == pytest.approx(left + 2 * (10.0 + left) + write)
     now["t"] = 50.0
-    case.update("b", 0.5, 0.9)                               # "a" is done after 50 s
-    assert case.finished == {"a": 50.0} and case.case_left() is None   # "b" has no trend yet
+    case.staged("a", "done")                                 # marked done at once, not at b's first tick
+    assert case.finished == {"a": 50.0}
+    case.update("b", 0.5, 0.9)
+    assert case.case_left() is None                          # "b" has no trend yet
     now["t"] = 60.0
-    left, case_left = case.update("b", 0.75, 0.9)
-    assert case_left == left + 50.0
-    side = CaseEta(4, sequential=False, clock=clock, workers=4)   # four structures on four workers
+    case.staged(None, "writing")                              # the case writes its outputs
+    assert case.case_left() == pytest.approx(write)
+    side = E.CaseEta(4, sequential=False, clock=clock, workers=4, compare=False)
     now["t"] = 0.0
     for n in "abcd":
         side.update(n, 0.9, 0.99)
+        side.staged(n, "growing", 100.0)
     now["t"] = 10.0
     for n in "abcd":
         left, total = side.update(n, 0.95, 0.99)
-    assert left == 40.0 and total == 40.0                   # side by side: not 4 x 40
-    now["t"] = 10.0
-    assert StructureEta(clock).update(0.9, 0.99) is None     # ticks arriving together give no rate
-    assert say(40.0) == "about 40 s left" and say(600.0) == "about 10 min left" and say(None) == ""
+    assert total == pytest.approx(left + 4 * E.WRITE_S_PER_STRUCTURE)   # side by side: not 4 x left
+    assert E.say(40.0) == "about 40 s left" and E.say(600.0) == "about 10 min left" and E.say(None) == ""
+
+
+@pytest.mark.slow
+def test_the_progress_shows_each_stage_and_marks_a_structure_done(tmp_path, case_file):
     r = _plan(case_file, tmp_path / "out")
-    assert "1 of 1 structures done" in r.output and "done" in r.output
+    text = casekit.flat(r.output)
+    assert "1 of 1 structures done" in text and "done" in text and "…" not in r.output
 
 
 def test_every_path_the_readme_and_the_help_texts_name_exists():

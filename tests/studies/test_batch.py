@@ -81,8 +81,7 @@ def test_pool_and_local_cluster_give_identical_plans(tmp_path):
     for i in range(6):
         a, b = tmp_path / "pool" / f"c{i}", tmp_path / "dask" / f"c{i}"
         ra, rb = report(a), report(b)
-        ra.pop("runtime_s"), rb.pop("runtime_s")
-        assert ra == rb
+        assert ck.without_runtime(ra) == ck.without_runtime(rb)
         images = sorted(p.name for p in a.glob("*.nii.gz"))
         assert images == sorted(p.name for p in b.glob("*.nii.gz")) and "margins.nii.gz" in images
         for name in images:
