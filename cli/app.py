@@ -29,7 +29,7 @@ def _version(value: bool) -> None:
 
 
 @app.callback()
-def options(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+def options(version: bool = typer.Option(False, "--version", metavar="", callback=_version, is_eager=True,
                                          help="Print margin's version and its libraries' and exit.")) -> None:
     pass
 

@@ -26,7 +26,7 @@ def tre(
     fle_rms: float = typer.Option(..., "--fle-rms", min=0.0, help="RMS fiducial localisation error, mm (isotropic)."),
     targets: Path = typer.Option(..., "--targets", help="Target points: CSV (x,y,z mm[, name]) or 3D Slicer markups "
                                                      "(.mrk.json, .fcsv)."),
-    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+    as_json: bool = typer.Option(False, "--json", metavar="", help="Print JSON instead of a table."),
     simulate: int = typer.Option(0, "--simulate", min=0, help="Also simulate N rigid registrations (Monte Carlo)."),
     seed: int = typer.Option(0, "--seed", help="Random seed of --simulate."),
     map_case: Path | None = typer.Option(None, "--map", help="Also write the predicted RMS TRE (mm) on this "
@@ -62,7 +62,7 @@ def tre(
 def scanner(
     phantom: Path = typer.Argument(..., help="The phantom's known sphere centres: CSV or 3D Slicer markups."),
     scans: list[Path] = typer.Argument(..., help="The localised centres, one point file per scan (CSV or markups), same order."),
-    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of tables."),
+    as_json: bool = typer.Option(False, "--json", metavar="", help="Print JSON instead of tables."),
     budget_out: Path | None = typer.Option(None, "--budget-out", help="Write an image_distortion budget snippet (YAML)."),
 ):
     """Scanner geometric fidelity from phantom scans (Dillon et al. 2016, appendix A)."""
@@ -114,7 +114,7 @@ def fiducials(
     min_voxels: int = typer.Option(1, "--min-voxels", min=1, help="Refuse a piece smaller than this (a speck)."),
     output: Path | None = typer.Option(None, "--output", "-o", help="Write the centroids: .mrk.json (a 3D "
                                                                         "Slicer point list) or .csv."),
-    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+    as_json: bool = typer.Option(False, "--json", metavar="", help="Print JSON instead of a table."),
 ):
     """Fiducial centroids (mm, LPS) from a label of a label map, each connected piece one fiducial."""
     from margins.core.fiducials import label_centroids

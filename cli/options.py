@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import typer
 
-CASE = typer.Argument(..., help="The case file (YAML).")
-TRIALS = typer.Option(None, "--trials", help="Trials per decision stream (simulation.trials).")
-SEED = typer.Option(None, "--seed", help="Random seed (simulation.seed).")
-FORCE = typer.Option(False, "--force", help="Replace a non-empty output folder.")
-AS_JSON = typer.Option(False, "--json", help="Print the report as JSON.")
+CASE = typer.Argument(..., metavar="CASE", help="The case file (YAML).")
+TRIALS = typer.Option(None, "--trials", metavar="N", help="Trials per decision stream (simulation.trials).")
+SEED = typer.Option(None, "--seed", metavar="N", help="Random seed (simulation.seed).")
+FORCE = typer.Option(False, "--force", metavar="", help="Replace a non-empty output folder.")
+AS_JSON = typer.Option(False, "--json", metavar="", help="Print the report as JSON.")
 SCHEDULER = typer.Option(None, "--scheduler", help="Dask scheduler address (tcp://host:8786) or local:N.")

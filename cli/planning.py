@@ -23,7 +23,7 @@ def plan(case: Path = CASE,
          trials: int | None = TRIALS,
          seed: int | None = SEED,
          force: bool = FORCE,
-         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or summary."),
+         quiet: bool = typer.Option(False, "--quiet", "-q", metavar="", help="No progress or summary."),
          method: str | None = typer.Option(None, "--method", help="monte_carlo (default) or analytic "
                                                                      "(simulation.method)."),
          jobs: int = typer.Option(1, "--jobs", "-j", min=1, help="Structures grown side by side in worker "
@@ -69,7 +69,7 @@ def check(case: Path = CASE):
 
 def errors(case: Path = CASE,
            trials: int = typer.Option(4000, "--trials", min=100, help="Pilot trials."),
-           as_json: bool = typer.Option(False, "--json", help="Print JSON.")):
+           as_json: bool = typer.Option(False, "--json", metavar="", help="Print JSON.")):
     """Print, per structure, each error source's and the total error: RMS, mean, principal axes."""
     from margins.service import error_table
     with guarded():

@@ -35,7 +35,7 @@ def _tables(result: dict) -> None:
 
 
 def sensitivity(case: Path = CASE,
-                as_json: bool = typer.Option(False, "--json", help="Print JSON instead of tables."),
+                as_json: bool = typer.Option(False, "--json", metavar="", help="Print JSON instead of tables."),
                 output: Path | None = typer.Option(None, "--output", "-o",
                                                       help="Folder of sensitivity.html "
                                                            "(default: <case output>-sensitivity, beside the "
@@ -48,7 +48,7 @@ def sensitivity(case: Path = CASE,
                                                                "displacement (by name or type); repeatable."),
                 seed: int | None = SEED,
                 force: bool = FORCE,
-                quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress.")):
+                quiet: bool = typer.Option(False, "--quiet", "-q", metavar="", help="No progress.")):
     """Re-plan with each error source removed and alone; rank the sources by their effect on the margins."""
     from margins.studies.sensitivity import sensitivity_case
 

@@ -15,7 +15,7 @@ from rich.text import Text
 
 from . import tables
 from .console import err, guarded, out
-from .options import SCHEDULER, SEED, TRIALS
+from .options import CASE, SCHEDULER, SEED, TRIALS
 
 RESUME = "finished cases keep their complete outputs; run the same command to resume"
 
@@ -87,15 +87,15 @@ def _resumable(run):
 
 # Options shared by `batch` and `sweep`.
 JOBS = typer.Option(None, "--jobs", "-j", min=1, help="Worker processes (default 2; 1: in this process).")
-QUIET = typer.Option(False, "--quiet", "-q", help="No progress or table.")
+QUIET = typer.Option(False, "--quiet", "-q", metavar="", help="No progress or table.")
 
 
-def batch(cases: list[Path] = typer.Argument(..., help="Case files (YAML)."),
+def batch(cases: list[Path] = typer.Argument(..., metavar="CASE", help="Case files (YAML)."),
           jobs: int | None = JOBS,
           scheduler: str | None = SCHEDULER,
           output_root: Path | None = typer.Option(None, "--output-root",
                                                      help="Root of the outputs (default ./margin-batch)."),
-          redo: bool = typer.Option(False, "--redo", help="Plan again even cases whose outputs are complete."),
+          redo: bool = typer.Option(False, "--redo", metavar="", help="Plan again even cases whose outputs are complete."),
           trials: int | None = TRIALS,
           seed: int | None = SEED,
           quiet: bool = QUIET):
@@ -116,14 +116,14 @@ def batch(cases: list[Path] = typer.Argument(..., help="Case files (YAML)."),
     raise typer.Exit(doc["exit_code"])
 
 
-def sweep(case: Path = typer.Argument(..., help="The case file (YAML)."),
+def sweep(case: Path = CASE,
           sets: list[str] = typer.Option(..., "--set",
                                          help="<source name or type>.<key>=v1,v2,... or simulation.<key>=..."),
           jobs: int | None = JOBS,
           scheduler: str | None = SCHEDULER,
           output_root: Path | None = typer.Option(None, "--output-root",
                                                      help="Root of the outputs (default ./margin-sweep)."),
-          redo: bool = typer.Option(False, "--redo", help="Plan again even variants already done."),
+          redo: bool = typer.Option(False, "--redo", metavar="", help="Plan again even variants already done."),
           trials: int | None = TRIALS,
           seed: int | None = SEED,
           quiet: bool = QUIET):
