@@ -15,7 +15,7 @@ from .options import CASE, FORCE, SEED
 
 
 def _tables(result: dict) -> None:
-    from margins.studies.sensitivity import ranked_rows
+    from margins.studies.sensitivity import percent, ranked_rows
     structures = [r["structure"] for r in result["variants"][0]["structures"]]
     for s in structures:
         tables.show(out, f"{s}: margin per error budget (dominant here: {result['dominant_per_structure'][s]})",
@@ -26,7 +26,7 @@ def _tables(result: dict) -> None:
                     caption="max thick: largest margin thickness, mm; LB: certification lower bound")
     rows = []
     for r in result["effects"]:
-        share = "-" if r["drop_when_removed_share"] is None else f"{100 * r['drop_when_removed_share']:.0f} %"
+        share = "-" if r["drop_when_removed_share"] is None else percent(r["drop_when_removed_share"])
         rows.append([str(r["rank"]), r["source"], r["type"], f"{r['scale']:g}", f"{r['drop_when_removed_mm3']:.2f}",
                      share, f"{r['alone_margin_mm3']:.2f}"])
     tables.show(out, "error sources ranked by effect (total over structures)",
@@ -66,8 +66,9 @@ def sensitivity(case: Path = CASE,
         out.print_json(json.dumps(result))
         return
     _tables(result)
+    from margins.studies.sensitivity import percent
     top = next(r for r in result["effects"] if r["source"] == result["dominant_source"])
-    share = "" if top["drop_when_removed_share"] is None else f", {100 * top['drop_when_removed_share']:.0f} %"
+    share = "" if top["drop_when_removed_share"] is None else f", {percent(top['drop_when_removed_share'])}"
     out.print(f"[bold]dominant error source: {escape(str(result['dominant_source']))}[/] (removing it shrinks "
               f"the margins by {top['drop_when_removed_mm3']:.2f} mm³{share}; "
               f"{result['trials']} trials per variant)")

@@ -231,15 +231,19 @@ def convergence_figure(sp, trials: int):
                    for _, c in cert):
             cert.append((i, {"estimate": v.estimate, "lower_bound": v.lower_bound}))
     v = r.validation
+    shown = [clip(h["preservation_stop"]) for h in hist] + ([] if analytic else [clip(r.in_sample_rank)])
     for n, (i, c) in enumerate(cert):
         veps = 0.5 / max(v.trials if v else trials, 1)
         e, lb = (float(np.clip(x, veps, 1 - veps)) for x in (c["estimate"], c["lower_bound"]))
+        shown += [e, lb]
         ax.plot([i, i], [lb, e], color="tab:blue", lw=1.5)
         ax.plot(i, e, "D", color="tab:blue", ms=5, label="independent estimate" if n == 0 else None)
         ax.plot(i, lb, "v", color="tab:red", ms=6, label="lower bound (round r at 1 - alpha/2^r)" if n == 0 else None)
     lows = [clip(h["preservation_stop"]) for h in hist] + list(levels)
     ax.set_yscale("logit")
-    y0, y1 = max(eps, min(lows) * 0.9), 1 - min(eps, (1 - levels[-1]) / 5)
+    # above every point drawn (an estimate of 1 is drawn at 1 - 0.5/n): half its failure share more
+    top = max(shown + [levels[-1]])
+    y0, y1 = max(eps, min(lows) * 0.9), 1 - min(eps, (1 - levels[-1]) / 5, (1 - top) / 2)
     ax.set_ylim(y0, y1)
     from matplotlib.ticker import FixedLocator, FuncFormatter, NullFormatter, NullLocator
     ticks = sorted({10.0 ** -k for k in range(1, 8)} | {0.5} | {1 - 10.0 ** -k for k in range(1, 8)})
@@ -267,9 +271,9 @@ def _cov(row) -> np.ndarray:
 
 def error_figure(sp):
     rows = sp.error_sources
-    fig = new_figure(13.5, 3.4)
-    gs = fig.add_gridspec(1, 4, width_ratios=[1.6, 1, 1, 1], left=0.05, right=0.99, bottom=0.16,
-                          top=0.86, wspace=0.35)
+    fig = new_figure(13.5, 4.1)
+    gs = fig.add_gridspec(1, 4, width_ratios=[1.6, 1, 1, 1], left=0.05, right=0.99, bottom=0.3,
+                          top=0.88, wspace=0.35)
     ax = fig.add_subplot(gs[0, 0])
     n = len(rows)
     w = 0.8 / 3
@@ -283,7 +287,7 @@ def error_figure(sp):
     ax.set_ylabel("principal std (mm)", fontsize=8)
     ax.set_title("principal standard deviations at the centre", fontsize=9)
     ax.tick_params(labelsize=7)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, ncol=3, loc="upper center", bbox_to_anchor=(0.5, -0.3), frameon=False)   # over no bar
     planes = [("axial (x, y)", 0, 1, True), ("coronal (x, z)", 0, 2, False), ("sagittal (y, z)", 1, 2, False)]
     t = np.linspace(0, 2 * np.pi, 120)
     reach = 1e-6
@@ -307,8 +311,10 @@ def error_figure(sp):
         ax.set_ylabel("xyz"[b] + " mm", fontsize=8)
         ax.set_title(f"1\u03c3 ellipse, {title}", fontsize=9)
         ax.tick_params(labelsize=7)
-        if j == 2:
-            ax.legend(fontsize=6, loc="upper right")
+        if j == 2:      # one legend under the three planes, over no ellipse
+            handles, labels = ax.get_legend_handles_labels()
+            fig.legend(handles, labels, fontsize=7, ncol=min(len(labels), 6), loc="lower center",
+                       bbox_to_anchor=(0.69, 0.0), frameon=False)
     return fig
 
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 import html
 import json
 import math
+import textwrap
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -288,7 +289,7 @@ def chart(result: dict):
     var = result["variants"]
     structures = [r["structure"] for r in var[0]["structures"]]
     fig = new_figure(12, 4.4)
-    gs = fig.add_gridspec(1, 2, width_ratios=[2.2, 1], left=0.06, right=0.99, bottom=0.27, top=0.92, wspace=0.3)
+    gs = fig.add_gridspec(1, 2, width_ratios=[2.2, 1], left=0.06, right=0.99, bottom=0.42, top=0.86, wspace=0.3)
     ax = fig.add_subplot(gs[0, 0])
     import matplotlib
     cmap = matplotlib.colormaps["tab20"]
@@ -304,7 +305,7 @@ def chart(result: dict):
     ax.set_xticklabels(structures, fontsize=8, rotation=15)
     ax.set_ylabel("margin volume (mm³)", fontsize=9)
     ax.set_title("margin volume per structure and error budget", fontsize=10)
-    ax.legend(fontsize=7, ncol=2)
+    ax.legend(fontsize=7, ncol=3, loc="upper center", bbox_to_anchor=(0.5, -0.22), frameon=False)   # over no bar
     ax.tick_params(labelsize=8)
     ax2 = fig.add_subplot(gs[0, 1])
     eff = result["effects"]
@@ -315,10 +316,15 @@ def chart(result: dict):
     ax2.set_yticks(y)
     ax2.set_yticklabels([e["source"] for e in eff])
     ax2.set_xlabel("total margin volume (mm³)", fontsize=9)
-    ax2.set_title(f"effect of each source (dominant: {result['dominant_source']})", fontsize=10)
+    ax2.set_title(textwrap.fill(f"effect of each source (dominant: {result['dominant_source']})", 40), fontsize=10)
     ax2.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=2, frameon=False)   # over no bar
     ax2.tick_params(labelsize=8)
     return fig
+
+
+def percent(share: float) -> str:
+    """'12 %': a share in whole percent, never '-0 %' (a drop of -0.3 % is 0 %)."""
+    return f"{round(100 * share) + 0} %"
 
 
 def render_html(result: dict) -> str:
@@ -336,7 +342,7 @@ def render_html(result: dict) -> str:
              "<h2>Sources, ranked by effect</h2><table><tr><th>rank</th><th>source</th><th>type</th>"
              "<th>scale</th><th>drop when removed mm³</th><th>share</th><th>margin alone mm³</th></tr>"]
     for r in result["effects"]:
-        share = "-" if r["drop_when_removed_share"] is None else f"{100 * r['drop_when_removed_share']:.0f} %"
+        share = "-" if r["drop_when_removed_share"] is None else percent(r["drop_when_removed_share"])
         parts.append(f"<tr><td>{r['rank']}</td><td>{e(r['source'])}</td><td>{e(r['type'])}</td>"
                      f"<td>{r['scale']:g}</td><td>{r['drop_when_removed_mm3']:.2f}</td><td>{share}</td>"
                      f"<td>{r['alone_margin_mm3']:.2f}</td></tr>")

@@ -126,3 +126,36 @@ def test_page_and_markdown_say_where_the_plan_comes_from(rendered):
     listed = re.findall(r"^- \w[\w.\[\]]*: `([^`]+)` sha256", md, flags=re.M)
     assert len(listed) == len(report["inputs"]) and all(Path(p).is_absolute() for p in listed), listed
     assert report["created_utc"] in md
+
+
+@pytest.mark.slow
+def test_convergence_figure_shows_every_marker_even_at_a_preservation_of_one(tmp_path):
+    """The logit axis stopped below 1 - 0.5/n: an independent estimate of 1 (every trial
+    preserved), drawn at 1 - 0.5/n, fell outside the axes and was clipped."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    budget = {"sources": [{"type": "gaussian", "sigma_mm": 0.02, "coupling": "shared"}]}
+    plan = run_plan(load_case(ck.write_case(tmp_path / "case", budget=budget, target=False)))
+    sp = plan.structures[0]
+    assert sp.result.validation.estimate == 1.0                  # the case this is about
+    fig = htmlreport.convergence_figure(sp, plan.settings.trials)
+    FigureCanvasAgg(fig).draw()
+    ax = fig.axes[0]
+    lo, hi = ax.get_ylim()
+    ys = [y for line in ax.get_lines() for y in np.atleast_1d(line.get_ydata()) if line.get_marker() not in (None, "None", "")]
+    assert ys and all(lo <= y <= hi for y in ys), (lo, hi, max(ys))
+
+
+@pytest.mark.slow
+def test_error_figure_legends_cover_no_axes(rendered):
+    """The sagittal ellipses' legend sat over the ellipses (and the bars' over the bars)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    plan, _, _ = rendered
+    fig = htmlreport.error_figure(plan.structures[0])
+    FigureCanvasAgg(fig).draw()
+    legends = [a.get_legend() for a in fig.axes if a.get_legend() is not None] + list(fig.legends)
+    assert len(legends) == 2
+    for leg in legends:
+        box = leg.get_window_extent()
+        assert box.x0 >= 0 and box.y0 >= 0 and box.x1 <= fig.bbox.x1
+        for a in fig.axes:
+            assert not box.overlaps(a.get_window_extent()), (leg, a.get_title())

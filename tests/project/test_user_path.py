@@ -332,8 +332,17 @@ def test_no_bar_hides_another_and_no_legend_covers_the_curve(tmp_path, case_file
               "sources": [{"name": "a"}, {"name": "b"}], "dominant_source": "a",
               "effects": [{"source": "a", "drop_when_removed_mm3": 8.0, "alone_margin_mm3": 7.0},
                           {"source": "b", "drop_when_removed_mm3": 1.0, "alone_margin_mm3": 2.0}]}
+    result["dominant_source"] = "a source with a long name, the dominant one by far"
     sfig = chart(result)
     FigureCanvasAgg(sfig).draw()
+    ax1 = sfig.axes[0]
+    leg1, box1 = ax1.get_legend().get_window_extent(), ax1.get_window_extent()
+    assert leg1.y1 <= box1.y0 + 1e-6 and leg1.y0 >= 0 and leg1.x1 <= sfig.bbox.x1     # the legend covered the bars
+    for a in sfig.axes:                                                      # a title cut at the figure's edge
+        t = a.title.get_window_extent()
+        assert t.x0 >= 0 and t.x1 <= sfig.bbox.x1 and t.y1 <= sfig.bbox.y1, a.title.get_text()
+    from margins.studies.sensitivity import percent
+    assert percent(-0.003) == "0 %" and percent(0.126) == "13 %" and percent(-0.2) == "-20 %"
     ax2 = sfig.axes[1]
     leg2, box2 = ax2.get_legend().get_window_extent(), ax2.get_window_extent()
     assert leg2.y1 <= box2.y0 + 1e-6 and leg2.x0 >= 0 and leg2.x1 <= sfig.bbox.x1   # below the bars, inside
