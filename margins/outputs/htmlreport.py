@@ -37,18 +37,23 @@ VIEW_PAD_MM = 3.0
 
 # --- CT window -------------------------------------------------------------------------------
 
+BONE_SHARE = 0.001       # of a CT's voxels above 300 HU: it shows bone (ct_window)
+
+
 def ct_window(ct: np.ndarray) -> tuple[float, float, str]:
     """(level, width, description) of the display window.
 
-    HU-like data (the image holds air: minimum below -500) with bone (99.5th percentile above
-    700 HU) gets the bone window W 4000 / L 700 (temporal bone, skull); HU-like data without bone
-    the soft-tissue window W 400 / L 40; anything else its 0.5th-99.5th percentile range."""
+    HU-like data (the image holds air: minimum below -500) with bone (at least BONE_SHARE of its
+    voxels above 300 HU: cortical bone; the 0.37 % of a 3 mm abdominal CT's voxels that are its
+    vertebrae's cortex count, contrast-filled vessels stay below) gets the bone window W 4000 /
+    L 700 (temporal bone, skull, spine); HU-like data without bone the soft-tissue window W 400 /
+    L 40; anything else its 0.5th-99.5th percentile range."""
     sample = np.asarray(ct).ravel()
     if sample.size > 2_000_000:
         sample = sample[:: sample.size // 2_000_000]
     lo, hi = (float(v) for v in np.percentile(sample, [0.5, 99.5]))
     if float(sample.min()) < -500:
-        if hi > 700:
+        if np.count_nonzero(sample > 300) >= BONE_SHARE * sample.size:
             return 700.0, 4000.0, "bone window (W 4000 HU, L 700 HU)"
         return 40.0, 400.0, "soft-tissue window (W 400 HU, L 40 HU)"
     width = max(hi - lo, 1e-6)

@@ -77,6 +77,11 @@ def test_ct_window_follows_the_hu_range():
     assert htmlreport.ct_window(air_bone)[:2] == (700.0, 4000.0)
     soft = np.array([-1000.0] * 50 + [40.0] * 50)
     assert htmlreport.ct_window(soft)[:2] == (40.0, 400.0)
+    # an abdominal CT: 0.4 % cortex above 300 HU (the 99.5th percentile is soft tissue) is a bone case
+    spine = np.array([-1000.0] * 3000 + [40.0] * 6960 + [700.0] * 40)
+    assert np.percentile(spine, 99.5) < 700 and htmlreport.ct_window(spine)[:2] == (700.0, 4000.0)
+    vessels = np.array([-1000.0] * 3000 + [40.0] * 6990 + [280.0] * 10)      # contrast below 300 HU
+    assert htmlreport.ct_window(vessels)[:2] == (40.0, 400.0)
     level, width, text = htmlreport.ct_window(np.linspace(0, 255, 1000))   # not HU: percentiles
     assert 120 < level < 135 and 240 < width < 256 and "percentile" in text
 
