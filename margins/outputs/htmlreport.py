@@ -30,7 +30,7 @@ import numpy as np
 from . import tables, viewers
 from .figures import img_tag, new_figure, png_bytes
 from .paragraphs import structure_paragraphs
-from .schema import PlanReport
+from .schema import PlanReport, StructureReport
 
 VIEW_PAD_MM = 3.0
 
@@ -268,6 +268,33 @@ def convergence_figure(sp, trials: int):
     return fig
 
 
+def uniform_figure(rs: StructureReport):
+    """Preservation of uniform margins against their thickness (report.json's `curve`, on the
+    trials of the last certification round), the wanted level, and this margin at the uniform
+    thickness of its volume; None without the comparison."""
+    u = rs.uniform_margin
+    if u is None or not u.curve:
+        return None
+    fig = new_figure(5.8, 4.4)
+    ax = fig.add_subplot(1, 1, 1)
+    mm = [c[0] for c in u.curve]
+    ax.plot(mm, [c[1] / u.trials for c in u.curve], "-o", ms=2.5, color="0.3", label="uniform margin of that thickness")
+    ax.axhline(u.level, color="tab:green", lw=1.2, label=f"wanted {u.level}")
+    if rs.validation is not None:
+        ax.plot(u.equal_volume.thickness_mm, rs.validation.estimate, "D", color="tab:blue", ms=6,
+                label=f"this margin, at the thickness of its volume ({u.equal_volume.thickness_mm:.2f} mm)")
+    if u.same_preservation is not None:
+        ax.axvline(u.same_preservation.thickness_mm, color="tab:red", ls=":", lw=1,
+                   label=f"thinnest uniform margin certifying it ({u.same_preservation.thickness_mm:.2f} mm)")
+    ax.set_xlabel("uniform margin thickness (mm)", fontsize=9)
+    ax.set_ylabel(f"preservation ({u.trials} trials)", fontsize=9)
+    ax.set_title(f"{rs.name}: against uniform margins", fontsize=10)
+    ax.tick_params(labelsize=7)
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.45, -0.16), ncol=1, frameon=False)   # over no data
+    fig.subplots_adjust(left=0.15, right=0.97, bottom=0.4, top=0.92)
+    return fig
+
+
 def _cov(row) -> np.ndarray:
     std = np.asarray(row["principal_std_mm"], dtype=float)
     axes = np.asarray(row["principal_axes"], dtype=float)
@@ -448,7 +475,9 @@ def render_html(plan, report: PlanReport) -> str:
         parts.append("<div class='row'>"
                      + _img(thickness_figure(p), s.name, "thickness", f"{s.name}: thickness histogram")
                      + _img(convergence_figure(p, plan.settings.trials), s.name, "convergence",
-                            f"{s.name}: convergence") + "</div>")
+                            f"{s.name}: convergence")
+                     + (_img(ufig, s.name, "uniform", f"{s.name}: against uniform margins")
+                        if (ufig := uniform_figure(rs)) is not None else "") + "</div>")
         if p.error_sources:
             parts.append("<h3>Error at the structure's centre (pilot trials)</h3>")
             parts.append(_img(error_figure(p), s.name, "error", f"{s.name}: principal axes of the error"))

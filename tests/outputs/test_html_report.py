@@ -21,7 +21,7 @@ from margins.outputs.write import write_outputs
 
 pytestmark = pytest.mark.slow          # its fixture runs a plan
 
-KINDS = {"slices", "thickness", "convergence", "error"}
+KINDS = {"slices", "thickness", "convergence", "error", "uniform"}
 IMG = re.compile(r'<img data-structure="([^"]+)" data-kind="(\w+)"[^>]*src="data:image/png;base64,([^"]+)"')
 
 
