@@ -177,9 +177,10 @@ def report_json(rep: PlanReport) -> str:
 
 
 def markdown(rep: PlanReport) -> str:
+    """report.md: the same bytes for the same inputs and seed (diff two plans' reports); when and
+    how long are in report.json (`created_utc`, `runtime_s`) and report.html's provenance."""
     lines = [f"# Margin plan: {rep.case}", "",
-             f"margin {rep.version}, seed {rep.seed}, {rep.trials} trials per decision stream; written "
-             f"{rep.created_utc} after {rep.runtime_s:.1f} s of planning. "
+             f"margin {rep.version}, seed {rep.seed}, {rep.trials} trials per decision stream. "
              f"Every structure reached its preservation: **{'yes' if rep.all_reached else 'NO'}**.", ""]
     lines += tables.markdown_table(tables.SUMMARY, tables.summary_rows(rep))
     lines += ["", tables.thickness_note(rep)]

@@ -130,7 +130,7 @@ def test_page_and_markdown_say_where_the_plan_comes_from(rendered):
     md = (Path(plan.case.path).parent / "out" / "report.md").read_text()
     listed = re.findall(r"^- \w[\w.\[\]]*: `([^`]+)` sha256", md, flags=re.M)
     assert len(listed) == len(report["inputs"]) and all(Path(p).is_absolute() for p in listed), listed
-    assert report["created_utc"] in md
+    assert report["created_utc"] not in md            # report.md stays the same bytes run to run
 
 
 @pytest.mark.slow
