@@ -45,8 +45,12 @@ def plan(case: Path = CASE,
         for note in printed:
             if not quiet:
                 err.print(f"note: {escape(note)}")
+        compiling = not kernels_compiled(c.settings.method)
+        if compiling and not quiet and not out.is_terminal:      # no live progress line to say it
+            err.print("note: compiling the engine's kernels (numba, first run only: minutes before the first "
+                      "structure moves)")
         with views.progress(out, quiet, len(c.structures), jobs == 1 and not scheduler, jobs,
-                            c.settings.compare_uniform, not kernels_compiled(c.settings.method)) as tick:
+                            c.settings.compare_uniform, compiling) as tick:
             report = plan_case(c, progress=tick, workers=jobs, scheduler=scheduler).report
         if not quiet:
             for note in report.notes:               # what planning found (a structure at an image face)

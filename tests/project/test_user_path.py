@@ -448,6 +448,17 @@ def test_the_case_counts_its_structures_workers_and_the_writing():
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("cold", [True, False])
+def test_a_first_run_says_it_compiles_the_kernels(tmp_path, case_file, monkeypatch, cold):
+    """The first run was silent for minutes while numba compiled: piped output (no live progress
+    line) gets a note, only when numba's cache lacks the kernels."""
+    from margins.engine import memory
+    monkeypatch.setattr(memory, "kernels_compiled", lambda method="monte_carlo": not cold)
+    r = _plan(case_file, tmp_path / "out")
+    assert ("note: compiling the engine's kernels (numba, first run only" in casekit.flat(r.stderr)) is cold
+
+
+@pytest.mark.slow
 def test_the_progress_shows_each_stage_and_marks_a_structure_done(tmp_path, case_file):
     r = _plan(case_file, tmp_path / "out")
     text = casekit.flat(r.output)
