@@ -137,11 +137,10 @@ def test_structure_inside_another_margin_both_planned_stricter_label_wins(tmp_pa
     MA, MB = read(out, "margin_a.nii.gz") > 0, read(out, "margin_b.nii.gz") > 0
     assert [s["name"] for s in rep["structures"]] == ["a", "b"]
     assert all(s["certified"] for s in rep["structures"])
-    # the structure itself is excluded from its own margin (README) ...
+    # every structure is excluded from every margin: its own and the other's (the engine grows
+    # A's margin over B, blind to it; the outputs leave B's voxels B's: tests/outputs/test_margin_maps.py)
     assert MA.any() and MB.any() and not (MA & A).any() and not (MB & B).any()
-    # ... but another structure in reach is not: B lies in A's margin (the product plans each
-    # structure on its own, so margin_a may and here does cover voxels of b)
-    assert (MA & B).any()
+    assert not (MA & B).any() and not (MB & A).any()
     assert (MA & MB).any()                                 # the margins overlap: the test is not void
     combined = read(out, "margins.nii.gz")
     assert set(np.unique(combined)) <= {0, 2, 3}
