@@ -33,6 +33,16 @@ from cli.app import main
 main()
 """
 SAMPLE = ck.ROOT / "sample_cases" / "temporal_bone"
+# Runs its arguments as a child and tells the child's peak. Linux's exec records the old memory's
+# high-water mark as the new program's: a child started straight from a big pytest process (2.5 GB
+# late in the suite) reports that. Started from this small process, the plan reports its own.
+LAUNCH = """
+import os, subprocess, sys
+p = subprocess.Popen(sys.argv[1:])
+_, status, usage = os.wait4(p.pid, 0)
+print("maxrss", usage.ru_maxrss, file=sys.stderr)
+sys.exit(os.waitstatus_to_exitcode(status))
+"""
 
 
 def plan_peak(case, out, *args) -> tuple[int, int, int]:
@@ -40,14 +50,15 @@ def plan_peak(case, out, *args) -> tuple[int, int, int]:
     the interpreter, its libraries and kernels and the report's rendering included) and its memory
     guard's estimate (bytes, of which the compilation's)."""
     with tempfile.TemporaryFile() as err:
-        p = subprocess.Popen([sys.executable, "-c", PLAN_TELLING_ESTIMATE, "plan", str(case), "-o", str(out), "-q",
-                              *args], stdout=subprocess.DEVNULL, stderr=err, cwd=ck.ROOT)
-        _, status, usage = os.wait4(p.pid, 0)
+        code = subprocess.call([sys.executable, "-c", LAUNCH, sys.executable, "-c", PLAN_TELLING_ESTIMATE, "plan",
+                                str(case), "-o", str(out), "-q", *args], stdout=subprocess.DEVNULL, stderr=err,
+                                cwd=ck.ROOT)
         err.seek(0)
         text = err.read().decode()
-    assert os.waitstatus_to_exitcode(status) in (0, 3), text
+    assert code in (0, 3), text
     told = next(line.split() for line in text.splitlines() if line.startswith("estimate "))
-    return usage.ru_maxrss * (1 if sys.platform == "darwin" else 1024), int(told[1]), int(told[2])
+    maxrss = int(next(line.split() for line in text.splitlines() if line.startswith("maxrss "))[1])
+    return maxrss * (1 if sys.platform == "darwin" else 1024), int(told[1]), int(told[2])
 
 
 def sample_structure_case(folder, structure: str, trials: int):
