@@ -57,8 +57,8 @@ class StructurePlan:
         The CT's grid.
     model : ErrorModel
         The error model it grew under.
-    structures_mask : numpy.ndarray, optional
-        bool on the CT's grid: every structure's voxels. None of them is any margin's voxel in the
+    structures : tuple of numpy.ndarray
+        Every structure's mask (bool on the CT's grid). None of their voxels is any margin's in the
         maps and figures (`margin`, `thickness_map`, `level_map`, the margin volumes): the drill
         never cuts a structure, so its voxels are that structure's, not another's margin. The
         engine grows each margin on its own crop, blind to the other structures (the band it
@@ -69,17 +69,20 @@ class StructurePlan:
     result: StructureResult
     grid: Grid                      # the CT's
     model: ErrorModel
-    structures_mask: np.ndarray | None = None
+    structures: tuple[np.ndarray, ...] = ()
 
+    @cached_property
     def _in_crop(self) -> np.ndarray:
-        """The other structures' voxels in the crop (a margin voxel there is not shown as margin)."""
-        if self.structures_mask is None:
-            return np.zeros(self.result.margin.shape, dtype=bool)
-        return self.structures_mask[self.result.crop.slices]
+        """The structures' voxels in the crop (a margin voxel there is not shown as margin): read
+        off each mask's crop, no whole-grid union."""
+        inside = np.zeros(self.result.margin.shape, dtype=bool)
+        for mask in self.structures:
+            inside |= mask[self.result.crop.slices]
+        return inside
 
     def level_margin_voxels(self, k: int) -> int:
         """Voxels of nested level k's margin (0 = inner) outside every structure."""
-        return int(np.count_nonzero(self.result.level_results[k].margin & ~self._in_crop()))
+        return int(np.count_nonzero(self.result.level_results[k].margin & ~self._in_crop))
 
     @cached_property
     def _values_and_map(self) -> tuple:
@@ -93,13 +96,13 @@ class StructurePlan:
     @cached_property
     def margin(self) -> np.ndarray:
         """bool on the CT grid: the grown margin outside every structure."""
-        return _embed(self.result.margin & ~self._in_crop(), self.result.crop, self.grid.size, bool)
+        return _embed(self.result.margin & ~self._in_crop, self.result.crop, self.grid.size, bool)
 
     @cached_property
     def thickness_map(self) -> np.ndarray:
         """float32 on the CT grid (0 off the margin)."""
         tmap = self._values_and_map[1].copy()
-        tmap[self._in_crop()] = 0.0
+        tmap[self._in_crop] = 0.0
         return _embed(tmap, self.result.crop, self.grid.size, np.float32)
 
     @cached_property
@@ -117,7 +120,7 @@ class StructurePlan:
         levels = np.zeros(self.result.margin.shape, dtype=np.uint8)
         for k, lv in reversed(list(enumerate(self.result.level_results, start=1))):
             levels[lv.margin] = k           # inner levels overwrite: each voxel gets its innermost level
-        levels[self._in_crop()] = 0
+        levels[self._in_crop] = 0
         return _embed(levels, self.result.crop, self.grid.size, np.uint8)
 
     @cached_property
@@ -226,8 +229,6 @@ def run_plan(case: Case, progress=None, model: ErrorModel | None = None,
     apart = workers > 1 or scheduler is not None        # only then does the order of submission matter
     grown = grow_all(jobs, workers, scheduler, progress,
                      work=[float(s.voxels) for s in case.structures] if apart else None)
-    structures = np.zeros(case.grid.size, dtype=bool)
-    for s in case.structures:
-        structures |= s.mask
-    plans = [StructurePlan(s, r, case.grid, model, structures) for s, r in zip(case.structures, grown, strict=True)]
+    masks = tuple(s.mask for s in case.structures)
+    plans = [StructurePlan(s, r, case.grid, model, masks) for s, r in zip(case.structures, grown, strict=True)]
     return PlanResult(case, settings, plans, time.perf_counter() - t0)
