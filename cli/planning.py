@@ -29,7 +29,10 @@ def plan(case: Path = CASE,
          jobs: int = typer.Option(1, "--jobs", "-j", min=1, help="Structures grown side by side in worker "
                                                                  "processes (1: in this process)."),
          scheduler: str | None = typer.Option(None, "--scheduler", help="Grow the structures on Dask: "
-                                                 "a scheduler address (tcp://host:8786) or local:N.")):
+                                                 "a scheduler address (tcp://host:8786) or local:N."),
+         dicom_seg: bool = typer.Option(False, "--dicom-seg", metavar="", help="With a NIfTI/NRRD CT: also write it "
+                                        "as a derived DICOM CT series (ct_dicom/) and margins.seg.dcm on it (a "
+                                        "DICOM series CT always gets margins.seg.dcm).")):
     """Plan the margins of a case, write outputs and print a summary.
 
     Structures grow independently: --jobs or --scheduler spread them over processes or a Dask
@@ -51,7 +54,7 @@ def plan(case: Path = CASE,
                       "structure moves)")
         with views.progress(out, quiet, len(c.structures), jobs == 1 and not scheduler, jobs,
                             c.settings.compare_uniform, compiling) as tick:
-            report = plan_case(c, progress=tick, workers=jobs, scheduler=scheduler).report
+            report = plan_case(c, progress=tick, workers=jobs, scheduler=scheduler, dicom_seg=dicom_seg).report
         if not quiet:
             for note in report.notes:               # what planning found (a structure at an image face)
                 if note not in printed:

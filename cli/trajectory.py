@@ -41,8 +41,9 @@ def trajectory(case: Path = CASE,
     """Certify a straight drill path: per structure, the probability that drilling the tunnel
     (diameter MM from entry to target) preserves it, its lower bound and the wall's clearance; with
     --search, the entries around it ranked, the best few compared and the chosen one certified, each
-    stage on trials of its own. Writes trajectory.json, tunnel.nii.gz, trajectory.mrk.json and risk
-    maps. Exit 0 when the (chosen) trajectory preserves every structure as wanted, 3 when it does not."""
+    stage on trials of its own. Writes trajectory.json, trajectory.html, tunnel.nii.gz, trajectory.mrk.json
+    and risk maps. Exit 0 when the (chosen) trajectory preserves every structure as wanted, 3 when it
+    does not."""
     from margins.certify.trajectory import run_trajectory
 
     def progress(stage, i, n):

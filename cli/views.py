@@ -144,10 +144,11 @@ def summary(console: Console, report: PlanReport, out: Path) -> None:
                   soft_wrap=True)
     console.print(escape(f"  or: Slicer --python-code \"slicer.util.loadVolume(r'{ct}'); "
                          f"slicer.util.loadSegmentation(r'{out / 'plan.seg.nrrd'}')\""), soft_wrap=True)
-    if series:
+    derived = out / "ct_dicom"                # margin plan --dicom-seg: the CT as a derived series
+    if series or derived.is_dir():
         seg = f" and {out / 'margins.seg.dcm'}" if (out / "margins.seg.dcm").exists() else ""
         console.print(escape(f"  or: 3D Slicer reads a DICOM series best through its DICOM module: import "
-                             f"{image.path if image else ct}{seg} there"), soft_wrap=True)
+                             f"{derived if not series else image.path if image else ct}{seg} there"), soft_wrap=True)
 
 
 def check_summary(console: Console, case, work: dict, mem: dict, place: dict | None) -> None:
@@ -213,11 +214,11 @@ def preservation_table(console: Console, title: str, rows: list, near: tuple[str
                        inside: tuple[str, str | Callable]) -> None:
     """Per structure (a verify.json or trajectory.json row): wanted, estimate, bound, pass, trials, a
     distance column and an inside count (`near`, `inside`: (column heading, field name or cell function))."""
+    from margins.outputs import tables as lib
     cell = inside[1] if callable(inside[1]) else (lambda r, f=inside[1]: f"{getattr(r, f)}")
-    tables.show(console, title, [tables.name("structure"), "wanted", "estimate", "lower bound", "pass", "trials",
-                                 near[0], inside[0]],
-                [[s.name, f"{s.preservation_target}", f"{s.estimate:.5f}", f"{s.lower_bound:.5f}",
-                  tables.verdict(s.passed), f"{s.trials}", f"{getattr(s, near[1]):.2f}", cell(s)] for s in rows])
+    tables.show(console, title, [tables.name(lib.PRESERVATION[0]), *lib.PRESERVATION[1:], near[0], inside[0]],
+                [[*lib.preservation_cells(s)[:4], tables.verdict(s.passed), f"{s.trials}",
+                  f"{getattr(s, near[1]):.2f}", cell(s)] for s in rows])
 
 
 def verify_table(console: Console, report: VerifyReport) -> None:
@@ -226,44 +227,34 @@ def verify_table(console: Console, report: VerifyReport) -> None:
                        ("closest mm", "closest_mm"), ("voxels inside", "plan_voxels_inside"))
     console.print("[green]every structure is preserved as wanted[/]" if report.all_passed else
                    "[bold red]at least one structure is NOT preserved as wanted (exit 3)[/]")
-    console.print(f"outputs: {escape(report.output)} (verify.json, risk_<structure>.nii.gz)", soft_wrap=True)
-
-
-def _xyz(p) -> str:
-    return ", ".join(f"{v:.2f}" for v in p)
+    console.print(f"outputs: {escape(report.output)} (verify.html, verify.json, risk_<structure>.nii.gz)",
+                  soft_wrap=True)
+    console.print(escape(f"open: {Path(report.output) / 'verify.html'}"), soft_wrap=True)
 
 
 def trajectory_tables(console: Console, report: TrajectoryReport) -> None:
     """The search's finalists (if any), then the trajectory's figures per structure."""
+    from margins.outputs import tables as lib
     t0 = report.trajectory
     sr = report.search
     if sr:
-        rows: list[list[tables.Cell]] = []
-        for d in sr.finalists_ranked:
-            worst = next(r for r in d.structures if r.name == d.worst_structure)
-            rows.append([str(d.rank), _xyz(d.entry_mm) + (" (given)" if d.given_entry else ""),
-                         f"{d.risk_share:.3f}", tables.verdict(d.all_passed), worst.name,
-                         f"{worst.lower_bound:.5f}", f"{d.min_clearance_mm:.2f}"])
+        rows: list[list[tables.Cell]] = [[*r[:3], tables.verdict(r[3] == "yes"), *r[4:]] for r in lib.finalist_rows(sr)]
         tables.show(console, f"search: {sr.candidates} entries within {sr.radius_mm:g} mm (step {sr.step_mm:g} mm) "
                              f"ranked on {sr.rank_trials} trials; the best compared on fresh trials (below: the "
                              "chosen one, certified on trials of its own)",
-                    ["rank", tables.name("entry (mm, LPS)"), "risk share", "pass", tables.name("worst structure"),
-                     "lower bound", "clearance mm"], rows)
+                    [lib.FINALISTS[0], tables.name(lib.FINALISTS[1]), *lib.FINALISTS[2:4],
+                     tables.name(lib.FINALISTS[4]), *lib.FINALISTS[5:]], rows)
     preservation_table(
         console, f"trajectory: {report.case}, {report.diameter_mm:g} mm drill, {t0.length_mm:.1f} mm from "
-        f"({_xyz(t0.entry_mm)}) to ({_xyz(t0.target_mm)})", t0.structures,
-        ("clearance mm", "wall_clearance_mm"), ("voxels inside", _tunnel_inside))
+        f"({lib.xyz(t0.entry_mm)}) to ({lib.xyz(t0.target_mm)})", t0.structures,
+        ("clearance mm", "wall_clearance_mm"), ("voxels inside", lib.tunnel_inside))
     console.print(f"risk share {t0.risk_share:.3f} (worst structure's 1 - lower bound over its allowed risk; "
                   "<= 1 passes)")
     console.print("[green]the trajectory preserves every structure as wanted[/]" if report.all_passed else
                    "[bold red]the trajectory does NOT preserve every structure as wanted (exit 3)[/]")
-    console.print(f"outputs: {escape(report.output)} (trajectory.json, tunnel.nii.gz, trajectory.mrk.json, "
-                  "risk_<structure>.nii.gz)", soft_wrap=True)
-
-
-def _tunnel_inside(r) -> str:
-    return f"{r.tunnel_voxels_inside}" + (f" + {r.shaft_voxels_inside} on the line outside" if r.shaft_voxels_inside
-                                          else "")
+    console.print(f"outputs: {escape(report.output)} (trajectory.html, trajectory.json, tunnel.nii.gz, "
+                  "trajectory.mrk.json, risk_<structure>.nii.gz)", soft_wrap=True)
+    console.print(escape(f"open: {Path(report.output) / 'trajectory.html'}"), soft_wrap=True)
 
 
 def error_table(console: Console, table: list[dict]) -> None:

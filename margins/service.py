@@ -17,6 +17,7 @@ from pathlib import Path
 
 from margins.case.model import Case, PreparedCase, load_case
 from margins.case.placement import placement_report
+from margins.case.segment_codes import case_table
 from margins.engine import calibration, linearity, memory
 from margins.engine.plan import error_model, run_plan
 from margins.outputs.folder import check_output_folder
@@ -52,7 +53,8 @@ def prepare(path: Path, output: Path | None = None, overrides: dict | None = Non
         Bad input, an output folder that cannot be used, or more memory than the machine has.
     """
     case = load_case(path, output=output, overrides=overrides)
-    check_output_folder(case.output, case.inputs, force, str(path))
+    inputs = _with_code_table(case)
+    check_output_folder(case.output, inputs, force, str(path))
     model = error_model(case)
     memory.guard(case, model, str(path), workers)
     notes = list(case.notes) + linearity.check_case(case, model, str(path))
@@ -64,7 +66,14 @@ def prepare(path: Path, output: Path | None = None, overrides: dict | None = Non
         series = Path(case.inputs["image"]) if ok else None
     rows = tuple(calibration.calibration_rows(case, model))
     notes += calibration.calibration_notes(list(rows), case.budget.calibration, case.budget.source_file)
-    return PreparedCase.of(case, notes=tuple(notes), calibration=rows, dicom_series=series)
+    return PreparedCase.of(case, notes=tuple(notes), calibration=rows, dicom_series=series, inputs=inputs)
+
+
+def _with_code_table(case: Case) -> dict:
+    """The case's inputs with its own segment code table (`segment_codes:`), validated here, before
+    any long work: margins.seg.dcm codes its segments by it (margins.case.segment_codes)."""
+    table = case_table(case.path, case.spec.segment_codes)
+    return case.inputs | ({"segment_codes": table} if table is not None else {})
 
 
 def error_table(path: Path, n_trials: int = 4000) -> list[dict]:
@@ -79,13 +88,15 @@ def check_case(path: Path) -> tuple[Case, dict, dict, dict | None]:
     """`margin check`: the loaded case, its work figures, its memory estimate and its placement
     (fiducials against the structures); simulates nothing."""
     case = load_case(path)
+    _with_code_table(case)
     mem = memory.estimate(case, error_model(case))
     mem["refusal"] = memory.refusal(mem)
     return case, memory.work_estimate(case), mem, placement_report(case)
 
 
 def plan_case(case: PreparedCase | Path | str, output: Path | None = None, overrides: dict | None = None,
-              force: bool = False, progress=None, workers: int = 1, scheduler: str | None = None) -> WrittenPlan:
+              force: bool = False, progress=None, workers: int = 1, scheduler: str | None = None,
+              dicom_seg: bool = False) -> WrittenPlan:
     """Plan a case and write its outputs into its output folder.
 
     Parameters
@@ -103,6 +114,9 @@ def plan_case(case: PreparedCase | Path | str, output: Path | None = None, overr
         > 1: structures grow side by side in worker processes.
     scheduler : str, optional
         'local:N' or a Dask scheduler's address.
+    dicom_seg : bool
+        With a NIfTI / NRRD CT: also write it as a derived DICOM CT series (`ct_dicom/`) and
+        margins.seg.dcm on it (`write_outputs`); a DICOM series CT has its SEG without it.
 
     Returns
     -------
@@ -124,5 +138,5 @@ def plan_case(case: PreparedCase | Path | str, output: Path | None = None, overr
     stage = getattr(progress, "stage", None)
     if stage is not None:                               # a display that shows stages (cli.views)
         stage(None, "writing", 0.0)
-    return write_outputs(result, case.output)
+    return write_outputs(result, case.output, dicom_seg)
 

@@ -229,3 +229,15 @@ RUNTIME_FIELDS = ("runtime_s", "created_utc")     # report.json's fields that di
 def without_runtime(report: dict) -> dict:
     """report.json's content without the fields that differ run to run (two runs compare equal)."""
     return {k: v for k, v in report.items() if k not in RUNTIME_FIELDS}
+
+
+STL_RECORD = np.dtype([("normal", "<f4", (3,)), ("vertices", "<f4", (3, 3)), ("attribute", "<u2")])
+
+
+def read_stl(path: Path) -> tuple[bytes, np.ndarray]:
+    """A minimal binary STL reader, independent of margins.outputs.meshes: the 80-byte header and
+    the triangles' records (normal, three vertices, attribute), the count checked against the size."""
+    blob = Path(path).read_bytes()
+    count = int(np.frombuffer(blob, "<u4", count=1, offset=80)[0])
+    assert len(blob) == 84 + 50 * count
+    return blob[:80], np.frombuffer(blob, STL_RECORD, count=count, offset=84)

@@ -165,6 +165,7 @@ class CaseSpec(_Strict):
     errors: str | dict
     simulation: Settings = Field(default_factory=Settings)
     output: str | None = None
+    segment_codes: str | None = Field(default=None, min_length=1)   # margins.case.segment_codes: the case's own table
 
     @model_validator(mode="after")
     def _unique_names(self):

@@ -222,11 +222,14 @@ def run_trajectory(path, entry: str, target: str, diameter: float, points_file=N
     choice) certified on `verify` and written; returns the report (typed: margins.outputs.schema).
     `progress(stage, i, n)`: 'ranked' each searched entry, 'comparing' each finalist,
     'certifying' once before the certification."""
+    import time
     from pathlib import Path
 
     from margins.case.model import beside_output, case_output
     from margins.outputs.folder import check_output_folder
+    from margins.outputs.report import provenance_content
     from margins.service import prepare
+    start = time.perf_counter()
     path, src = Path(path), str(path)
     _check_options(src, diameter, search_mm, step_mm, finalists, bone_hu)
     names = read_named_points(points_file)
@@ -275,8 +278,10 @@ def run_trajectory(path, entry: str, target: str, diameter: float, points_file=N
     report.update(trajectory=best, tunnel_voxels=int(tunnel.sum()),
                   tunnel_volume_mm3=round(float(tunnel.sum() * case.grid.voxel_volume_mm3), 3),
                   all_passed=best["all_passed"], notes=notes, output=str(case.output))
+    inputs = {**case.inputs, **({"points": Path(points_file).resolve()} if points_file is not None else {})}
+    report.update(provenance_content(case, inputs, time.perf_counter() - start))
     typed = TrajectoryReport.model_validate(report)
-    write_trajectory(typed, maps, tunnel, case.output, case.grid)
+    write_trajectory(typed, maps, tunnel, case)
     return typed
 
 
@@ -295,15 +300,18 @@ def _check_options(src: str, diameter, search_mm, step_mm, finalists, bone_hu) -
                                  param=param)
 
 
-def write_trajectory(report: TrajectoryReport, maps: dict, tunnel: np.ndarray, out, grid) -> None:
-    """trajectory.json, tunnel.nii.gz, trajectory.mrk.json (a 3D Slicer line) and the risk maps."""
+def write_trajectory(report: TrajectoryReport, maps: dict, tunnel: np.ndarray, case) -> None:
+    """trajectory.json, trajectory.html (margins.outputs.trajectoryhtml), tunnel.nii.gz,
+    trajectory.mrk.json (a 3D Slicer line) and the risk maps into the case's output folder."""
     from margins.core.markups import write_mrk_json
     from margins.io.images import write_image
+    from margins.outputs.trajectoryhtml import render_trajectory_html
 
     from .verify import write_verification
 
     def extra(tmp):
-        write_image(tmp / "tunnel.nii.gz", tunnel.astype(np.uint8), grid, "the drill's tunnel")
+        write_image(tmp / "tunnel.nii.gz", tunnel.astype(np.uint8), case.grid, "the drill's tunnel")
         t = report.trajectory
         write_mrk_json(tmp / "trajectory.mrk.json", [t.entry_mm, t.target_mm], ["entry", "target"], kind="Line")
-    write_verification(report, maps, out, grid, "trajectory.json", extra)
+        (tmp / "trajectory.html").write_text(render_trajectory_html(case, tunnel, report, maps), encoding="utf-8")
+    write_verification(report, maps, case.output, case.grid, "trajectory.json", extra)

@@ -218,12 +218,17 @@ def verify_plan(path, plan_file=None, plan_label: int | None = None, output=None
     """`margin verify`: the case checked as for planning (its output folder: `output`, default
     `<case output>-verify`), the plan read and checked, every structure verified, verify.json and
     the risk maps written; returns the report (typed: margins.outputs.schema). `progress(name,
-    i, n)` before each structure is verified."""
+    i, n)` before each structure is verified. verify.html beside verify.json shows it
+    (margins.outputs.verifyhtml)."""
+    import time
     from pathlib import Path
 
     from margins.case.model import beside_output, case_output
     from margins.outputs.folder import check_output_folder
+    from margins.outputs.report import provenance_content
+    from margins.outputs.verifyhtml import render_verify_html
     from margins.service import prepare
+    start = time.perf_counter()
     path = Path(path)
     if output is None:
         output = beside_output(case_output(path), "verify")
@@ -233,6 +238,11 @@ def verify_plan(path, plan_file=None, plan_label: int | None = None, output=None
     notes = list(case.notes)
     plan, plan_from = read_plan(case, plan_file, plan_label, str(path), uniform_mm, notes)
     content, maps = verify_case(case, plan, plan_from, notes, progress)
-    report = VerifyReport.model_validate({"schema_version": SCHEMA_VERSION, **content, "output": str(case.output)})
-    write_verification(report, maps, case.output, case.grid)
+    inputs = {**case.inputs, **({"plan": Path(plan_file).resolve()} if plan_file is not None else {})}
+    report = VerifyReport.model_validate({"schema_version": SCHEMA_VERSION, **content, "output": str(case.output),
+                                          **provenance_content(case, inputs, time.perf_counter() - start)})
+
+    def page(folder):
+        (folder / "verify.html").write_text(render_verify_html(case, plan, report, maps), encoding="utf-8")
+    write_verification(report, maps, case.output, case.grid, extra=page)
     return report

@@ -155,12 +155,12 @@ def report_content(plan: PlanResult) -> dict:
         "all_reached": plan.all_certified,
         "structures": [structure_entry(p, case, st) for p in plan.structures],
         "grid": case.grid.to_dict(),
-        "error_budget": {"file": case.budget.source_file, "sources": case.budget.describe()},
+        "error_budget": budget_content(case),
         "notes": list(case.notes),
-        "inputs": {role: {"path": str(p), "sha256": sha256_of(p)} for role, p in case.inputs.items()},
+        "inputs": input_files(case.inputs),
         "libraries": library_versions(),
         "runtime_s": round(plan.runtime_s, 3),
-        "created_utc": datetime.now(timezone.utc).replace(microsecond=0).isoformat().replace("+00:00", "Z"),
+        "created_utc": utc_now(),
     }
     rep["notes"] += extrusion_notes(rep) + target_notes(plan)
     if plan.target_trimmed is not None:
@@ -169,6 +169,28 @@ def report_content(plan: PlanResult) -> dict:
         rep["target"] = {"voxels_before": before, "voxels_after": after, "removed_voxels": before - after,
                          "removed_mm3": _r((before - after) * vv, 3)}
     return rep
+
+
+def budget_content(case) -> dict:
+    return {"file": case.budget.source_file, "sources": case.budget.describe()}
+
+
+def input_files(inputs: dict) -> dict:
+    """Every input by role with its path and content hash (the reports' `inputs`)."""
+    return {role: {"path": str(p), "sha256": sha256_of(p)} for role, p in inputs.items()}
+
+
+def utc_now() -> str:
+    """Now, ISO 8601 UTC to the second (the reports' `created_utc`)."""
+    return datetime.now(timezone.utc).replace(microsecond=0).isoformat().replace("+00:00", "Z")
+
+
+def provenance_content(case, inputs: dict, runtime_s: float) -> dict:
+    """The provenance fields of verify.json and trajectory.json (schema `_Provenance`), as
+    report.json has them: version, error budget, `inputs` (every file read, by role), libraries,
+    runtime and date."""
+    return {"version": __version__, "error_budget": budget_content(case), "inputs": input_files(inputs),
+            "libraries": library_versions(), "runtime_s": round(runtime_s, 3), "created_utc": utc_now()}
 
 
 def report_json(rep: PlanReport) -> str:

@@ -11,7 +11,9 @@ keys are refused (`extra="forbid"`) so the schema says everything a report can h
 Versioning: the minor number grows when fields are added (scripts that read fields keep working;
 a validator of the older schema refuses the new field, so validate a file against the schema of
 its own `schema_version`), the major number when a field is removed, renamed or changes its
-meaning or type. History: 1.1 added `created_utc` to report.json.
+meaning or type. History: 1.1 added `created_utc` to report.json; 1.2 added the provenance
+(`version`, `error_budget`, `inputs`, `libraries`, `runtime_s`, `created_utc`) to verify.json and
+trajectory.json.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-SCHEMA_VERSION = "1.1"
+SCHEMA_VERSION = "1.2"
 SCHEMA_DIR = Path(__file__).resolve().parent / "schemas"
 
 
@@ -300,9 +302,20 @@ class VerifiedStructure(_Preservation):
     max_voxel_risk: float = Field(description="the largest share of trials one plan voxel alone damages the structure in")
 
 
-class VerifyReport(_Strict):
-    """`verify.json`: a plan made elsewhere, checked against every structure of the case."""
+class _Provenance(_Strict):
+    """Where a check's figures come from, as report.json says it of a plan (since 1.2). A report
+    lists these after its own fields: `class VerifyReport(_Provenance, _VerifyFields)` (pydantic
+    orders fields from the last base to the first)."""
 
+    version: str = Field(description="the margin package's version")
+    error_budget: ErrorBudget
+    inputs: dict[str, InputFile] = Field(description="every file the check read, by role, with its content hash")
+    libraries: dict[str, str | None] = Field(description="python and the libraries' versions (None: not installed)")
+    runtime_s: float = Field(description="seconds from reading the case to writing the outputs (differs run to run)")
+    created_utc: str = Field(description="when the outputs were written, ISO 8601 UTC (differs run to run)")
+
+
+class _VerifyFields(_Strict):
     schema_version: str = Field(description="MAJOR.MINOR of this schema (margins.outputs.schema)")
     case: str
     plan: str = Field(description="where the plan came from: a mask file, a label of the label map or a uniform margin")
@@ -314,6 +327,10 @@ class VerifyReport(_Strict):
     all_passed: bool = Field(description="every structure passed (exit 0, else 3)")
     notes: list[str]
     output: str = Field(description="the folder verify.json and the risk maps are in")
+
+
+class VerifyReport(_Provenance, _VerifyFields):
+    """`verify.json`: a plan made elsewhere, checked against every structure of the case."""
 
 
 class TunnelStructure(_Preservation):
@@ -368,9 +385,7 @@ class TrajectorySearch(_Strict):
     ranking: list[RankedEntry]
 
 
-class TrajectoryReport(_Strict):
-    """`trajectory.json`: a straight drill path (or the search's choice) certified."""
-
+class _TrajectoryFields(_Strict):
     schema_version: str = Field(description="MAJOR.MINOR of this schema (margins.outputs.schema)")
     case: str
     diameter_mm: float
@@ -383,6 +398,10 @@ class TrajectoryReport(_Strict):
     all_passed: bool = Field(description="the path preserves every structure (exit 0, else 3)")
     notes: list[str]
     output: str
+
+
+class TrajectoryReport(_Provenance, _TrajectoryFields):
+    """`trajectory.json`: a straight drill path (or the search's choice) certified."""
 
 
 MODELS: dict[str, type[BaseModel]] = {"report": PlanReport, "verify": VerifyReport, "trajectory": TrajectoryReport}

@@ -15,7 +15,12 @@ the target).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from .schema import PlanReport, Thickness, Validation
+
+if TYPE_CHECKING:
+    from .schema import TrajectorySearch, TunnelStructure, VerifiedStructure
 
 SUMMARY = ["structure", "wanted", "in-sample", "independent (lower bound, trials)", "certified", "margin mm³",
            "thickness min / median / max mm", "target spared mm³", "iterations"]
@@ -94,6 +99,39 @@ THICKNESS_NOTE = ("Thickness: the distance to the structure of the drillable vox
 def thickness_note(rep: PlanReport) -> str:
     """THICKNESS_NOTE with each structure's map range."""
     return THICKNESS_NOTE + "; ".join(f"{s.name} {_thickness(s.thickness_map_mm)} mm" for s in rep.structures) + "."
+
+
+# verify.json and trajectory.json: the terminal and verify.html / trajectory.html print these cells.
+PRESERVATION = ["structure", "wanted", "estimate", "lower bound", "pass", "trials"]
+FINALISTS = ["rank", "entry (mm, LPS)", "risk share", "pass", "worst structure", "lower bound", "clearance mm"]
+
+
+def preservation_cells(r: VerifiedStructure | TunnelStructure) -> list[str]:
+    """A checked structure's figures under PRESERVATION."""
+    return [r.name, f"{r.preservation_target}", f"{r.estimate:.5f}", f"{r.lower_bound:.5f}",
+            "yes" if r.passed else "NO", f"{r.trials}"]
+
+
+def xyz(p) -> str:
+    """A point (mm) as the tables print it."""
+    return ", ".join(f"{v:.2f}" for v in p)
+
+
+def tunnel_inside(r: TunnelStructure) -> str:
+    """The structure's voxels the tunnel cuts, and those its line meets beyond the entry."""
+    return f"{r.tunnel_voxels_inside}" + (f" + {r.shaft_voxels_inside} on the line outside" if r.shaft_voxels_inside
+                                          else "")
+
+
+def finalist_rows(sr: TrajectorySearch) -> list[list[str]]:
+    """The search's finalists under FINALISTS, in their order (rank 1: chosen)."""
+    rows = []
+    for d in sr.finalists_ranked:
+        worst = next(r for r in d.structures if r.name == d.worst_structure)
+        rows.append([str(d.rank), xyz(d.entry_mm) + (" (given)" if d.given_entry else ""), f"{d.risk_share:.3f}",
+                     "yes" if d.all_passed else "NO", worst.name, f"{worst.lower_bound:.5f}",
+                     f"{d.min_clearance_mm:.2f}"])
+    return rows
 
 
 def markdown_table(heads: list[str], rows: list[list[str]]) -> list[str]:

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import SimpleITK as sitk
 from typer.testing import CliRunner
 
 try:
@@ -24,8 +25,9 @@ MAIN = "from cli.app import main; main()"
 
 REVIEW_FILES = {"report.html", "plan.seg.nrrd", "margins.itksnap.txt", "margins.ctbl",
                 "margins_labels.csv"}
-EXPECTED_FILES = {"margin_nerve.nii.gz", "thickness_nerve.nii.gz", "margins.nii.gz",
-                  "target_trimmed.nii.gz", "removed_from_target.nii.gz", "report.json", "report.md"} | REVIEW_FILES
+MESH_FILES = {"margin_nerve.stl", "target_trimmed.stl"}
+EXPECTED_FILES = {"margin_nerve.nii.gz", "thickness_nerve.nii.gz", "margins.nii.gz", "target_trimmed.nii.gz",
+                  "removed_from_target.nii.gz", "report.json", "report.md"} | REVIEW_FILES | MESH_FILES
 STRUCTURE_KEYS = {"name", "label", "preservation_target", "preservation_estimate", "validation",
                   "structure_voxels", "margin_voxels", "margin_volume_mm3", "thickness_mm",
                   "target_overlap_voxels", "target_overlap_mm3", "iterations", "converged"}
@@ -103,7 +105,7 @@ def test_plan_outputs_agree_with_report_and_ct_grid(planned):
     rep = report(out)
     s, t = rep["structures"][0], rep["target"]
     ct_geometry = ck.geometry(case.parent / "ct.nii.gz")
-    for f in EXPECTED_FILES - {"report.json", "report.md"} - REVIEW_FILES:
+    for f in EXPECTED_FILES - {"report.json", "report.md"} - REVIEW_FILES - MESH_FILES:
         g = ck.geometry(out / f)
         assert g[0] == ct_geometry[0], f
         for got, want in zip(g[1:], ct_geometry[1:], strict=True):
@@ -122,6 +124,17 @@ def test_plan_outputs_agree_with_report_and_ct_grid(planned):
     assert np.array_equal(removed, target & (margin | structure))
     assert s["structure_voxels"] == int(structure.sum())
     assert s["margin_voxels"] == int(margin.sum())
+    for mesh, mask in (("margin_nerve.stl", margin), ("target_trimmed.stl", trimmed)):   # on the maps' voxels
+        header, records = ck.read_stl(out / mesh)
+        assert header.startswith(b"SPACE=LPS") and len(records)
+        img = sitk.ReadImage(str(case.parent / "ct.nii.gz"))              # the physical frame, LPS
+        corner = np.array([[img.TransformPhysicalPointToContinuousIndex(v.tolist()) for v in tri]
+                           for tri in records["vertices"].astype(float)]).reshape(-1, 3)  # (x, y, z) index
+        near = np.zeros(len(corner), dtype=bool)
+        for offset in np.ndindex(2, 2, 2):                      # the 8 voxel centres around the vertex
+            i = np.clip(np.floor(corner).astype(int) + offset, 0, np.array(mask.shape) - 1)
+            near |= mask[i[:, 0], i[:, 1], i[:, 2]]             # read_array: mask[i, j, k]
+        assert near.all(), mesh           # every vertex lies between the centres of voxels one of which is the mask's
     assert s["margin_volume_mm3"] == pytest.approx(margin.sum() * VOXEL_MM3)
     assert s["target_overlap_voxels"] == int(removed.sum())
     assert s["target_overlap_mm3"] == pytest.approx(removed.sum() * VOXEL_MM3)
@@ -195,6 +208,13 @@ def test_plan_says_how_to_open_the_outputs_with_their_labels_and_segmentation(pl
         assert f"slicer.util.loadVolume(r'{first}'); slicer.util.loadSegmentation(" in said
         assert f"DICOM module: import {tmp_path / 'series'}" in said
         assert (f"and {seg_out / 'margins.seg.dcm'}" in said) is seg
+    rep.inputs["image"].path = str(ct)                  # --dicom-seg: the NIfTI CT's derived series
+    (seg_out / "ct_dicom").mkdir()
+    console = Console(file=io.StringIO(), width=400)
+    views.summary(console, rep, seg_out)
+    said = ck.flat(console.file.getvalue())
+    assert f"open: itksnap -g {ct} -s " in said
+    assert f"DICOM module: import {seg_out / 'ct_dicom'} and {seg_out / 'margins.seg.dcm'} there" in said
 
 
 @pytest.mark.slow
@@ -213,7 +233,7 @@ def test_plan_without_target_writes_no_target_files(tmp_path):
     r = cli("plan", case, "--quiet")
     assert r.exit_code == 0, r.stderr
     assert {p.name for p in (tmp_path / "out" / "tiny").iterdir()} == \
-        EXPECTED_FILES - {"target_trimmed.nii.gz", "removed_from_target.nii.gz"}
+        EXPECTED_FILES - {"target_trimmed.nii.gz", "removed_from_target.nii.gz", "target_trimmed.stl"}
 
 
 # --- plan: exit 3 ------------------------------------------------------------------------------

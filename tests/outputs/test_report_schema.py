@@ -22,7 +22,10 @@ PUBLISHED = {("report", "1.0"): "b952d993c7c5b77496e65c7201d4e2d5b842f134500830d
              ("trajectory", "1.0"): "0d37318ac859a8c4d172db545923dd44447d0b37d95e7fd4fd06241b19dafcc0",
              ("report", "1.1"): "e325c9f979ec56b5ab7ed874fc13417bc8eddbaff8c4d12ffb1c82ab3bdb4f44",   # created_utc
              ("verify", "1.1"): "45ca3f4741226e08165dbb73d339ab74d765ad05028b4ebac2552c129b380706",
-             ("trajectory", "1.1"): "cbb7dc296a9bc376d811fa84b4544ce806c290ea73f14fa3d53732a2338361ce"}
+             ("trajectory", "1.1"): "cbb7dc296a9bc376d811fa84b4544ce806c290ea73f14fa3d53732a2338361ce",
+             ("report", "1.2"): "17a1cbdb09611ca85b07045c4b72d3e9a591fef32c825a9633a1c6b674319c7d",
+             ("verify", "1.2"): "760e69c6ee261a64c8e3660a084ad5e193c0454007ace8419be77e5afc8dbd5b",   # provenance
+             ("trajectory", "1.2"): "64566af91f9c3ea07c7d7ef03789a5950015285a8fe18c8cf38e9d0a40a7469e"}
 
 
 def test_the_shipped_schema_is_the_generated_one_and_its_version_is_published():
