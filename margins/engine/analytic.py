@@ -111,7 +111,7 @@ def _mills(z):
     return -z / (1.0 + w * (-1.0 + w * (3.0 - 15.0 * w)))
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=True, nogil=True)
 def _log_phi_sum(d, tau, sigma, rho):
     """(S, S', S'') at rho of S(rho) = sum_v log Phi(z_v), z_v = (d_v - rho tau_v) / sigma_v, in
     fixed blocks summed in order (the same figure whatever the threads)."""

@@ -78,7 +78,7 @@ def _line_envelope(g, out, h2, vpos, vval, z):
 if nb is not None:
     _line_envelope_nb = nb.njit(cache=True, inline="always")(_line_envelope)
 
-    @nb.njit(cache=True, parallel=True)
+    @nb.njit(cache=True, parallel=True, nogil=True)
     def _pass(arr, axis, h2):
         """One 1-D pass along `axis` of the (n0, n1, n2) array, in place."""
         n0, n1, n2 = arr.shape

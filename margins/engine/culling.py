@@ -236,7 +236,7 @@ if nb is not None:
     _LMAX = draws.LEVEL_MAX
     _LMIN = draws.LEVEL_MIN
 
-    @nb.njit(cache=True)
+    @nb.njit(cache=True, nogil=True)
     def _count_prefix(ks, base, T, lo):
         """Number of sorted (descending) keys of table `base` that are >= lo (compared in float64)."""
         left, right = 0, T
@@ -248,7 +248,7 @@ if nb is not None:
                 right = mid
         return left
 
-    @nb.njit(cache=True, parallel=True)
+    @nb.njit(cache=True, parallel=True, nogil=True)
     def _levels_nb(pos, room, normal, delta, keys_sorted, T, n_max, lad_r, lad_p, m):
         P = pos.shape[0]
         out = np.zeros(P, dtype=np.int64)
@@ -276,13 +276,13 @@ if nb is not None:
         S = slot_sum(base, 1, s0, cumw_row, m, ky, kg, kmix, E, 0)
         return math.sqrt(2.0 * S) * (1.0 + 1e-9)
 
-    @nb.njit(cache=True)
+    @nb.njit(cache=True, nogil=True)
     def _scan_block(keys, n32, dp, loose, keep, n):
         """keep[t] = 1 where key + delta n_t >= loose (vectorised: no aliasing, scalars in registers)."""
         for t in range(n):
             keep[t] = 1 if np.float64(keys[t]) + dp * np.float64(n32[t]) >= loose else 0
 
-    @nb.njit(cache=True)
+    @nb.njit(cache=True, nogil=True)
     def _voxel_candidates(p, pos, room, normal, delta, j, keys_sorted, order, keys_trial, n32, n_max, T, a, b,
                           vk, trial0, n, m, ky, kg, kmix, lad_s, lad_r, lad_cumw, L, exc, e0, ne, dest, dflag):
         """Candidates of voxel p (level j > 0 or no normal columns) into dest / dflag; their number.
@@ -338,7 +338,7 @@ if nb is not None:
             dest[i] = dest[i] >> 1
         return k
 
-    @nb.njit(cache=True, parallel=True)
+    @nb.njit(cache=True, parallel=True, nogil=True)
     def _bound_nb(pos, room, normal, delta, level, keys_sorted, T, a, b, xkey, trial0, n, n_max, lad_r, lad_log1m):
         """Pass 1: each voxel's candidates bounded (the window, or its sorted prefix plus its
         exceedances): count (the whole window where no list is kept), prefix (-1 then), at most
@@ -369,7 +369,7 @@ if nb is not None:
                 most[p] = width if L > width // 8 else min(L + ne, width)
         return count, prefix, most, nexc
 
-    @nb.njit(cache=True, parallel=True)
+    @nb.njit(cache=True, parallel=True, nogil=True)
     def _write_nb(pos, room, normal, delta, level, keys_sorted, order, keys_trial, n32, n_max, T, a, b, vkey, xkey,
                   trial0, n, m, ky, kg, kmix, lad_s, lad_r, lad_log1m, lad_cumw, count, prefix, most, nexc,
                   start, tmp, tflag):
@@ -423,7 +423,7 @@ if nb is not None:
                          xkey, trial0, n, m, ky, kg, kmix, lad_s, lad_r, lad_log1m, lad_cumw, count, prefix, most,
                          nexc, start, _SCRATCH[0], _SCRATCH[1])
 
-    @nb.njit(cache=True, parallel=True)
+    @nb.njit(cache=True, parallel=True, nogil=True)
     def _failing_nb(count, off, cand, pair_ptr, hits):
         P = count.shape[0]
         n = np.zeros(P, dtype=np.int64)

@@ -358,13 +358,13 @@ if nb is not None:
             if 2 * sl + 1 < n:
                 Z[2 * sl + 1, zt] = rad * (sgn_s * (C if sel == _ONE else S))
 
-    @nb.njit(cache=True, parallel=True)
+    @nb.njit(cache=True, parallel=True, nogil=True)
     def _exceedances_count(xkey, levels, lo, hi, log1m, out):
         none = np.zeros(0, dtype=np.int64)
         for p in nb.prange(xkey.shape[0]):
             out[p] = exceedances_in(xkey[p], log1m[levels[p]], lo, hi, none, 0) if levels[p] > 0 else 0
 
-    @nb.njit(cache=True, parallel=True)
+    @nb.njit(cache=True, parallel=True, nogil=True)
     def _exceedances_fill(xkey, levels, lo, hi, log1m, ptr, out):
         for p in nb.prange(xkey.shape[0]):
             if levels[p] > 0 and ptr[p + 1] > ptr[p]:
@@ -372,7 +372,7 @@ if nb is not None:
                 for i in range(ptr[p], ptr[p + 1]):
                     out[i] += lo
 
-    @nb.njit(cache=True)
+    @nb.njit(cache=True, nogil=True)
     def _point_draws_numba(vkey, trials, kind, levels, fam, colkey, colkey2, n, m, ky, kph, kg, kmix,
                            lad_s, lad_cumw, out):
         d = fam.shape[0]

@@ -408,7 +408,7 @@ if nb is not None:
                     C, Sn, sel, sgn_c, sgn_s = _phase(_mix(base[t] ^ k))
                     Z[2 * sl, t] = rad * (sgn_c * (Sn if sel == _ONE else C))
 
-    @nb.njit(cache=True, parallel=True)
+    @nb.njit(cache=True, parallel=True, nogil=True)
     def _damage_numba(idx, vkey, Gi, thetaT, Li, fam, colkey, colkey2, trial0, thresh, cells, sd,
                       spacing, extrude, cand, cand_off, cflag, level, pair_ptr, job_p, job_k, job_n, block,
                       all_zero, shortcut, bnn_v, normn_v, mode, out, job_count, union, arms, mount, minv,

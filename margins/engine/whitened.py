@@ -62,7 +62,7 @@ def _solve_free(A, r, free, nf):
         r[2] = (a00 * (a11 * b2 - b1 * a21) - a01 * (a10 * b2 - b1 * a20) + b0 * (a10 * a21 - a11 * a20)) / det
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _cell_d2(c, A, x, y, z, r, lo, hi, free):
     """min of (p - c)^T A (p - c) over the unit cell around (x, y, z) (module: `box_distance2`)."""
     lo[0], lo[1], lo[2] = x - 0.5 - c[0], y - 0.5 - c[1], z - 0.5 - c[2]
@@ -100,7 +100,7 @@ def _cell_d2(c, A, x, y, z, r, lo, hi, free):
     return best
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=True, nogil=True)
 def _box_distance2_nb(c, A, centres, out):
     K, m = centres.shape[0], centres.shape[1]
     for k in nb.prange(K):
@@ -110,7 +110,7 @@ def _box_distance2_nb(c, A, centres, out):
             out[k, j] = _cell_d2(c[k], A[k], centres[k, j, 0], centres[k, j, 1], centres[k, j, 2], r, lo, hi, free)
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=True, nogil=True)
 def nearest_cell_scan(c, A, spread, start2, boundary, out):
     """out[k] = min over boundary cells of the squared A-distance from c[k] (index units), given
     start2[k] >= that minimum (the distance to one boundary cell). Every cell that meets the
