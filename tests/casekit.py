@@ -199,6 +199,21 @@ def stubborn_worker() -> None:
         _time.sleep(0.05)
 
 
+class _SlowFinaliser:
+    def __del__(self):
+        import time as _time
+        _time.sleep(0.2)             # a SIGTERM lands here: inside a finaliser, unraisable
+
+
+def finalising_worker() -> None:
+    """A pool call that spends its time in finalisers (as a worker loading numba's kernels does in
+    llvmlite's) and never returns (tests/cli/test_reliability.py: SIGTERM must still end it)."""
+    from margins.engine.pool import send_tick
+    send_tick("started")
+    while True:
+        _SlowFinaliser()
+
+
 def valid_output(kind: str, path) -> dict:
     """An output file (report.json, verify.json, trajectory.json) read back, once it validates
     against the schema the package ships for it (jsonschema, independently of the models)."""

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import os
 import signal
+import sys
 from collections.abc import Callable
 
 from margins.core.exceptions import Interrupted
@@ -67,9 +68,20 @@ def _on_term(signum, frame):
     os._exit(143)
 
 
+def _unraisable(args) -> None:
+    """A worker's `sys.unraisablehook`: SIGTERM's Interrupted raised inside a finaliser (a
+    `__del__`, llvmlite's among them while numba loads or compiles a kernel) cannot unwind the
+    call - Python would print "Exception ignored ... Traceback" and carry on - so the worker ends
+    at once, as the handler meant; anything else is printed as usual."""
+    if isinstance(args.exc_value, Interrupted):
+        os._exit(143)
+    sys.__unraisablehook__(args)
+
+
 def _serve(conn, threads: int | None) -> None:
     """A worker's life: calls from the pipe until told to stop (None) or the pipe closes."""
     global _in_task, _conn
+    sys.unraisablehook = _unraisable
     if threads:
         os.environ.setdefault("NUMBA_NUM_THREADS", str(threads))     # before numba is first imported
     signal.signal(signal.SIGINT, signal.SIG_IGN)

@@ -159,7 +159,7 @@ def test_random_cases_plan_within_the_contract(c):
             expected |= {"target_trimmed.nii.gz", "removed_from_target.nii.gz"}
         present = {p.name for p in out.iterdir()}
         assert expected <= present                     # documented files (others may be added)
-        assert {n for n in present if n.startswith(("margin_", "thickness_"))} == \
+        assert {n for n in present if n.startswith(("margin_", "thickness_")) and n.endswith(".nii.gz")} == \
             {n for n in expected if n.startswith(("margin_", "thickness_"))}
         if target is None:
             assert not present & {"target_trimmed.nii.gz", "removed_from_target.nii.gz"}
@@ -185,6 +185,7 @@ def test_random_cases_plan_within_the_contract(c):
             entry = rep["structures"][n]
             assert entry["name"] == name and entry["margin_voxels"] == int(M.sum())
             assert entry["structure_voxels"] == int(S.sum())
+            assert (f"margin_{name}.stl" in present) == bool(M.any()), name    # a mesh of every non-empty margin
             union |= M
             taken |= M | S
         combined = arrays["margins.nii.gz"]

@@ -275,6 +275,26 @@ def test_an_interrupted_pool_kills_a_worker_that_ignores_sigterm():
     assert pool.GRACE_S - 0.5 <= took < 60                 # it waited its grace, then killed
 
 
+def test_sigterm_inside_a_finaliser_ends_the_worker_at_once_and_silently(capfd):
+    """SIGTERM arriving while a worker runs a `__del__` (llvmlite's, when numba loads a kernel):
+    the Interrupted it raises there is unraisable; the worker still ends at once with no
+    "Exception ignored ... Traceback" on stderr (it used to print one and run on until killed)."""
+    import multiprocessing
+
+    from margins.engine import pool
+
+    def tick(*a):
+        raise KeyboardInterrupt
+    t0 = time.monotonic()
+    with pytest.raises(KeyboardInterrupt):
+        pool.run_calls([(ck.finalising_worker, ())], 1, 1, lambda *a: None, on_tick=tick)
+    took = time.monotonic() - t0
+    err = capfd.readouterr().err
+    assert multiprocessing.active_children() == []
+    assert "Traceback" not in err and "Exception ignored" not in err, err
+    assert took < pool.GRACE_S - 1                        # ended by itself, not killed after the grace
+
+
 @pytest.mark.slow
 def test_rerun_after_interruption_starts_clean_and_succeeds(big_case, tmp_path):
     out = tmp_path / "result"
