@@ -137,6 +137,14 @@ def _orient(ax, h: int, v: int, flip: bool) -> None:
         ax.text(*xy, txt, transform=ax.transAxes, ha=ha, va=va, color="white", fontsize=9, fontweight="bold")
 
 
+def heat_scale(values: np.ndarray) -> tuple[float, str]:
+    """(top of the colour scale, words for the bar's label): the map's maximum; a map that is 0
+    everywhere (no plan voxel puts the structure at risk) gets 0 to 1 and says so - a scale
+    topped at a hair above 0 would print as a figure (1e-12) the map does not hold."""
+    peak = float(values.max()) if values.size else 0.0
+    return (peak, "") if peak > 0 else (1.0, " (0 everywhere)")
+
+
 def orthogonal_slices(view: LPSView, ct_l: np.ndarray, masks_l: list, window, centre, lo, hi, *,
                       outlines=(), always=(), heat: tuple | None = None,
                       lines=(), marks=()):
@@ -164,7 +172,7 @@ def orthogonal_slices(view: LPSView, ct_l: np.ndarray, masks_l: list, window, ce
     where = {"axial": f"z = {view.coord(2, cz):.2f} mm", "coronal": f"y = {view.coord(1, cy):.2f} mm",
              "sagittal": f"x = {view.coord(0, cx):.2f} mm"}
     scale = None
-    top = max(float(heat[0].max()), 1e-12) if heat is not None else 1.0
+    top, empty = heat_scale(heat[0]) if heat is not None else (1.0, "")
     for n, (title, sel, h, v, flip) in enumerate(views):
         ax = fig.add_subplot(gs[0, n])
         x0, x1 = view.edges(h, lo[h], hi[h])
@@ -198,7 +206,7 @@ def orthogonal_slices(view: LPSView, ct_l: np.ndarray, masks_l: list, window, ce
         _orient(ax, h, v, flip)
     if heat is not None and scale is not None:
         bar = fig.colorbar(scale, cax=fig.add_subplot(gs[0, 3]))
-        bar.set_label(heat[1], fontsize=8)
+        bar.set_label(heat[1] + empty, fontsize=8)
         bar.ax.tick_params(labelsize=7)
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch

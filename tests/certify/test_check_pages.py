@@ -15,7 +15,7 @@ from cli.app import app
 from margins.core.geometry import Grid
 from margins.core.markups import write_mrk_json
 from margins.core.tunnel import segment_distance
-from margins.outputs.slices import LPSView
+from margins.outputs.slices import LPSView, heat_scale
 from margins.outputs.trajectoryhtml import closest_approach
 from margins.outputs.verifyhtml import risk_centre
 from tests import casekit
@@ -194,3 +194,11 @@ def test_verify_slices_go_through_the_voxel_of_highest_risk_on_a_flipped_grid():
     assert risky and np.allclose(view.point(centre), g.index_to_physical(np.array([[4.0, 2.0, 5.0]]))[0])
     centre, risky = risk_centre(view, view(mask), view(np.zeros_like(risk)))     # no risk: the structure
     assert not risky and np.allclose(view.point(centre), g.index_to_physical(np.zeros((1, 3)))[0])
+
+
+def test_a_risk_map_of_zeros_gets_a_scale_of_0_to_1_and_says_so():
+    """The sample's facial nerve: no plan voxel puts it at risk; its bar read 0 .. 1e-12."""
+    assert heat_scale(np.zeros((3, 4, 5))) == (1.0, " (0 everywhere)")
+    risk = np.zeros((3, 4, 5))
+    risk[1, 2, 3] = 0.25
+    assert heat_scale(risk) == (0.25, "")
