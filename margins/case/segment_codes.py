@@ -3,9 +3,9 @@ stands for, so a navigation system or PACS knows the segment is the facial nerve
 structure".
 
 A table matches names to concepts (`segment_codes.yaml` beside this file, every code from DICOM
-PS3.16's context groups as pydicom ships them); a case's `segment_codes:` file in the same format
-is merged over it, name by name. Names match ignoring case and treating '_', '-' and spaces
-alike. The case's table is validated with the case, before any long work (`case_table`).
+PS3.16's context groups: as pydicom ships them, or CID 4028 as the standard lists it); a case's
+`segment_codes:` file in the same format is merged over it, name by name. Names match ignoring
+case and treating '_', '-' and spaces alike. The case's table is validated with the case, before any long work (`case_table`).
 """
 
 from __future__ import annotations

@@ -60,7 +60,8 @@ def bounding_box(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     return lo, hi
 
 
-def surface_triangles(mask: np.ndarray, grid: Grid, slab_voxels: int = SLAB_VOXELS) -> Iterator[np.ndarray]:
+def surface_triangles(mask: np.ndarray, grid: Grid, slab_voxels: int = SLAB_VOXELS,
+                      box: tuple[np.ndarray, np.ndarray] | None = None) -> Iterator[np.ndarray]:
     """The closed surface of a 0/1 mask on `grid`, slab by slab.
 
     Parameters
@@ -71,6 +72,8 @@ def surface_triangles(mask: np.ndarray, grid: Grid, slab_voxels: int = SLAB_VOXE
         The mask's grid.
     slab_voxels : int
         At most this many voxels of the padded box are meshed at once (at least two planes).
+    box : tuple of numpy.ndarray, optional
+        The mask's `bounding_box`, when the caller has it (found here otherwise).
 
     Yields
     ------
@@ -80,7 +83,7 @@ def surface_triangles(mask: np.ndarray, grid: Grid, slab_voxels: int = SLAB_VOXE
     """
     from skimage.measure import marching_cubes
 
-    box = bounding_box(mask)
+    box = bounding_box(mask) if box is None else box
     if box is None:
         return
     lo, hi = box
@@ -166,10 +169,11 @@ def write_mask_stl(path: Path, mask: np.ndarray, grid: Grid, title: str,
                    slab_voxels: int = SLAB_VOXELS) -> int:
     """Mesh a mask on `grid` into the binary STL file `path` (vertices in mm, LPS). Returns the
     triangle count; an empty mask writes no file and returns 0."""
-    if bounding_box(mask) is None:
+    box = bounding_box(mask)
+    if box is None:
         return 0
     header = f"SPACE=LPS mm; {title}; marching cubes of its voxel map (margin)"
-    return write_stl(Path(path), surface_triangles(mask, grid, slab_voxels), header)
+    return write_stl(Path(path), surface_triangles(mask, grid, slab_voxels, box), header)
 
 
 def write_meshes(plan, folder: Path) -> list[str]:
